@@ -1,0 +1,1 @@
+"""Volume rendering: rays from cameras, stratified + importance sampling, MipRayMarcher2 compositing."""

@@ -1,0 +1,31 @@
+"""EG3D's MipRayMarcher2: composite per-sample features at interval midpoints.
+
+For samples at depths t_0..t_{S-1}, interval i has depth (t_i + t_{i+1})/2, length d_i = t_{i+1} - t_i,
+density sigma_i = softplus(mean of the two raw densities - 1), alpha_i = 1 - exp(-sigma_i d_i) and
+weight w_i = alpha_i * prod_{j<i} (1 - alpha_j + 1e-10). Features, depth and opacity are
+sum_i w_i f_i, sum_i w_i t_i / sum_i w_i (clamped to the sampled range) and sum_i w_i.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def march(features: torch.Tensor, densities: torch.Tensor, depths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """features: (N, R, S, C); densities (raw): (N, R, S, 1); depths: (N, R, S, 1) sorted along S.
+
+    Returns composited features (N, R, C), depth (N, R, 1) and interval weights (N, R, S-1, 1).
+    """
+    deltas = depths[:, :, 1:] - depths[:, :, :-1]
+    features_mid = (features[:, :, :-1] + features[:, :, 1:]) / 2
+    densities_mid = F.softplus((densities[:, :, :-1] + densities[:, :, 1:]) / 2 - 1)
+    depths_mid = (depths[:, :, :-1] + depths[:, :, 1:]) / 2
+    alpha = 1 - torch.exp(-densities_mid * deltas)
+    shifted = torch.cat([torch.ones_like(alpha[:, :, :1]), 1 - alpha + 1e-10], dim=-2)
+    weights = alpha * torch.cumprod(shifted, dim=-2)[:, :, :-1]
+    composite = torch.sum(weights * features_mid, dim=-2)
+    total = weights.sum(dim=2)
+    depth = torch.nan_to_num(torch.sum(weights * depths_mid, dim=-2) / total, float("inf"))
+    depth = torch.clamp(depth, torch.min(depths), torch.max(depths))
+    return composite, depth, weights

@@ -1,0 +1,54 @@
+"""EG3D's ImportanceRenderer as a composition: stratified pass, importance pass, merge, march.
+
+The field is any callable from points (N, M, 3) to raw density (N, M, 1) and features (N, M, C);
+here features are 32 colour channels, followed by 15 semantic logits for a disentangled model.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+from ..config import RenderingConfig
+from .ray_marcher import march
+from .sampling import importance_depths, merge_sorted, stratified_depths
+
+Field = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+
+
+def _render_chunk(field: Field, origins, dirs, cfg: RenderingConfig, jitter: bool, generator):
+    n, r, _ = origins.shape
+
+    def query(depths):
+        pts = (origins.unsqueeze(-2) + depths * dirs.unsqueeze(-2)).reshape(n, -1, 3)
+        sigma, feats = field(pts)
+        s = depths.shape[2]
+        return sigma.reshape(n, r, s, 1), feats.reshape(n, r, s, feats.shape[-1])
+
+    coarse = stratified_depths(n, r, cfg.ray_start, cfg.ray_end, cfg.depth_resolution, jitter, generator, origins.device)
+    sigma_c, feats_c = query(coarse)
+    if cfg.depth_resolution_importance > 0:
+        _, _, weights = march(feats_c, sigma_c, coarse)
+        fine = importance_depths(coarse, weights, cfg.depth_resolution_importance, jitter, generator)
+        sigma_f, feats_f = query(fine)
+        depths, (feats, sigma) = merge_sorted(coarse, [feats_c, sigma_c], fine, [feats_f, sigma_f])
+    else:
+        depths, feats, sigma = coarse, feats_c, sigma_c
+    composite, depth, weights = march(feats, sigma, depths)
+    return composite, depth, weights.sum(dim=2)
+
+
+def render_rays(
+    field: Field, origins: torch.Tensor, dirs: torch.Tensor, cfg: RenderingConfig, jitter: bool = True,
+    generator: torch.Generator | None = None, ray_chunk: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """origins, dirs: (N, R, 3) -> features (N, R, C), depth (N, R, 1), opacity (N, R, 1).
+
+    Rays are rendered in chunks of `ray_chunk` to bound memory; the result does not depend on the
+    chunk size except through the order in which jitter is drawn.
+    """
+    r = origins.shape[1]
+    step = r if ray_chunk is None else ray_chunk
+    parts = [_render_chunk(field, origins[:, i : i + step], dirs[:, i : i + step], cfg, jitter, generator) for i in range(0, r, step)]
+    return tuple(torch.cat(p, dim=1) for p in zip(*parts))
