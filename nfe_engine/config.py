@@ -13,8 +13,8 @@ import json
 from dataclasses import dataclass, field
 
 from .errors import CheckpointError
+from .labels import NUM_LABELS
 
-NUM_LABELS = 15  # the official code's 15 semantic classes (see labels.py)
 PLANE_CHANNELS = 32  # channels of each of the three planes; the decoders' input width
 
 

@@ -50,19 +50,28 @@ def separable_taps(f: torch.Tensor) -> torch.Tensor | None:
 
 
 def upfirdn2d(
-    x: torch.Tensor, f: torch.Tensor, up: int = 1, down: int = 1, padding=(0, 0, 0, 0), gain: float = 1.0
+    x: torch.Tensor, f: torch.Tensor, up: int = 1, down: int = 1, padding=(0, 0, 0, 0), gain: float = 1.0,
+    bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Fast FIR resampling with the same arguments and result as `upfirdn2d_reference`."""
+    """Fast FIR resampling with the same arguments and result as `upfirdn2d_reference` (plus an optional
+    per-channel `bias` (C,) added to the result, for free inside the last convolution)."""
     t = separable_taps(f)
     if t is None:
-        return upfirdn2d_reference(x, f, up, down, padding, gain)
+        y = upfirdn2d_reference(x, f, up, down, padding, gain)
+        return y if bias is None else y + bias.reshape(1, -1, 1, 1)
     c = x.shape[1]
-    x = _zero_insert_and_pad(x, up, padding)
+    px0, px1, py0, py1 = padding
+    symmetric = up == 1 and px0 == px1 == py0 == py1 >= 0
+    if not symmetric:
+        x = _zero_insert_and_pad(x, up, padding)
+    p = px0 if symmetric else 0
     t = (t * gain**0.5).to(x.dtype).flip([0])
     k = len(t)
-    x = F.conv2d(x, t.reshape(1, 1, 1, k).expand(c, 1, 1, k), groups=c)
-    x = F.conv2d(x, t.reshape(1, 1, k, 1).expand(c, 1, k, 1), groups=c)
-    return x[:, :, ::down, ::down]
+    x = F.conv2d(x, t.reshape(1, 1, 1, k).expand(c, 1, 1, k), padding=(0, p), groups=c)
+    b = None if bias is None or down > 1 else bias.to(x.dtype)
+    x = F.conv2d(x, t.reshape(1, 1, k, 1).expand(c, 1, k, 1), bias=b, padding=(p, 0), groups=c)
+    x = x[:, :, ::down, ::down]
+    return x if bias is None or down == 1 else x + bias.reshape(1, -1, 1, 1)
 
 
 def upsample2d(x: torch.Tensor, f: torch.Tensor, up: int = 2) -> torch.Tensor:

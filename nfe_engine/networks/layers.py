@@ -20,7 +20,6 @@ from torch import nn
 from .fir import setup_filter, upfirdn2d, upfirdn2d_reference
 
 LRELU_GAIN = math.sqrt(2.0)
-NOISE_MODES = ("random", "const", "none")
 
 
 class FullyConnectedLayer(nn.Module):
@@ -42,8 +41,9 @@ class FullyConnectedLayer(nn.Module):
         return x
 
 
-def _bias_lrelu(x: torch.Tensor, bias: torch.Tensor, gain: float, clamp: float | None) -> torch.Tensor:
-    x = F.leaky_relu(x + bias.reshape(1, -1, 1, 1), 0.2) * (LRELU_GAIN * gain)
+def _bias_lrelu_reference(x: torch.Tensor, bias: torch.Tensor, clamp: float | None) -> torch.Tensor:
+    """EG3D's bias_act('lrelu'): add bias, leaky ReLU (0.2), gain sqrt(2), clamp."""
+    x = F.leaky_relu(x + bias.reshape(1, -1, 1, 1), 0.2) * LRELU_GAIN
     return x.clamp(-clamp, clamp) if clamp is not None else x
 
 
@@ -77,22 +77,38 @@ def modulated_conv2d_reference(
 
 def modulated_conv2d(
     x: torch.Tensor, weight: torch.Tensor, styles: torch.Tensor, up: int = 1, demodulate: bool = True,
-    resample_filter: torch.Tensor | None = None,
+    resample_filter: torch.Tensor | None = None, bias: torch.Tensor | None = None, gain: float = 1.0,
 ) -> torch.Tensor:
-    """Same result as `modulated_conv2d_reference`, computed with one shared-weight convolution."""
+    """Same result as `modulated_conv2d_reference` (times `gain`, plus `bias` (O,) when given).
+
+    Each sample's modulated, demodulated and gain-scaled weights feed one plain convolution, so no
+    pass over the activations is spent on styles, demodulation, gain or bias; runs in x's dtype.
+    """
     n = x.shape[0]
-    x = x * styles.to(x.dtype).reshape(n, -1, 1, 1)
-    kh = weight.shape[-1]
-    w = weight.to(x.dtype)
-    if up == 2:
-        x = F.conv_transpose2d(x, w.transpose(0, 1), stride=2)
-        x = upfirdn2d(x, resample_filter, padding=(1, 1, 1, 1), gain=4)
-    else:
-        x = F.conv2d(x, w, padding=kh // 2)
+    w = weight.unsqueeze(0) * styles.reshape(n, 1, -1, 1, 1)
     if demodulate:
-        dcoefs = ((weight.unsqueeze(0) * styles.reshape(n, 1, -1, 1, 1)).square().sum(dim=[2, 3, 4]) + 1e-8).rsqrt()
-        x = x * dcoefs.to(x.dtype).reshape(n, -1, 1, 1)
-    return x
+        w = w * (w.square().sum(dim=[2, 3, 4]) + 1e-8).rsqrt().reshape(n, -1, 1, 1, 1)
+    w = (w * gain).to(x.dtype)
+    b = None if bias is None else bias.to(x.dtype)
+    pad = weight.shape[-1] // 2
+    outs = []
+    for i in range(n):
+        if up == 2:
+            y = F.conv_transpose2d(x[i : i + 1], w[i].transpose(0, 1), stride=2)
+            y = upfirdn2d(y, resample_filter, padding=(1, 1, 1, 1), gain=4, bias=b)
+        else:
+            y = F.conv2d(x[i : i + 1], w[i], bias=b, padding=pad)
+        outs.append(y)
+    return outs[0] if n == 1 else torch.cat(outs)
+
+
+def _lrelu_clamp(x: torch.Tensor, clamp: float | None) -> torch.Tensor:
+    """leaky ReLU then clamp; in place when no gradient is recorded (saves passes over the activations)."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        x = F.leaky_relu(x, 0.2)
+        return x.clamp(-clamp, clamp) if clamp is not None else x
+    F.leaky_relu_(x, 0.2)
+    return x.clamp_(-clamp, clamp) if clamp is not None else x
 
 
 class SynthesisLayer(nn.Module):
@@ -113,13 +129,28 @@ class SynthesisLayer(nn.Module):
     def forward(self, x: torch.Tensor, w: torch.Tensor, noise_mode: str = "const", reference: bool = False) -> torch.Tensor:
         """x: (N, I, R/up, R/up); w: (N, w_dim) -> (N, O, R, R)."""
         styles = self.affine(w)
-        conv = modulated_conv2d_reference if reference else modulated_conv2d
-        x = conv(x, self.weight, styles, up=self.up, resample_filter=self.resample_filter)
+        if reference:
+            x = modulated_conv2d_reference(x, self.weight, styles, up=self.up, resample_filter=self.resample_filter)
+            noise = self._noise(x, noise_mode, 1.0)
+            if noise is not None:
+                x = x + noise
+            return _bias_lrelu_reference(x, self.bias, self.conv_clamp)
+        # lrelu(y) * g == lrelu(g * y) for g > 0: the gain goes into weights, bias and noise.
+        g = LRELU_GAIN
+        x = modulated_conv2d(x, self.weight, styles, self.up, True, self.resample_filter, self.bias * g, g)
+        noise = self._noise(x, noise_mode, g)
+        if noise is not None:
+            x = x + noise if torch.is_grad_enabled() and x.requires_grad else x.add_(noise)
+        return _lrelu_clamp(x, self.conv_clamp)
+
+    def _noise(self, x: torch.Tensor, noise_mode: str, gain: float) -> torch.Tensor | None:
+        strength = self.noise_strength * gain
         if noise_mode == "random":
-            x = x + torch.randn(x.shape[0], 1, self.resolution, self.resolution, dtype=x.dtype, device=x.device) * self.noise_strength
-        elif noise_mode == "const":
-            x = x + (self.noise_const * self.noise_strength).to(x.dtype)
-        return _bias_lrelu(x, self.bias.to(x.dtype), 1.0, self.conv_clamp)
+            shape = (x.shape[0], 1, self.resolution, self.resolution)
+            return (torch.randn(shape, device=x.device) * strength).to(x.dtype)
+        if noise_mode == "const":
+            return (self.noise_const * strength).to(x.dtype)
+        return None
 
 
 class ToRGBLayer(nn.Module):
@@ -136,8 +167,10 @@ class ToRGBLayer(nn.Module):
     def forward(self, x: torch.Tensor, w: torch.Tensor, reference: bool = False) -> torch.Tensor:
         """x: (N, I, H, W); w: (N, w_dim) -> (N, O, H, W)."""
         styles = self.affine(w) * self.weight_gain
-        conv = modulated_conv2d_reference if reference else modulated_conv2d
-        x = conv(x, self.weight, styles, demodulate=False) + self.bias.to(x.dtype).reshape(1, -1, 1, 1)
+        if reference:
+            x = modulated_conv2d_reference(x, self.weight, styles, demodulate=False) + self.bias.reshape(1, -1, 1, 1)
+        else:
+            x = modulated_conv2d(x, self.weight, styles, demodulate=False, bias=self.bias)
         return x.clamp(-self.conv_clamp, self.conv_clamp) if self.conv_clamp is not None else x
 
 
@@ -157,6 +190,9 @@ class SynthesisBlock(nn.Module):
         self.torgb = ToRGBLayer(out_channels, img_channels, w_dim, conv_clamp=conv_clamp)
         self.num_conv = 1 if in_channels == 0 else 2
         self.num_torgb = 1
+        # Activations' dtype on the fast path: float32, or bfloat16 where the caller accepts its rounding
+        # (as EG3D runs its top blocks in fp16 on GPUs). The reference path always runs float32.
+        self.compute_dtype = torch.float32
 
     def forward(
         self, x: torch.Tensor | None, img: torch.Tensor | None, ws: torch.Tensor, noise_mode: str = "const", reference: bool = False
@@ -165,6 +201,9 @@ class SynthesisBlock(nn.Module):
         ws = ws.to(torch.float32)
         if self.in_channels == 0:
             x = self.const.unsqueeze(0).expand(ws.shape[0], -1, -1, -1)
+        if not reference:  # channels-last activations: oneDNN's fast layout for these convolutions
+            x = x.to(self.compute_dtype, memory_format=torch.channels_last)
+        if self.in_channels == 0:
             x = self.conv1(x, ws[:, 0], noise_mode, reference)
         else:
             x = self.conv0(x, ws[:, 0], noise_mode, reference)

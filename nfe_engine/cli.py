@@ -1,0 +1,147 @@
+"""The `nfe` command line (also `python -m nfe_engine`).
+
+Every command takes --model, --device, --seed and --json (one JSON object on stdout with the outputs'
+paths and figures). Errors: exit code 2 and one readable line on stderr, no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import NFEError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        raise NFEError(f"{self.prog}: {message}")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default="default", help="default | init:PRESET | model.safetensors | EG3D .pkl")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object with outputs and figures")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="nfe", description="NeRFFaceEditing engine")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("generate", help="generate a face from a seed")
+    _common(p)
+    p.add_argument("--truncation", type=float, default=0.7)
+    p.add_argument("--out", required=True, help="face file to write (.nfe)")
+
+    p = sub.add_parser("render", help="render a face file from a camera")
+    _common(p)
+    p.add_argument("face", help="face file (.nfe)")
+    p.add_argument("--yaw", type=float, default=0.0, help="degrees, camera toward the head's left")
+    p.add_argument("--pitch", type=float, default=0.0, help="degrees, camera above")
+    p.add_argument("--fov", type=float, default=None, help="vertical field of view in degrees (default 13.37)")
+    p.add_argument("--size", type=int, default=None, help="output size in pixels (default: the model's)")
+    p.add_argument("--out", required=True, help="RGB image (.png)")
+    p.add_argument("--raw", help="also write the low-resolution neural render (.png)")
+    p.add_argument("--labels", help="also write the semantic label mask in palette colours (.png)")
+    p.add_argument("--depth", help="also write depth (.exr)")
+    p.add_argument("--appearance", help="render with this face file's appearance (the CAM)")
+    p.add_argument("--no-jitter", action="store_true", help="no random ray jitter")
+
+    p = sub.add_parser("convert", help="import an EG3D / NeRFFaceEditing network pickle safely")
+    _common(p)
+    p.add_argument("pickle", help="network pickle (.pkl), e.g. ffhq512-128.pkl")
+    p.add_argument("out_dir", help="folder for the converted model (.safetensors)")
+    p.add_argument("--key", default="G_ema", help="network in the pickle (default G_ema)")
+
+    p = sub.add_parser("bench", help="benchmarks")
+    _common(p)
+    p.add_argument("what", choices=("render",))
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--no-reference", action="store_true", help="skip timing the reference implementations")
+    return parser
+
+
+def _cmd_generate(args) -> dict:
+    from .engine import Engine
+
+    engine = Engine.load(args.model, args.device)
+    face = engine.generate(seed=args.seed, truncation=args.truncation)
+    face.save(args.out)
+    return {"outputs": {"face": str(args.out)}, "model_id": engine.model_id, "seed": args.seed, "truncation": args.truncation}
+
+
+def _cmd_render(args) -> dict:
+    from .camera import Camera, focal_from_fov, FFHQ_FOCAL
+    from .engine import Engine
+    from .face import Face
+    from .image_io import colourise_labels, write_exr, write_png
+
+    for path, suffix in ((args.out, ".png"), (args.raw, ".png"), (args.labels, ".png"), (args.depth, ".exr")):
+        if path and Path(path).suffix.lower() != suffix:
+            raise NFEError(f"{path}: expected a {suffix} file name")
+    engine = Engine.load(args.model, args.device)
+    face = Face.load(args.face)
+    appearance = Face.load(args.appearance) if args.appearance else None
+    for f in (face, appearance):
+        if f is not None and tuple(f.ws.shape[1:]) != (engine.cfg.num_ws, engine.cfg.mapping.w_dim):
+            raise NFEError(f"face latent has shape {tuple(f.ws.shape)}, but model {engine.model_id} expects "
+                           f"(1, {engine.cfg.num_ws}, {engine.cfg.mapping.w_dim}); render it with the model it was made with ({f.model_id})")
+    focal = focal_from_fov(args.fov) if args.fov else FFHQ_FOCAL
+    camera = Camera.orbit(args.yaw, args.pitch, focal=focal)
+    outputs = ["rgb"] + (["rgb_raw"] if args.raw else []) + (["labels"] if args.labels else []) + (["depth"] if args.depth else [])
+    result = engine.render(face, camera, size=args.size, outputs=outputs, appearance=appearance, jitter=not args.no_jitter, seed=args.seed)
+    write_png(args.out, result["rgb"])
+    written = {"rgb": str(args.out)}
+    if args.raw:
+        write_png(args.raw, result["rgb_raw"])
+        written["raw"] = str(args.raw)
+    if args.labels:
+        write_png(args.labels, colourise_labels(result["labels"]))
+        written["labels"] = str(args.labels)
+    if args.depth:
+        write_exr(args.depth, result["depth"])
+        written["depth"] = str(args.depth)
+    return {"outputs": written, "model_id": engine.model_id, "size": int(result["rgb"].shape[0])}
+
+
+def _cmd_convert(args) -> dict:
+    from .checkpoint import save_model
+    from .eg3d_pickle import import_generator
+
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    generator, source = import_generator(args.pickle, key=args.key)
+    out = out_dir / (Path(args.pickle).stem + ".safetensors")
+    save_model(out, generator, source=source)
+    return {"outputs": {"model": str(out)}, "preset": generator.cfg.name,
+            "parameters": sum(p.numel() for p in generator.parameters())}
+
+
+def _cmd_bench(args) -> dict:
+    from .bench import bench_render
+
+    return bench_render(args.preset, repeats=args.repeats, device=args.device, reference=not args.no_reference)
+
+
+COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "convert": _cmd_convert, "bench": _cmd_bench}
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        result = COMMANDS[args.command](args)
+    except NFEError as exc:
+        print(f"nfe: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("nfe: cancelled", file=sys.stderr)
+        return 130
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key}: {value}")
+    return 0

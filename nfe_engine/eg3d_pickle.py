@@ -1,0 +1,223 @@
+"""Import of official EG3D / NeRFFaceEditing network pickles without executing anything they contain.
+
+Those pickles are made by `torch_utils.persistence`: every network object is stored as a call to
+`_reconstruct_persistent_obj(meta)` whose `meta` carries the Python *source code* of the class
+(`module_src`), which the official loader executes. Here a restricted unpickler resolves only a
+fixed list of globals -- the persistent-object reconstructor (replaced by a function that keeps
+`meta` as plain data and never looks at the source), tensor and storage rebuilders (storages are read
+with `torch.load(weights_only=True)`), plain containers, numpy scalars and a few torch.nn container
+classes (replaced by inert records). Anything else -- `posix.system`, `builtins.eval`, `subprocess`,
+an unknown class -- stops the load with an error naming it. The state dict is then rebuilt by walking
+the records' `_parameters`, `_buffers` and `_modules`.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import io
+import os
+import pickle
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .config import GeneratorConfig, RenderingConfig, preset
+from .errors import CheckpointError
+
+
+@dataclasses.dataclass
+class PersistentRecord:
+    """A persistence-pickled object kept as data: its class name and state (never its source)."""
+
+    class_name: str
+    state: dict
+
+
+class ModuleRecord:
+    """Stand-in for a plain torch.nn class (Sequential, Softplus, ...): keeps the pickled state only."""
+
+    torch_name = "Module"
+
+    def __init__(self, *args, **kwargs):
+        self.state: dict = {}
+
+    def __setstate__(self, state):
+        self.state = state if isinstance(state, dict) else {}
+
+
+class EasyDict(dict):
+    """Stand-in for dnnlib.util.EasyDict (a dict with attribute access)."""
+
+
+def _module_record(name: str) -> type:
+    return type(f"Record_{name}", (ModuleRecord,), {"torch_name": name})
+
+
+def _reconstruct_persistent_obj(meta: Any) -> PersistentRecord:
+    if not isinstance(meta, dict) or meta.get("type") != "class" or not isinstance(meta.get("state"), dict):
+        raise CheckpointError("persistent object in the pickle has an unexpected layout")
+    return PersistentRecord(str(meta.get("class_name")), dict(meta["state"]))
+
+
+def _load_storage_bytes(data: bytes):
+    return torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
+
+
+def _rebuild_parameter(data, requires_grad=False, backward_hooks=None, *state):
+    return data
+
+
+def _rebuild_from_type_v2(func, new_type, args, state):
+    if func not in _SAFE_TENSOR_FUNCS:
+        raise CheckpointError("tensor in the pickle is rebuilt by an unexpected function")
+    return func(*args)
+
+
+def _numpy_scalar(dtype, data=None):
+    dtype = np.dtype(dtype)
+    if dtype.hasobject or not isinstance(data, bytes):
+        raise CheckpointError("numpy object scalars are not accepted in a network pickle")
+    return np.frombuffer(data, dtype=dtype)[0]
+
+
+def _numpy_reconstruct(cls, shape, dtype):
+    if cls is not np.ndarray:
+        raise CheckpointError("only plain numpy arrays are accepted in a network pickle")
+    return np.ndarray.__new__(np.ndarray, shape, dtype)
+
+
+def _copyreg_reconstructor(cls, base, state):
+    if isinstance(cls, type) and issubclass(cls, (ModuleRecord, EasyDict)):
+        return cls()
+    raise CheckpointError(f"refusing to reconstruct {getattr(cls, '__name__', cls)!r} from the pickle")
+
+
+_SAFE_TENSOR_FUNCS = {torch._utils._rebuild_tensor_v2, _rebuild_parameter}
+
+_TORCH_NN = {
+    "torch.nn.modules.container": ("Sequential", "ModuleList", "ModuleDict"),
+    "torch.nn.modules.activation": ("Softplus", "ReLU", "LeakyReLU", "Sigmoid", "Tanh", "SiLU", "GELU"),
+    "torch.nn.modules.linear": ("Linear", "Identity"),
+    "torch.nn.modules.conv": ("Conv2d",),
+    "torch.nn.modules.module": ("Module",),
+}
+
+_ALLOWED: dict[tuple[str, str], Any] = {
+    ("torch_utils.persistence", "_reconstruct_persistent_obj"): _reconstruct_persistent_obj,
+    ("torch._utils", "_rebuild_tensor_v2"): torch._utils._rebuild_tensor_v2,
+    ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
+    ("torch._utils", "_rebuild_parameter_with_state"): _rebuild_parameter,
+    ("torch._tensor", "_rebuild_from_type_v2"): _rebuild_from_type_v2,
+    ("torch.storage", "_load_from_bytes"): _load_storage_bytes,
+    ("torch.nn.parameter", "Parameter"): torch.nn.Parameter,
+    ("torch", "Tensor"): torch.Tensor,
+    ("torch", "Size"): torch.Size,
+    ("collections", "OrderedDict"): collections.OrderedDict,
+    ("builtins", "set"): set,
+    ("builtins", "frozenset"): frozenset,
+    ("builtins", "slice"): slice,
+    ("copyreg", "_reconstructor"): _copyreg_reconstructor,
+    ("dnnlib.util", "EasyDict"): EasyDict,
+    ("numpy", "dtype"): np.dtype,
+    ("numpy", "ndarray"): np.ndarray,
+    ("numpy.core.multiarray", "scalar"): _numpy_scalar,
+    ("numpy._core.multiarray", "scalar"): _numpy_scalar,
+    ("numpy.core.multiarray", "_reconstruct"): _numpy_reconstruct,
+    ("numpy._core.multiarray", "_reconstruct"): _numpy_reconstruct,
+}
+for _mod, _names in _TORCH_NN.items():
+    for _name in _names:
+        _ALLOWED[(_mod, _name)] = _module_record(_name)
+
+
+class RestrictedUnpickler(pickle.Unpickler):
+    """Resolves only the globals above; refuses persistent ids and everything else."""
+
+    def find_class(self, module: str, name: str):
+        key = (module, name)
+        if key in _ALLOWED:
+            return _ALLOWED[key]
+        if module == "torch" and isinstance(getattr(torch, name, None), torch.dtype):
+            return getattr(torch, name)
+        raise CheckpointError(
+            f"refusing to load: the pickle references {module}.{name}, which is not part of an EG3D network "
+            "pickle (only tensors, containers and persistent network records are accepted; nothing is executed)"
+        )
+
+    def persistent_load(self, pid):
+        raise CheckpointError("refusing to load: the pickle uses persistent ids, which EG3D network pickles do not")
+
+
+def read_network_pickle(path: str | os.PathLike) -> dict:
+    """The top-level dict of an EG3D network pickle, with networks as PersistentRecord."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"network pickle {path} does not exist")
+    with open(path, "rb") as f:
+        try:
+            data = RestrictedUnpickler(f).load()
+        except CheckpointError:
+            raise
+        except Exception as exc:  # a corrupt or foreign file: say so, never a traceback
+            raise CheckpointError(f"{path} is not a readable network pickle: {type(exc).__name__}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{path} holds a {type(data).__name__}; an EG3D network pickle holds a dict with 'G_ema'")
+    return data
+
+
+def flatten_state(record: PersistentRecord | ModuleRecord, prefix: str = "") -> dict[str, torch.Tensor]:
+    """Rebuild `state_dict()` of a pickled module tree: persistent parameters and buffers, recursively."""
+    state = record.state
+    out: dict[str, torch.Tensor] = {}
+    skip = set(state.get("_non_persistent_buffers_set", ()) or ())
+    for group in ("_parameters", "_buffers"):
+        for name, value in (state.get(group) or {}).items():
+            if value is None or name in skip:
+                continue
+            if not isinstance(value, torch.Tensor):
+                raise CheckpointError(f"{prefix}{name} in the pickle is a {type(value).__name__}, not a tensor")
+            out[prefix + name] = value.detach().clone()
+    for name, child in (state.get("_modules") or {}).items():
+        if child is None:
+            continue
+        if not isinstance(child, (PersistentRecord, ModuleRecord)):
+            raise CheckpointError(f"{prefix}{name} in the pickle is not a network module")
+        out.update(flatten_state(child, f"{prefix}{name}."))
+    return out
+
+
+def _config_for(record: PersistentRecord, state: dict[str, torch.Tensor]) -> GeneratorConfig:
+    """Pick the preset from the decoder layout, then take rendering settings from the pickle's init kwargs."""
+    disentangled = "decoder.geo_net.0.weight" in state
+    neural_res = int(record.state.get("neural_rendering_resolution") or 128)
+    cfg = preset("nfe_ffhq64" if disentangled else "ffhq512")
+    kwargs = record.state.get("_init_kwargs") or {}
+    rk = kwargs.get("rendering_kwargs") or {}
+    rendering = dataclasses.replace(
+        cfg.rendering,
+        neural_rendering_resolution=neural_res,
+        **{f: type(getattr(RenderingConfig, f))(rk[k]) for f, k in (
+            ("depth_resolution", "depth_resolution"), ("depth_resolution_importance", "depth_resolution_importance"),
+            ("ray_start", "ray_start"), ("ray_end", "ray_end"), ("box_warp", "box_warp"),
+            ("camera_radius", "avg_camera_radius"), ("white_back", "white_back")) if k in rk and not isinstance(rk[k], str)},
+    )
+    mapping = dataclasses.replace(cfg.mapping, c_scale=float(rk.get("c_scale", 1.0)) * (0.0 if rk.get("c_gen_conditioning_zero") else 1.0))
+    clamp = kwargs.get("conv_clamp")
+    synthesis = dataclasses.replace(cfg.synthesis, conv_clamp=float(clamp) if clamp is not None else None)
+    return dataclasses.replace(cfg, rendering=rendering, mapping=mapping, synthesis=synthesis)
+
+
+def import_generator(path: str | os.PathLike, key: str = "G_ema"):
+    """Read `key` of an EG3D / NeRFFaceEditing pickle into our generator. Returns (generator, source text)."""
+    from .checkpoint import build_generator
+
+    data = read_network_pickle(path)
+    record = data.get(key)
+    if not isinstance(record, PersistentRecord):
+        raise CheckpointError(f"{path} has no network {key!r}; it holds: {', '.join(map(str, data)) or 'nothing'}")
+    state = flatten_state(record)
+    cfg = _config_for(record, state)
+    return build_generator(cfg, state, f"{path} [{key}]"), f"imported from {Path(path).name} [{key}, {record.class_name}]"

@@ -1,0 +1,199 @@
+"""The engine's public API: an `Engine` holding one loaded model, and `Face` values.
+
+Used alike by the CLI, the worker and tests. Planes are cached per face (keyed by its W+ latent), so
+rendering a new view, or the same geometry with another face's appearance, never reruns the synthesis.
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import os
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .camera import Camera
+from .checkpoint import file_digest, load_model
+from .config import preset
+from .disentangle import AppearanceStats, denormalise
+from .errors import NFEError
+from .face import Face
+from .generator import TriPlaneGenerator
+
+EMBEDDED_MODEL = Path(__file__).parent / "models" / "default.safetensors"
+RENDER_OUTPUTS = ("rgb", "rgb_raw", "labels", "logits", "depth", "opacity")
+_PLANE_CACHE_SIZE = 8
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "cpu":
+        return torch.device("cpu")
+    if device == "cuda":
+        if not torch.cuda.is_available():
+            raise NFEError("--device cuda was asked for, but this PyTorch sees no CUDA GPU; use --device cpu")
+        return torch.device("cuda")
+    raise NFEError(f"unknown device {device!r}; accepted: cpu, cuda")
+
+
+def seed_latent(seed: int, z_dim: int) -> np.ndarray:
+    """The latent EG3D's scripts make from a seed: RandomState(seed).randn(1, z_dim)."""
+    if not 0 <= seed < 2**32:
+        raise NFEError(f"seed must be in 0 .. 2**32-1, got {seed}")
+    return np.random.RandomState(seed).randn(1, z_dim)
+
+
+class Engine:
+    def __init__(self, generator: TriPlaneGenerator, model_id: str, device: torch.device, source: str = ""):
+        self.generator = generator.to(device).eval().requires_grad_(False)
+        self.model_id = model_id
+        self.device = device
+        self.source = source
+        self._planes: collections.OrderedDict[bytes, tuple[torch.Tensor, AppearanceStats]] = collections.OrderedDict()
+        self.synthesis_runs = 0  # how often the synthesis network ran (the cache keeps this low)
+
+    # ----------------------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, model: str | os.PathLike = "default", device: str = "cpu", init_seed: int = 0) -> "Engine":
+        """Load a model: "default" (the embedded model), "init:<preset>" (untrained weights drawn from
+        `init_seed`, for pipelines and benchmarks), a model file (.safetensors) or an EG3D /
+        NeRFFaceEditing network pickle (.pkl, imported without executing it)."""
+        dev = resolve_device(device)
+        model = str(model)
+        if model.startswith("init:"):
+            cfg = preset(model[5:])
+            torch.manual_seed(init_seed)
+            return cls(TriPlaneGenerator(cfg), f"init:{cfg.name}:seed{init_seed}", dev, "untrained initial weights")
+        if model == "default":
+            if not EMBEDDED_MODEL.is_file():
+                raise NFEError(
+                    "the embedded default model is not in this build yet (it is trained by `nfe train`); "
+                    "use --model init:tiny for untrained weights, or --model PATH for a model file"
+                )
+            path = EMBEDDED_MODEL
+        else:
+            path = Path(model)
+        if path.suffix == ".pkl":
+            from .eg3d_pickle import import_generator
+
+            generator, source = import_generator(path)
+        else:
+            generator, meta = load_model(path)
+            source = meta.get("source", "")
+        return cls(generator, f"{generator.cfg.name}:{file_digest(path)}", dev, source)
+
+    @property
+    def cfg(self):
+        return self.generator.cfg
+
+    # ----------------------------------------------------------------------------------------------
+    def _label(self, camera: Camera) -> torch.Tensor:
+        return torch.from_numpy(camera.label()).to(self.device)[None]
+
+    def mapping(self, z: torch.Tensor, camera: Camera | None = None, truncation: float = 1.0, truncation_cutoff: int | None = None) -> torch.Tensor:
+        """z (N, z_dim) -> ws (N, num_ws, w_dim), conditioned on `camera` (default: frontal)."""
+        c = self._label(camera or Camera.frontal()).expand(z.shape[0], -1)
+        with torch.no_grad():
+            return self.generator.mapping(z.to(self.device, torch.float32), c, truncation, truncation_cutoff)
+
+    def _synthesise(self, ws: torch.Tensor) -> tuple[torch.Tensor, AppearanceStats]:
+        """Normalised planes and own F_app of a W+ latent, from the cache when it holds them."""
+        key = hashlib.sha1(ws.detach().cpu().numpy().tobytes()).digest()
+        if key in self._planes:
+            self._planes.move_to_end(key)
+            return self._planes[key]
+        with torch.no_grad():
+            entry = self.generator.normalised_planes(ws.to(self.device, torch.float32))
+        self.synthesis_runs += 1
+        self._planes[key] = entry
+        while len(self._planes) > _PLANE_CACHE_SIZE:
+            self._planes.popitem(last=False)
+        return entry
+
+    def face_from_ws(self, ws: torch.Tensor, seed: int | None = None, truncation: float | None = None, history: list | None = None) -> Face:
+        """A face with its own appearance from a W+ latent (1, num_ws, w_dim)."""
+        _, stats = self._synthesise(ws)
+        return Face(ws.detach().cpu().float(), AppearanceStats(stats.mean.cpu(), stats.std.cpu()), self.model_id, seed, truncation, list(history or []))
+
+    def generate(self, seed: int = 0, truncation: float = 1.0, truncation_cutoff: int | None = 14, camera: Camera | None = None) -> Face:
+        """The face of `seed`: EG3D's latent for that seed, mapped with the frontal camera (or `camera`)."""
+        z = torch.from_numpy(seed_latent(seed, self.cfg.mapping.z_dim)).float()
+        ws = self.mapping(z, camera, truncation, truncation_cutoff)
+        op = {"op": "generate", "seed": seed, "truncation": truncation}
+        return self.face_from_ws(ws, seed, truncation, [op])
+
+    def planes(self, face: Face, appearance: Face | AppearanceStats | None = None) -> torch.Tensor:
+        """The face's tri-planes (1, 3, 32, R, R), de-normalised with its own (or the given) appearance."""
+        return denormalise(self._synthesise(face.ws)[0], self._stats(face, appearance))
+
+    def _stats(self, face: Face, appearance: Face | AppearanceStats | None) -> AppearanceStats:
+        if appearance is None:
+            stats = face.appearance
+        elif isinstance(appearance, Face):
+            stats = appearance.appearance
+        else:
+            stats = appearance
+        return stats.to(self.device)
+
+    # ----------------------------------------------------------------------------------------------
+    def render(
+        self, face: Face, camera: Camera, size: int | None = None, outputs: Iterable[str] = ("rgb",),
+        appearance: Face | AppearanceStats | None = None, jitter: bool = True, seed: int = 0,
+        neural_resolution: int | None = None,
+    ) -> dict[str, np.ndarray]:
+        """Render `face` from `camera`. Returns numpy arrays for the requested outputs:
+
+        rgb (size, size, 3) float in [0, 1], super-resolved; rgb_raw (r, r, 3), the neural render at
+        resolution r; labels (size, size) uint8; logits (15, size, size); depth (size, size) in world
+        units along the ray; opacity (size, size) in [0, 1]. `size` defaults to the model's output
+        resolution; buffers made at another resolution are resized (bilinear, antialiased; labels are
+        the argmax of resized logits). `appearance` renders this geometry with another face's F_app.
+        Ray jitter is drawn from `seed`; `jitter=False` renders without it.
+        """
+        outputs = tuple(outputs)
+        unknown = [o for o in outputs if o not in RENDER_OUTPUTS]
+        if unknown:
+            raise NFEError(f"unknown render output {', '.join(unknown)}; accepted: {', '.join(RENDER_OUTPUTS)}")
+        if ({"labels", "logits"} & set(outputs)) and not self.generator.disentangled:
+            raise NFEError(f"model {self.model_id} has no geometry decoder, so it renders no semantic labels "
+                           "(EG3D weights gain one through NeRFFaceEditing fine-tuning)")
+        size = size or self.cfg.image_resolution
+        if not 8 <= size <= 4096:
+            raise NFEError(f"size must be between 8 and 4096 pixels, got {size}")
+        g = self.generator
+        normalised, _ = self._synthesise(face.ws)
+        field = g.field(normalised, self._stats(face, appearance))
+        cam2world = torch.from_numpy(camera.cam2world).to(self.device)[None]
+        intrinsics = torch.from_numpy(camera.intrinsics).to(self.device)[None]
+        gen = torch.Generator(device=self.device).manual_seed(seed)
+        with torch.no_grad():
+            out = g.render_field(field, cam2world, intrinsics, neural_resolution, jitter=jitter, generator=gen)
+            result: dict[str, np.ndarray] = {}
+            if "rgb" in outputs:
+                image = g.superresolve(out["feature_image"], face.ws.to(self.device))
+                result["rgb"] = _to_hwc(_resize(image, size) * 0.5 + 0.5)
+            if "rgb_raw" in outputs:
+                result["rgb_raw"] = _to_hwc(out["rgb_raw"] * 0.5 + 0.5)
+            if {"labels", "logits"} & set(outputs):
+                logits = _resize(out["logits"], size)
+                if "logits" in outputs:
+                    result["logits"] = logits[0].cpu().numpy()
+                if "labels" in outputs:
+                    result["labels"] = logits[0].argmax(0).to(torch.uint8).cpu().numpy()
+            for name in ("depth", "opacity"):
+                if name in outputs:
+                    result[name] = _resize(out[name], size)[0, 0].cpu().numpy()
+        return result
+
+
+def _resize(x: torch.Tensor, size: int) -> torch.Tensor:
+    if x.shape[-1] == size:
+        return x
+    return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=size < x.shape[-1])
+
+
+def _to_hwc(x: torch.Tensor) -> np.ndarray:
+    return x[0].clamp(0, 1).permute(1, 2, 0).cpu().numpy()
