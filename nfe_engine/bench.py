@@ -1,11 +1,12 @@
 """Benchmarks (`nfe bench ...`): seconds per frame, fast paths against their references, in one run.
 
-Timings on shared machines are noisy; the report gives medians and the fast/reference ratio measured
-in the same process, which is the figure to compare across machines.
+Timings on shared machines are noisy; the report gives medians and the fast/reference ratios measured
+in the same process, which are the figures to compare across machines.
 """
 
 from __future__ import annotations
 
+import math
 import resource
 import statistics
 import time
@@ -29,10 +30,17 @@ def _timed(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(times), result
 
 
+def psnr(a: torch.Tensor, b: torch.Tensor, value_range: float = 2.0) -> float:
+    """PSNR in dB of a against b for images spanning `value_range` ([-1, 1] -> 2)."""
+    mse = torch.mean((a.float() - b.float()) ** 2).item()
+    return float("inf") if mse == 0 else 10 * math.log10(value_range**2 / mse)
+
+
 def bench_render(preset_name: str, repeats: int = 3, device: str = "cpu", reference: bool = True) -> dict:
     """Full frame (synthesis + neural rendering + super-resolution) and cached-plane frame at the preset's
-    output size, with the stage breakdown, for the fast path and (optionally) the reference path."""
-    engine = Engine.load(f"init:{preset_name}", device=device)
+    output size, with the stage breakdown, for: the fast path in fp32, the fast path with bf16
+    convolutions (and its PSNR against fp32), and the reference implementations."""
+    engine = Engine.load(f"init:{preset_name}", device=device, precision="fp32")
     g = engine.generator
     face = engine.generate(seed=0)
     cam = Camera.orbit(20.0, 5.0)
@@ -40,28 +48,34 @@ def bench_render(preset_name: str, repeats: int = 3, device: str = "cpu", refere
     K = torch.from_numpy(cam.intrinsics).to(engine.device)[None]
     ws = face.ws.to(engine.device)
 
-    def stages(ref: bool) -> dict:
+    def stages(ref: bool, precision: str) -> tuple[dict, torch.Tensor]:
+        g.set_precision(precision)
         with torch.no_grad():
             t_syn, (normalised, stats) = _timed(lambda: g.normalised_planes(ws, reference=ref), repeats)
-            field = g.field(normalised, stats, reference=ref)
+            t_field, field = _timed(lambda: g.field(normalised, stats, reference=ref), repeats)
             t_ren, out = _timed(lambda: g.render_field(field, c2w, K, generator=torch.Generator().manual_seed(0)), repeats)
-            t_sr, _ = _timed(lambda: g.superresolve(out["feature_image"], ws, reference=ref), repeats)
-            t_field = _timed(lambda: g.field(normalised, stats, reference=ref), repeats)[0]
+            t_sr, image = _timed(lambda: g.superresolve(out["feature_image"], ws, reference=ref), repeats)
         cached = t_field + t_ren + t_sr
-        return {"synthesis_s": t_syn, "render_s": t_ren, "superresolution_s": t_sr,
-                "cached_frame_s": cached, "full_frame_s": t_syn + cached}
+        times = {"synthesis_s": t_syn, "render_s": t_ren, "superresolution_s": t_sr, "cached_frame_s": cached,
+                 "full_frame_s": t_syn + cached, "frames_per_s_cached": 1.0 / cached}
+        return times, image
 
     report = {"benchmark": "render", "preset": preset_name, "device": str(engine.device),
               "threads": torch.get_num_threads(), "output_size": g.cfg.image_resolution,
               "neural_rendering_resolution": g.cfg.rendering.neural_rendering_resolution,
               "samples_per_ray": g.cfg.rendering.depth_resolution + g.cfg.rendering.depth_resolution_importance,
               "repeats": repeats}
-    stages(False)  # warm-up: allocator, oneDNN kernels
-    report["fast"] = stages(False)
-    report["fast"]["frames_per_s_cached"] = 1.0 / report["fast"]["cached_frame_s"]
+    stages(False, "fp32")  # warm-up: allocator, oneDNN kernels
+    report["fast_fp32"], image32 = stages(False, "fp32")
+    stages(False, "bf16")
+    report["fast_bf16"], image16 = stages(False, "bf16")
+    report["bf16_psnr_vs_fp32_db"] = psnr(image16, image32)
     if reference:
-        report["reference"] = stages(True)
-        report["speedup_full"] = report["reference"]["full_frame_s"] / report["fast"]["full_frame_s"]
-        report["speedup_cached"] = report["reference"]["cached_frame_s"] / report["fast"]["cached_frame_s"]
+        report["reference"], image_ref = stages(True, "fp32")
+        report["fast_fp32_psnr_vs_reference_db"] = psnr(image32, image_ref)
+        for variant in ("fast_fp32", "fast_bf16"):
+            for frame in ("full", "cached"):
+                report[f"speedup_{frame}_{variant}"] = report["reference"][f"{frame}_frame_s"] / report[variant][f"{frame}_frame_s"]
+    g.set_precision(engine.precision)
     report["peak_rss_mb"] = _peak_rss_mb()
     return report

@@ -39,6 +39,16 @@ def resolve_device(device: str) -> torch.device:
     raise NFEError(f"unknown device {device!r}; accepted: cpu, cuda")
 
 
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """"auto": bf16 convolutions on CPUs with native bf16 (PSNR > 50 dB against fp32, see docs/benchmarks.md), else fp32."""
+    if precision == "auto":
+        native = device.type == "cpu" and torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        return "bf16" if native else "fp32"
+    if precision not in ("fp32", "bf16"):
+        raise NFEError(f"unknown precision {precision!r}; accepted: auto, fp32, bf16")
+    return precision
+
+
 def seed_latent(seed: int, z_dim: int) -> np.ndarray:
     """The latent EG3D's scripts make from a seed: RandomState(seed).randn(1, z_dim)."""
     if not 0 <= seed < 2**32:
@@ -47,8 +57,9 @@ def seed_latent(seed: int, z_dim: int) -> np.ndarray:
 
 
 class Engine:
-    def __init__(self, generator: TriPlaneGenerator, model_id: str, device: torch.device, source: str = ""):
-        self.generator = generator.to(device).eval().requires_grad_(False)
+    def __init__(self, generator: TriPlaneGenerator, model_id: str, device: torch.device, source: str = "", precision: str = "auto"):
+        self.precision = resolve_precision(precision, device)
+        self.generator = generator.to(device).eval().requires_grad_(False).set_precision(self.precision)
         self.model_id = model_id
         self.device = device
         self.source = source
@@ -57,16 +68,17 @@ class Engine:
 
     # ----------------------------------------------------------------------------------------------
     @classmethod
-    def load(cls, model: str | os.PathLike = "default", device: str = "cpu", init_seed: int = 0) -> "Engine":
+    def load(cls, model: str | os.PathLike = "default", device: str = "cpu", init_seed: int = 0, precision: str = "auto") -> "Engine":
         """Load a model: "default" (the embedded model), "init:<preset>" (untrained weights drawn from
         `init_seed`, for pipelines and benchmarks), a model file (.safetensors) or an EG3D /
-        NeRFFaceEditing network pickle (.pkl, imported without executing it)."""
+        NeRFFaceEditing network pickle (.pkl, imported without executing it). `precision`: see
+        `resolve_precision`."""
         dev = resolve_device(device)
         model = str(model)
         if model.startswith("init:"):
             cfg = preset(model[5:])
             torch.manual_seed(init_seed)
-            return cls(TriPlaneGenerator(cfg), f"init:{cfg.name}:seed{init_seed}", dev, "untrained initial weights")
+            return cls(TriPlaneGenerator(cfg), f"init:{cfg.name}:seed{init_seed}", dev, "untrained initial weights", precision)
         if model == "default":
             if not EMBEDDED_MODEL.is_file():
                 raise NFEError(
@@ -83,7 +95,7 @@ class Engine:
         else:
             generator, meta = load_model(path)
             source = meta.get("source", "")
-        return cls(generator, f"{generator.cfg.name}:{file_digest(path)}", dev, source)
+        return cls(generator, f"{generator.cfg.name}:{file_digest(path)}", dev, source, precision)
 
     @property
     def cfg(self):

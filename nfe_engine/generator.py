@@ -78,6 +78,18 @@ class TriPlaneGenerator(nn.Module):
         # EG3D keeps the std of its training labels (used only by its generator pose conditioning).
         self.register_buffer("dataset_label_std", torch.ones(cfg.mapping.c_dim))
 
+    def set_precision(self, precision: str, synthesis_blocks: int = 2) -> "TriPlaneGenerator":
+        """Activation dtype of the convolutions on the fast path: "fp32", or "bf16" for the super-resolution
+        blocks and the top `synthesis_blocks` synthesis blocks (where the pixels are; as EG3D's fp16)."""
+        dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+        if precision not in dtypes:
+            raise ValueError(f"precision must be one of {', '.join(dtypes)}, got {precision!r}")
+        top = self.backbone.synthesis.block_resolutions[-synthesis_blocks:] if synthesis_blocks else []
+        blocks = [self.superresolution.block0, self.superresolution.block1] + [getattr(self.backbone.synthesis, f"b{r}") for r in top]
+        for block in blocks:
+            block.compute_dtype = dtypes[precision]
+        return self
+
     @property
     def disentangled(self) -> bool:
         return self.cfg.disentangled
@@ -107,7 +119,7 @@ class TriPlaneGenerator(nn.Module):
         depth (N, 1, r, r), opacity (N, 1, r, r) and, for a disentangled model, logits (N, 15, r, r)."""
         r = resolution or self.cfg.rendering.neural_rendering_resolution
         origins, dirs = pixel_rays(cam2world, intrinsics, r)
-        feats, depth, opacity = render_rays(field, origins, dirs, self.cfg.rendering, jitter, generator, ray_chunk)
+        feats, depth, opacity = render_rays(field, origins, dirs, self.cfg.rendering, jitter, generator, ray_chunk, field.reference)
         if self.cfg.rendering.white_back:
             feats = torch.cat([feats[..., :PLANE_CHANNELS] + 1 - opacity, feats[..., PLANE_CHANNELS:]], dim=-1)
 

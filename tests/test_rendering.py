@@ -86,3 +86,22 @@ def test_importance_samples_concentrate_where_weights_are():
     fine = importance_depths(depths, weights, 64, jitter=False)
     inside = ((fine > depths[0, 0, 19]) & (fine < depths[0, 0, 23])).float().mean().item()
     assert inside > 0.7
+
+
+def test_fast_marching_equals_reference_renderer():
+    torch.manual_seed(0)
+    centres = torch.randn(5, 3) * 0.2
+
+    def field(pts):  # a few soft blobs with colours varying in space
+        d2 = ((pts.unsqueeze(-2) - centres) ** 2).sum(-1)
+        raw = 12 * torch.exp(-d2 / 0.02).sum(-1, keepdim=True) - 4
+        return raw, torch.cat([torch.sin(5 * pts), torch.cos(3 * pts)], dim=-1)
+
+    cam = Camera.orbit(20, 10)
+    o, d = pixel_rays(torch.from_numpy(cam.cam2world)[None], torch.from_numpy(cam.intrinsics)[None], 16)
+    cfg = RenderingConfig(depth_resolution=24, depth_resolution_importance=24)
+    fast = render_rays(field, o, d, cfg, generator=torch.Generator().manual_seed(3))
+    ref = render_rays(field, o, d, cfg, generator=torch.Generator().manual_seed(3), reference=True)
+    assert ref[2].max() > 0.5  # the blobs are hit
+    for a, b in zip(fast, ref):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

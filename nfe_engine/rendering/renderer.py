@@ -2,6 +2,9 @@
 
 The field is any callable from points (N, M, 3) to raw density (N, M, 1) and features (N, M, C);
 here features are 32 colour channels, followed by 15 semantic logits for a disentangled model.
+`reference=True` renders exactly as EG3D's code (merge and sort every feature, midpoint-average,
+composite); the default marches density and depth only and composites features per sample set
+(see ray_marcher.py), with equal results.
 """
 
 from __future__ import annotations
@@ -11,13 +14,13 @@ from typing import Callable
 import torch
 
 from ..config import RenderingConfig
-from .ray_marcher import march
+from .ray_marcher import composite_depth, interval_weights, march, sample_weights
 from .sampling import importance_depths, merge_sorted, stratified_depths
 
 Field = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 
-def _render_chunk(field: Field, origins, dirs, cfg: RenderingConfig, jitter: bool, generator):
+def _render_chunk(field: Field, origins, dirs, cfg: RenderingConfig, jitter: bool, generator, reference: bool):
     n, r, _ = origins.shape
 
     def query(depths):
@@ -28,20 +31,34 @@ def _render_chunk(field: Field, origins, dirs, cfg: RenderingConfig, jitter: boo
 
     coarse = stratified_depths(n, r, cfg.ray_start, cfg.ray_end, cfg.depth_resolution, jitter, generator, origins.device)
     sigma_c, feats_c = query(coarse)
-    if cfg.depth_resolution_importance > 0:
-        _, _, weights = march(feats_c, sigma_c, coarse)
-        fine = importance_depths(coarse, weights, cfg.depth_resolution_importance, jitter, generator)
-        sigma_f, feats_f = query(fine)
-        depths, (feats, sigma) = merge_sorted(coarse, [feats_c, sigma_c], fine, [feats_f, sigma_f])
+    if cfg.depth_resolution_importance <= 0:
+        sets = [(coarse, sigma_c, feats_c)]
     else:
-        depths, feats, sigma = coarse, feats_c, sigma_c
-    composite, depth, weights = march(feats, sigma, depths)
-    return composite, depth, weights.sum(dim=2)
+        weights, _ = interval_weights(sigma_c, coarse)
+        fine = importance_depths(coarse, weights, cfg.depth_resolution_importance, jitter, generator)
+        sets = [(coarse, sigma_c, feats_c), (fine, *query(fine))]
+    if reference:
+        depths, sigma, feats = sets[0]
+        if len(sets) > 1:
+            depths, (feats, sigma) = merge_sorted(depths, [feats, sigma], sets[1][0], [sets[1][2], sets[1][1]])
+        composite, depth, weights = march(feats, sigma, depths)
+        return composite, depth, weights.sum(dim=2)
+    depths = torch.cat([s[0] for s in sets], dim=2)
+    sigma = torch.cat([s[1] for s in sets], dim=2)
+    depths_sorted, order = torch.sort(depths, dim=2)
+    weights, depths_mid = interval_weights(torch.gather(sigma, 2, order), depths_sorted)
+    per_sample = torch.empty_like(depths).scatter_(2, order, sample_weights(weights))
+    composite, start = 0, 0
+    for d, _, f in sets:  # sum_j weight_j * feature_j as one batched matrix product per sample set
+        w = per_sample[:, :, start : start + d.shape[2]]
+        composite = composite + torch.matmul(w.transpose(-1, -2), f).squeeze(-2)
+        start += d.shape[2]
+    return composite, composite_depth(weights, depths_mid, depths_sorted), weights.sum(dim=2)
 
 
 def render_rays(
     field: Field, origins: torch.Tensor, dirs: torch.Tensor, cfg: RenderingConfig, jitter: bool = True,
-    generator: torch.Generator | None = None, ray_chunk: int | None = None,
+    generator: torch.Generator | None = None, ray_chunk: int | None = None, reference: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """origins, dirs: (N, R, 3) -> features (N, R, C), depth (N, R, 1), opacity (N, R, 1).
 
@@ -50,5 +67,8 @@ def render_rays(
     """
     r = origins.shape[1]
     step = r if ray_chunk is None else ray_chunk
-    parts = [_render_chunk(field, origins[:, i : i + step], dirs[:, i : i + step], cfg, jitter, generator) for i in range(0, r, step)]
+    parts = [
+        _render_chunk(field, origins[:, i : i + step], dirs[:, i : i + step], cfg, jitter, generator, reference)
+        for i in range(0, r, step)
+    ]
     return tuple(torch.cat(p, dim=1) for p in zip(*parts))
