@@ -1,0 +1,70 @@
+"""The `nfe` command line: outputs, --json, and one-line errors with exit code 2."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from nfe_engine.cli import main
+from nfe_engine.image_io import read_image
+from nfe_engine.labels import PALETTE
+
+
+def test_generate_then_render_writes_all_outputs(tmp_path, capsys):
+    face = tmp_path / "face.nfe"
+    assert main(["generate", "--model", "init:tiny", "--seed", "7", "--out", str(face), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["outputs"]["face"] == str(face) and face.is_file()
+    args = ["render", str(face), "--model", "init:tiny", "--yaw", "25", "--pitch", "-5", "--size", "64",
+            "--out", str(tmp_path / "rgb.png"), "--labels", str(tmp_path / "labels.png"), "--depth", str(tmp_path / "depth.exr"),
+            "--raw", str(tmp_path / "raw.png"), "--json"]
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert set(result["outputs"]) == {"rgb", "labels", "depth", "raw"}
+    assert read_image(tmp_path / "rgb.png").shape == (64, 64, 3)
+    labels = read_image(tmp_path / "labels.png")
+    palette = {tuple(c) for c in PALETTE}
+    assert {tuple(p) for p in labels.reshape(-1, 3)} <= palette
+    depth = read_image(tmp_path / "depth.exr")
+    assert depth.shape == (64, 64, 1) and depth.dtype == np.float32 and 2.0 < float(depth.mean()) < 3.5
+
+
+def test_errors_are_one_line_with_exit_code_2(tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "nfe_engine", *args], capture_output=True, text=True)
+
+    for args, needle in (
+        (["render", str(tmp_path / "missing.nfe"), "--model", "init:tiny", "--out", str(tmp_path / "x.png")], "does not exist"),
+        (["generate", "--model", "init:tiny", "--out", str(tmp_path / "nofolder" / "f.nfe")], "does not exist"),
+        (["generate", "--model", "init:nope", "--out", str(tmp_path / "f.nfe")], "accepted: ffhq512"),
+        (["generate", "--seed", "abc", "--out", "f.nfe"], "invalid int value"),
+        (["render", "f.nfe", "--out", "x.jpg", "--model", "init:tiny"], "expected a .png"),
+    ):
+        proc = run(*args)
+        assert proc.returncode == 2, (args, proc.stderr)
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0], proc.stderr
+        assert "Traceback" not in proc.stderr
+
+
+def test_render_refuses_a_face_from_another_model(tmp_path, capsys):
+    face = tmp_path / "face.nfe"
+    assert main(["generate", "--model", "init:tiny", "--out", str(face)]) == 0
+    code = main(["render", str(face), "--model", "init:ffhq512", "--out", str(tmp_path / "x.png")])
+    assert code == 2
+    assert "expects (1, 14, 512)" in capsys.readouterr().err
+
+
+def test_convert_writes_a_loadable_model(tmp_path, capsys):
+    from nfe_engine.config import preset
+    from nfe_engine.engine import Engine
+    from nfe_engine.generator import TriPlaneGenerator
+
+    from .eg3d_pickle_writer import write_network_pickle
+
+    write_network_pickle(tmp_path / "net.pkl", TriPlaneGenerator(preset("nfe_ffhq64")), neural_rendering_resolution=64)
+    assert main(["convert", str(tmp_path / "net.pkl"), str(tmp_path / "out"), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    engine = Engine.load(result["outputs"]["model"])
+    assert engine.cfg.name == "nfe_ffhq64" and engine.cfg.rendering.neural_rendering_resolution == 64
