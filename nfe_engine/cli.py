@@ -40,7 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("face", help="face file (.nfe)")
     p.add_argument("--yaw", type=float, default=0.0, help="degrees, camera toward the head's left")
     p.add_argument("--pitch", type=float, default=0.0, help="degrees, camera above")
-    p.add_argument("--fov", type=float, default=None, help="vertical field of view in degrees (default 13.37)")
+    p.add_argument("--fov", type=float, default=None,
+                   help="true vertical field of view in degrees (default 13.37, FFHQ focal 4.2647; EG3D scripts' --fov-deg 18.837 is the same camera)")
     p.add_argument("--size", type=int, default=None, help="output size in pixels (default: the model's)")
     p.add_argument("--out", required=True, help="RGB image (.png)")
     p.add_argument("--raw", help="also write the low-resolution neural render (.png)")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import io
 import os
 import pickle
@@ -56,6 +57,10 @@ def _module_record(name: str) -> type:
     return type(f"Record_{name}", (ModuleRecord,), {"torch_name": name})
 
 
+def _fresh_easydict() -> type:
+    return type("EasyDict", (EasyDict,), {})
+
+
 def _reconstruct_persistent_obj(meta: Any) -> PersistentRecord:
     if not isinstance(meta, dict) or meta.get("type") != "class" or not isinstance(meta.get("state"), dict):
         raise CheckpointError("persistent object in the pickle has an unexpected layout")
@@ -71,7 +76,7 @@ def _rebuild_parameter(data, requires_grad=False, backward_hooks=None, *state):
 
 
 def _rebuild_from_type_v2(func, new_type, args, state):
-    if func not in _SAFE_TENSOR_FUNCS:
+    if getattr(func, "__name__", None) not in _SAFE_TENSOR_FUNCS or getattr(func, "__module__", None) != __name__:
         raise CheckpointError("tensor in the pickle is rebuilt by an unexpected function")
     return func(*args)
 
@@ -95,7 +100,22 @@ def _copyreg_reconstructor(cls, base, state):
     raise CheckpointError(f"refusing to reconstruct {getattr(cls, '__name__', cls)!r} from the pickle")
 
 
-_SAFE_TENSOR_FUNCS = {torch._utils._rebuild_tensor_v2, _rebuild_parameter}
+def _rebuild_tensor(storage, storage_offset, size, stride, requires_grad=False, backward_hooks=None, metadata=None):
+    if not isinstance(storage, (torch.UntypedStorage, torch.TypedStorage)):
+        raise CheckpointError("tensor in the pickle is not backed by a tensor storage")
+    return torch._utils._rebuild_tensor_v2(storage, storage_offset, tuple(size), tuple(stride), False, collections.OrderedDict())
+
+
+_SAFE_TENSOR_FUNCS = {"_rebuild_tensor", "_rebuild_parameter"}
+
+# Classes that EG3D's modules hold but that are not persistent, so pickle stores them by name:
+# the renderer pieces (no parameters) and the decoders. Kept as inert records like torch.nn classes.
+_PLAIN_EG3D = {
+    "training.triplane": ("OSGDecoder", "DisentangledOSGDecoder", "SegmentationOSGDecoder"),
+    "training.volumetric_rendering.renderer": ("ImportanceRenderer", "DisentangledImportanceRenderer"),
+    "training.volumetric_rendering.ray_sampler": ("RaySampler",),
+    "training.volumetric_rendering.ray_marcher": ("MipRayMarcher2", "SegMipRayMarcher2"),
+}
 
 _TORCH_NN = {
     "torch.nn.modules.container": ("Sequential", "ModuleList", "ModuleDict"),
@@ -107,7 +127,7 @@ _TORCH_NN = {
 
 _ALLOWED: dict[tuple[str, str], Any] = {
     ("torch_utils.persistence", "_reconstruct_persistent_obj"): _reconstruct_persistent_obj,
-    ("torch._utils", "_rebuild_tensor_v2"): torch._utils._rebuild_tensor_v2,
+    ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor,
     ("torch._utils", "_rebuild_parameter"): _rebuild_parameter,
     ("torch._utils", "_rebuild_parameter_with_state"): _rebuild_parameter,
     ("torch._tensor", "_rebuild_from_type_v2"): _rebuild_from_type_v2,
@@ -120,7 +140,6 @@ _ALLOWED: dict[tuple[str, str], Any] = {
     ("builtins", "frozenset"): frozenset,
     ("builtins", "slice"): slice,
     ("copyreg", "_reconstructor"): _copyreg_reconstructor,
-    ("dnnlib.util", "EasyDict"): EasyDict,
     ("numpy", "dtype"): np.dtype,
     ("numpy", "ndarray"): np.ndarray,
     ("numpy.core.multiarray", "scalar"): _numpy_scalar,
@@ -128,18 +147,34 @@ _ALLOWED: dict[tuple[str, str], Any] = {
     ("numpy.core.multiarray", "_reconstruct"): _numpy_reconstruct,
     ("numpy._core.multiarray", "_reconstruct"): _numpy_reconstruct,
 }
-for _mod, _names in _TORCH_NN.items():
-    for _name in _names:
-        _ALLOWED[(_mod, _name)] = _module_record(_name)
+_RECORD_CLASSES = {(mod, name) for table in (_TORCH_NN, _PLAIN_EG3D) for mod, names in table.items() for name in names}
 
 
-class RestrictedUnpickler(pickle.Unpickler):
-    """Resolves only the globals above; refuses persistent ids and everything else."""
+def _fresh(obj):
+    """A new wrapper per lookup, so that nothing a pickle is handed is an object shared with the process."""
+    if isinstance(obj, type):
+        return obj  # builtin / extension types (tensors, dtypes, containers) cannot be modified by BUILD
+    return functools.wraps(obj)(lambda *args: obj(*args))
+
+
+class RestrictedUnpickler(pickle._Unpickler):
+    """Resolves only the globals above and refuses persistent ids and everything else.
+
+    The pure-Python unpickler is used so that BUILD (which sets attributes or state) can be checked:
+    it may only fill instances of the inert records, dicts and numpy arrays/dtypes -- never a class or a
+    function, which could otherwise be altered for the rest of the process.
+    """
+
+    dispatch = dict(pickle._Unpickler.dispatch)
 
     def find_class(self, module: str, name: str):
         key = (module, name)
+        if key in _RECORD_CLASSES:
+            return _module_record(name)
+        if key == ("dnnlib.util", "EasyDict"):
+            return _fresh_easydict()
         if key in _ALLOWED:
-            return _ALLOWED[key]
+            return _fresh(_ALLOWED[key])
         if module == "torch" and isinstance(getattr(torch, name, None), torch.dtype):
             return getattr(torch, name)
         raise CheckpointError(
@@ -149,6 +184,14 @@ class RestrictedUnpickler(pickle.Unpickler):
 
     def persistent_load(self, pid):
         raise CheckpointError("refusing to load: the pickle uses persistent ids, which EG3D network pickles do not")
+
+    def load_build(self):
+        target = self.stack[-2]  # BUILD pops the state (top) and fills the object beneath it
+        if not isinstance(target, (ModuleRecord, dict, np.ndarray, np.dtype)):
+            raise CheckpointError(f"refusing to load: the pickle tries to set the state of a {type(target).__name__}")
+        super().load_build()
+
+    dispatch[pickle.BUILD[0]] = load_build
 
 
 def read_network_pickle(path: str | os.PathLike) -> dict:
@@ -190,24 +233,32 @@ def flatten_state(record: PersistentRecord | ModuleRecord, prefix: str = "") -> 
 
 
 def _config_for(record: PersistentRecord, state: dict[str, torch.Tensor]) -> GeneratorConfig:
-    """Pick the preset from the decoder layout, then take rendering settings from the pickle's init kwargs."""
+    """Pick the preset from the decoder layout, then take settings from the pickle as EG3D's code reads them:
+    `rendering_kwargs` from the object (the training loop refreshes it there), SR clamp from `sr_num_fp16_res`."""
     disentangled = "decoder.geo_net.0.weight" in state
-    neural_res = int(record.state.get("neural_rendering_resolution") or 128)
     cfg = preset("nfe_ffhq64" if disentangled else "ffhq512")
     kwargs = record.state.get("_init_kwargs") or {}
-    rk = kwargs.get("rendering_kwargs") or {}
+    rk = record.state.get("rendering_kwargs") or kwargs.get("rendering_kwargs") or {}
+    neural_res = int(record.state.get("neural_rendering_resolution") or cfg.rendering.neural_rendering_resolution)
+    fields = (("depth_resolution", "depth_resolution"), ("depth_resolution_importance", "depth_resolution_importance"),
+              ("ray_start", "ray_start"), ("ray_end", "ray_end"), ("box_warp", "box_warp"),
+              ("camera_radius", "avg_camera_radius"), ("white_back", "white_back"))
     rendering = dataclasses.replace(
-        cfg.rendering,
-        neural_rendering_resolution=neural_res,
-        **{f: type(getattr(RenderingConfig, f))(rk[k]) for f, k in (
-            ("depth_resolution", "depth_resolution"), ("depth_resolution_importance", "depth_resolution_importance"),
-            ("ray_start", "ray_start"), ("ray_end", "ray_end"), ("box_warp", "box_warp"),
-            ("camera_radius", "avg_camera_radius"), ("white_back", "white_back")) if k in rk and not isinstance(rk[k], str)},
+        cfg.rendering, neural_rendering_resolution=neural_res,
+        **{f: type(getattr(RenderingConfig, f))(rk[k]) for f, k in fields if k in rk and not isinstance(rk[k], str)},
     )
-    mapping = dataclasses.replace(cfg.mapping, c_scale=float(rk.get("c_scale", 1.0)) * (0.0 if rk.get("c_gen_conditioning_zero") else 1.0))
+    if isinstance(rk.get("avg_camera_pivot"), (list, tuple)):
+        rendering = dataclasses.replace(rendering, camera_pivot=tuple(float(v) for v in rk["avg_camera_pivot"]))
+    c_scale = 0.0 if rk.get("c_gen_conditioning_zero") else float(rk.get("c_scale", 0.0))
+    mapping = dataclasses.replace(cfg.mapping, c_scale=c_scale)
     clamp = kwargs.get("conv_clamp")
     synthesis = dataclasses.replace(cfg.synthesis, conv_clamp=float(clamp) if clamp is not None else None)
-    return dataclasses.replace(cfg, rendering=rendering, mapping=mapping, synthesis=synthesis)
+    sr_fp16 = int(kwargs.get("sr_num_fp16_res", 4) or 0)
+    superresolution = dataclasses.replace(
+        cfg.superresolution, conv_clamp=256.0 if sr_fp16 > 0 else None,
+        antialias=bool(rk.get("sr_antialias", True)), noise_mode=str(rk.get("superresolution_noise_mode", "none")),
+    )
+    return dataclasses.replace(cfg, rendering=rendering, mapping=mapping, synthesis=synthesis, superresolution=superresolution)
 
 
 def import_generator(path: str | os.PathLike, key: str = "G_ema"):

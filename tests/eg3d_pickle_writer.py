@@ -26,9 +26,34 @@ CLASS_NAMES = {
     "ToRGBLayer": "training.networks_stylegan2.ToRGBLayer",
     "FullyConnectedLayer": "training.networks_stylegan2.FullyConnectedLayer",
     "Superresolution": "training.superresolution.SuperresolutionHybrid8XDC",
-    "OSGDecoder": "training.triplane.OSGDecoder",
-    "DisentangledDecoder": "training.triplane.DisentangledOSGDecoder",
 }
+# Not persistent in the official code: pickled by plain global name.
+PLAIN_NAMES = {
+    "OSGDecoder": ("training.triplane", "OSGDecoder"),
+    "DisentangledDecoder": ("training.triplane", "DisentangledOSGDecoder"),
+}
+
+
+def _plain_class(module: str, name: str) -> type:
+    parts = module.split(".")
+    for i in range(1, len(parts) + 1):  # parents first: pickle imports the dotted name
+        sys.modules.setdefault(".".join(parts[:i]), types.ModuleType(".".join(parts[:i])))
+    mod = sys.modules[module]
+    if not hasattr(mod, name):
+        cls = type(name, (), {"__module__": module, "__qualname__": name})
+        setattr(mod, name, cls)
+    return getattr(mod, name)
+
+
+def _plain(module: str, name: str, state: dict):
+    obj = _plain_class(module, name).__new__(_plain_class(module, name))
+    obj.__dict__.update(state)
+    return obj
+
+
+def _module_state(params=None, buffers=None, children=None) -> dict:
+    return {"training": False, "_parameters": params or collections.OrderedDict(), "_buffers": buffers or collections.OrderedDict(),
+            "_non_persistent_buffers_set": set(), "_modules": children or collections.OrderedDict(), "_init_args": (), "_init_kwargs": {}}
 
 
 def _install_fake_modules():
@@ -71,14 +96,22 @@ class Persistent:
 def to_persistent(module: nn.Module, module_src: str = MODULE_SRC, extra_state: dict | None = None):
     """Our module tree -> EG3D's pickled layout: persistent records, with real torch.nn containers inside."""
     children = collections.OrderedDict((k, to_persistent(v, module_src)) for k, v in module._modules.items())
-    if type(module).__name__ not in CLASS_NAMES:  # nn.Sequential, nn.Softplus: pickled as the real classes
+    kind = type(module).__name__
+    if kind == "TriPlaneGenerator":  # the official generator also holds its (parameter-free) renderer
+        marcher = _plain("training.volumetric_rendering.ray_marcher", "MipRayMarcher2", _module_state())
+        renderer = _plain("training.volumetric_rendering.renderer", "ImportanceRenderer",
+                          {**_module_state(children=collections.OrderedDict(ray_marcher=marcher)), "plane_axes": torch.eye(3)})
+        sampler = _plain("training.volumetric_rendering.ray_sampler", "RaySampler", _module_state())
+        children = collections.OrderedDict([("renderer", renderer), ("ray_sampler", sampler), *children.items()])
+    if kind not in CLASS_NAMES and kind not in PLAIN_NAMES:  # nn.Sequential, nn.Softplus: pickled as the real classes
         clone = type(module)() if not isinstance(module, nn.Softplus) else nn.Softplus()
         clone.__dict__["_modules"] = children
         return clone
     params = collections.OrderedDict((k, nn.Parameter(v.detach().clone(), requires_grad=False)) for k, v in module._parameters.items())
     buffers = collections.OrderedDict((k, v.detach().clone()) for k, v in module._buffers.items())
-    state = {"training": False, "_parameters": params, "_buffers": buffers, "_non_persistent_buffers_set": set(),
-             "_modules": children, "_init_args": (), "_init_kwargs": {}}
+    state = _module_state(params, buffers, children)
+    if kind in PLAIN_NAMES:
+        return _plain(*PLAIN_NAMES[kind], state)
     if hasattr(module, "weight_gain"):
         state["weight_gain"] = np.float64(module.weight_gain)  # numpy scalars appear in real pickles
     state.update(extra_state or {})
@@ -91,7 +124,7 @@ def write_network_pickle(path, generator, neural_rendering_resolution=128, modul
                        avg_camera_radius=2.7, avg_camera_pivot=[0, 0, 0.2], c_scale=1.0, c_gen_conditioning_zero=False,
                        superresolution_module="training.superresolution.SuperresolutionHybrid8XDC")
     extra = {"neural_rendering_resolution": neural_rendering_resolution, "rendering_kwargs": rk,
-             "_init_kwargs": {"z_dim": 512, "c_dim": 25, "w_dim": 512, "rendering_kwargs": rk, "conv_clamp": None}}
+             "_init_kwargs": {"z_dim": 512, "c_dim": 25, "w_dim": 512, "rendering_kwargs": rk, "conv_clamp": None, "sr_num_fp16_res": 4}}
     data = {"G_ema": to_persistent(generator, module_src, extra), "D": Persistent("training.dual_discriminator.DualDiscriminator", {}),
             "training_set_kwargs": util.EasyDict(resolution=512), "augment_pipe": None}
     data.update(extra_entries or {})

@@ -110,3 +110,25 @@ def test_wrong_shapes_and_missing_network_are_reported(tmp_path):
     (tmp_path / "junk.pkl").write_bytes(b"not a pickle")
     with pytest.raises(CheckpointError, match="not a readable network pickle"):
         import_generator(tmp_path / "junk.pkl")
+
+
+def test_pickle_cannot_alter_functions_of_the_process(tmp_path):
+    # BUILD on an allowed global would set attributes of the real torch function for every later load
+    evil = (b"\x80\x04\x8c\x0ctorch._utils\x8c\x12_rebuild_tensor_v2\x93N}\x8c\x0c__defaults__"
+            b"\x8c\x05POWND\x85s\x86b0}.")
+    path = tmp_path / "build.pkl"
+    path.write_bytes(evil)
+    defaults = torch._utils._rebuild_tensor_v2.__defaults__
+    with pytest.raises(CheckpointError, match="set the state of a function"):
+        import_generator(path)
+    assert torch._utils._rebuild_tensor_v2.__defaults__ == defaults
+
+
+def test_pickle_settings_follow_the_official_code(tmp_path):
+    g = TriPlaneGenerator(preset("ffhq512"))
+    path = tmp_path / "m.pkl"
+    write_network_pickle(path, g, neural_rendering_resolution=64)
+    cfg = import_generator(path)[0].cfg
+    assert cfg.superresolution.conv_clamp == 256.0  # sr_num_fp16_res > 0 enables EG3D's clamp
+    assert cfg.mapping.c_scale == 1.0 and cfg.rendering.camera_pivot == (0.0, 0.0, 0.2)
+    assert cfg.rendering.neural_rendering_resolution == 64

@@ -27,21 +27,22 @@ def interval_weights(densities: torch.Tensor, depths: torch.Tensor) -> tuple[tor
     return alpha * torch.cumprod(shifted, dim=-2)[:, :, :-1], depths_mid
 
 
-def composite_depth(weights: torch.Tensor, depths_mid: torch.Tensor, depths: torch.Tensor) -> torch.Tensor:
-    """Weighted mean depth (N, R, 1), clamped to the range of `depths` as EG3D does."""
-    depth = torch.nan_to_num(torch.sum(weights * depths_mid, dim=-2) / weights.sum(dim=2), float("inf"))
-    return torch.clamp(depth, torch.min(depths), torch.max(depths))
+def composite_depth(weights: torch.Tensor, depths_mid: torch.Tensor) -> torch.Tensor:
+    """Weighted mean depth (N, R, 1); inf where the weights sum to 0. EG3D then clamps it to the range
+    of all depths sampled in the batch, which the renderer does once all ray chunks are done."""
+    return torch.nan_to_num(torch.sum(weights * depths_mid, dim=-2) / weights.sum(dim=2), float("inf"))
 
 
 def march(features: torch.Tensor, densities: torch.Tensor, depths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Reference. features: (N, R, S, C); densities (raw): (N, R, S, 1); depths: (N, R, S, 1) sorted along S.
 
-    Returns composited features (N, R, C), depth (N, R, 1) and interval weights (N, R, S-1, 1).
+    Returns composited features (N, R, C), depth (N, R, 1; unclamped, see `composite_depth`) and
+    interval weights (N, R, S-1, 1).
     """
     weights, depths_mid = interval_weights(densities, depths)
     features_mid = (features[:, :, :-1] + features[:, :, 1:]) / 2
     composite = torch.sum(weights * features_mid, dim=-2)
-    return composite, composite_depth(weights, depths_mid, depths), weights
+    return composite, composite_depth(weights, depths_mid), weights
 
 
 def sample_weights(weights: torch.Tensor) -> torch.Tensor:

@@ -42,7 +42,7 @@ def _render_chunk(field: Field, origins, dirs, cfg: RenderingConfig, jitter: boo
         if len(sets) > 1:
             depths, (feats, sigma) = merge_sorted(depths, [feats, sigma], sets[1][0], [sets[1][2], sets[1][1]])
         composite, depth, weights = march(feats, sigma, depths)
-        return composite, depth, weights.sum(dim=2)
+        return composite, depth, weights.sum(dim=2), depths.amin(), depths.amax()
     depths = torch.cat([s[0] for s in sets], dim=2)
     sigma = torch.cat([s[1] for s in sets], dim=2)
     depths_sorted, order = torch.sort(depths, dim=2)
@@ -53,7 +53,7 @@ def _render_chunk(field: Field, origins, dirs, cfg: RenderingConfig, jitter: boo
         w = per_sample[:, :, start : start + d.shape[2]]
         composite = composite + torch.matmul(w.transpose(-1, -2), f).squeeze(-2)
         start += d.shape[2]
-    return composite, composite_depth(weights, depths_mid, depths_sorted), weights.sum(dim=2)
+    return composite, composite_depth(weights, depths_mid), weights.sum(dim=2), depths.amin(), depths.amax()
 
 
 def render_rays(
@@ -63,7 +63,8 @@ def render_rays(
     """origins, dirs: (N, R, 3) -> features (N, R, C), depth (N, R, 1), opacity (N, R, 1).
 
     Rays are rendered in chunks of `ray_chunk` to bound memory; the result does not depend on the
-    chunk size except through the order in which jitter is drawn.
+    chunk size except through the order in which jitter is drawn. Depth is clamped to the range of
+    all depths sampled, as EG3D does.
     """
     r = origins.shape[1]
     step = r if ray_chunk is None else ray_chunk
@@ -71,4 +72,7 @@ def render_rays(
         _render_chunk(field, origins[:, i : i + step], dirs[:, i : i + step], cfg, jitter, generator, reference)
         for i in range(0, r, step)
     ]
-    return tuple(torch.cat(p, dim=1) for p in zip(*parts))
+    feats, depth, opacity = (torch.cat([p[i] for p in parts], dim=1) for i in range(3))
+    low = torch.stack([p[3] for p in parts]).amin()
+    high = torch.stack([p[4] for p in parts]).amax()
+    return feats, torch.clamp(depth, low, high), opacity  # EG3D clamps to the range sampled in the batch
