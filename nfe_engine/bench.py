@@ -79,3 +79,23 @@ def bench_render(preset_name: str, repeats: int = 3, device: str = "cpu", refere
     g.set_precision(engine.precision)
     report["peak_rss_mb"] = _peak_rss_mb()
     return report
+
+
+def bench_synth(batch: int = 8, size: int = 128, repeats: int = 3) -> dict:
+    """Seconds to build and render a batch of synthetic heads (RGB, labels, depth, opacity), 2x2 supersampled."""
+    from .camera import PoseDistribution
+    from .synthetic.world import SyntheticWorld
+
+    import numpy as np
+
+    t0 = time.perf_counter()
+    world = SyntheticWorld()
+    load = time.perf_counter() - t0
+    params = [world.params(seed=s) for s in range(batch)]
+    cams = PoseDistribution().sample(np.random.default_rng(0), batch)
+    world.render(params, cams, size)  # warm-up
+    t_batch, _ = _timed(lambda: world.render(params, cams, size), repeats)
+    t_build, _ = _timed(lambda: world.scenes(params), repeats)
+    return {"benchmark": "synth", "batch": batch, "size": size, "supersample": 2, "threads": torch.get_num_threads(),
+            "load_s": load, "batch_s": t_batch, "build_s": t_build, "per_head_s": t_batch / batch,
+            "repeats": repeats, "peak_rss_mb": _peak_rss_mb()}

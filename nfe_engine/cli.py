@@ -56,9 +56,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out_dir", help="folder for the converted model (.safetensors)")
     p.add_argument("--key", default="G_ema", help="network in the pickle (default G_ema)")
 
+    p = sub.add_parser("synth", help="render a head of the synthetic world (training data and oracle)")
+    _common(p)
+    p.add_argument("--edit", action="append", default=[], metavar="NAME", help="oracle edit, repeatable (see --list-edits)")
+    p.add_argument("--appearance-of", type=int, metavar="SEED", help="take the appearance of this seed's head")
+    p.add_argument("--yaw", type=float, default=0.0, help="degrees")
+    p.add_argument("--pitch", type=float, default=0.0, help="degrees")
+    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--out", help="folder for rgb.png, labels.png, depth.exr, params.json")
+    p.add_argument("--list-edits", action="store_true", help="print the oracle edits and exit")
+
     p = sub.add_parser("bench", help="benchmarks")
     _common(p)
-    p.add_argument("what", choices=("render",))
+    p.add_argument("what", choices=("render", "synth"))
+    p.add_argument("--batch", type=int, default=8, help="synth: heads per batch")
+    p.add_argument("--size", type=int, default=128, help="synth: image size")
     p.add_argument("--preset", default="tiny")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-reference", action="store_true", help="skip timing the reference implementations")
@@ -121,13 +133,48 @@ def _cmd_convert(args) -> dict:
             "parameters": sum(p.numel() for p in generator.parameters())}
 
 
+def _cmd_synth(args) -> dict:
+    from .synthetic.params import EDITS
+
+    if args.list_edits:
+        return {"edits": list(EDITS)}
+    if not args.out:
+        raise NFEError("synth: --out DIR is required (or --list-edits)")
+    if not 8 <= args.size <= 2048:
+        raise NFEError(f"synth: --size must be between 8 and 2048, got {args.size}")
+    from .camera import Camera
+    from .image_io import atomic_path, colourise_labels, write_exr, write_png
+    from .synthetic.world import SyntheticWorld
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    world = SyntheticWorld()
+    params = world.params(seed=args.seed, edits=tuple(args.edit), appearance_of=args.appearance_of)
+    camera = Camera.orbit(args.yaw, args.pitch)
+    result = world.render([params], [camera], size=args.size)
+    write_png(out / "rgb.png", result["rgb"][0])
+    write_png(out / "labels.png", colourise_labels(result["labels"][0]))
+    write_exr(out / "depth.exr", result["depth"][0])
+    record = {"seed": args.seed, "edits": args.edit, "appearance_of": args.appearance_of, "yaw": args.yaw,
+              "pitch": args.pitch, "size": args.size, "camera_label": camera.label().tolist(), **params.to_json()}
+    with atomic_path(out / "params.json") as tmp:
+        tmp.write_text(json.dumps(record, indent=1))
+    names = {"rgb": "rgb.png", "labels": "labels.png", "depth": "depth.exr", "params": "params.json"}
+    return {"outputs": {k: str(out / v) for k, v in names.items()}, "hair": params.geometry["hair"]["style"],
+            "coverage": float(result["opacity"][0].mean())}
+
+
 def _cmd_bench(args) -> dict:
+    if args.what == "synth":
+        from .bench import bench_synth
+
+        return bench_synth(batch=args.batch, size=args.size, repeats=args.repeats)
     from .bench import bench_render
 
     return bench_render(args.preset, repeats=args.repeats, device=args.device, reference=not args.no_reference)
 
 
-COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "convert": _cmd_convert, "bench": _cmd_bench}
+COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "convert": _cmd_convert, "synth": _cmd_synth, "bench": _cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

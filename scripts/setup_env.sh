@@ -13,5 +13,7 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install --quiet --upgrade pip
     .venv/bin/python -m pip install --quiet torch==2.13.0
     .venv/bin/python -m pip install --quiet -e '.[test]'
+    # Anny (head shapes of the synthetic world) without warp-lang (~400 MB, GPU skinning) and requests
+    .venv/bin/python -m pip install --quiet --no-deps anny==0.6.2
     touch "$stamp"
 fi
