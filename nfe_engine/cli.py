@@ -66,6 +66,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder for rgb.png, labels.png, depth.exr, params.json")
     p.add_argument("--list-edits", action="store_true", help="print the oracle edits and exit")
 
+    p = sub.add_parser("segment", help="label a face image with the face parser Theta")
+    _common(p)
+    p.add_argument("image", help="RGB image (PNG, JPEG, EXR)")
+    p.add_argument("--out", required=True, help="label mask in palette colours (.png)")
+    p.add_argument("--parser", default=None, help="parser file (default: the embedded one) or the public BiSeNet 79999_iter.pth")
+
+    p = sub.add_parser("train", help="train a shipped network")
+    _common(p)
+    p.add_argument("what", choices=("parser",))
+    p.add_argument("--views", type=int, default=4000, help="parser: synthetic training views")
+    p.add_argument("--size", type=int, default=256, help="parser: image size")
+    p.add_argument("--steps", type=int, default=6000)
+    p.add_argument("--max-minutes", type=float, default=None, help="stop cleanly after this long")
+    p.add_argument("--cache", default="out/parser_data", help="folder for the rendered training views")
+    p.add_argument("--out", required=True, help="file to write (.safetensors)")
+
     p = sub.add_parser("bench", help="benchmarks")
     _common(p)
     p.add_argument("what", choices=("render", "synth"))
@@ -164,6 +180,64 @@ def _cmd_synth(args) -> dict:
             "coverage": float(result["opacity"][0].mean())}
 
 
+def _cmd_segment(args) -> dict:
+    import numpy as np
+    import torch
+
+    from .image_io import colourise_labels, read_image, write_png
+    from .training.parser import EMBEDDED_PARSER, load_parser
+
+    if Path(args.out).suffix.lower() != ".png":
+        raise NFEError(f"{args.out}: expected a .png file name")
+    image = read_image(args.image)
+    if image.shape[2] not in (3, 4):
+        raise NFEError(f"{args.image} has {image.shape[2]} channels; an RGB (or RGBA) image is needed")
+    rgb = image[..., :3].astype(np.float32) / (255.0 if image.dtype == np.uint8 else 1.0)
+    parser = load_parser(args.parser or EMBEDDED_PARSER)
+    labels = parser.labels(torch.from_numpy(rgb).permute(2, 0, 1)[None].clamp(0, 1))[0].numpy().astype(np.uint8)
+    write_png(args.out, colourise_labels(labels))
+    counts = np.bincount(labels.reshape(-1), minlength=15)
+    from .labels import LABEL_NAMES
+
+    return {"outputs": {"mask": str(args.out)}, "labels": {LABEL_NAMES[i]: int(c) for i, c in enumerate(counts) if c}}
+
+
+def _cmd_train(args) -> dict:
+    import numpy as np
+
+    from .image_io import atomic_path
+    from .synthetic.dataset import HELD_OUT_FIRST_SEED, TRAIN_FIRST_SEED, render_views, sample_views
+    from .synthetic.world import SyntheticWorld
+    from .training.parser import ParserTrainConfig, train_parser
+
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    world = None
+    chunk = 500
+
+    def views(first: int, count: int, name: str):
+        nonlocal world
+        files = []
+        for start in range(0, count, chunk):
+            n = min(chunk, count - start)
+            path = cache / f"{name}_{first + start}_{n}_{args.size}.npz"
+            if not path.exists():
+                world = world or SyntheticWorld()
+                data = render_views(world, sample_views(first + start, n), args.size)
+                with atomic_path(path) as tmp:
+                    np.savez(tmp, rgb=data["rgb"], labels=data["labels"])
+                print(f"parser: rendered {path.name}", file=sys.stderr)
+            files.append(path)
+        parts = [np.load(p) for p in files]
+        return np.concatenate([p["rgb"] for p in parts]), np.concatenate([p["labels"] for p in parts])
+
+    rgb, labels = views(TRAIN_FIRST_SEED, args.views, "train")
+    held_out = views(HELD_OUT_FIRST_SEED, 200, "heldout")
+    cfg = ParserTrainConfig(size=args.size, steps=args.steps, seed=args.seed)
+    record = train_parser(rgb, labels, cfg, args.out, args.max_minutes, log=lambda m: print(m, file=sys.stderr), eval_data=held_out)
+    return {"outputs": {"parser": str(args.out)}, "steps": record["steps_done"], "minutes": record["minutes"], "eval": record["eval"]}
+
+
 def _cmd_bench(args) -> dict:
     if args.what == "synth":
         from .bench import bench_synth
@@ -174,7 +248,8 @@ def _cmd_bench(args) -> dict:
     return bench_render(args.preset, repeats=args.repeats, device=args.device, reference=not args.no_reference)
 
 
-COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "convert": _cmd_convert, "synth": _cmd_synth, "bench": _cmd_bench}
+COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "convert": _cmd_convert, "synth": _cmd_synth,
+            "segment": _cmd_segment, "train": _cmd_train, "bench": _cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,5 +1,9 @@
-"""Image and file output: PNG / EXR through OpenImageIO, every file written atomically.
+"""Image files through OpenImageIO, every output written atomically.
 
+PNG (8 or 16 bit) and JPEG hold sRGB-encoded values, which is what the renderers produce; EXR holds
+linear light for colour (`write_exr(..., srgb=True)` converts) and plain floats for depth. Label masks
+are palette-coloured PNGs with the exact colours of `labels.PALETTE`; reading one snaps colours within
+a small distance of a palette colour and refuses anything else with a list of what it found.
 Atomic = written to a temporary file in the target folder, then renamed over the target, so a
 failed or cancelled job never leaves a half-written output.
 """
@@ -54,20 +58,43 @@ def _write(path: Path, pixels: np.ndarray, type_desc: str) -> None:
             raise NFEError(f"cannot write image {path}: {oiio.geterror()}")
 
 
-def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
-    """image: (H, W[, C]) uint8, or float in [0, 1] (clipped and rounded)."""
+def write_png(path: str | os.PathLike, image: np.ndarray, bits: int = 8) -> None:
+    """image: (H, W[, C]) uint8, or float in [0, 1] (clipped and rounded to `bits` = 8 or 16)."""
+    if bits not in (8, 16):
+        raise ValueError(f"PNG bit depth must be 8 or 16, got {bits}")
+    if bits == 8 and image.dtype != np.uint8:
+        image = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
+    if bits == 16:
+        image = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image
+        image = np.round(np.clip(image, 0.0, 1.0) * 65535.0).astype(np.uint16)
+    _write(Path(path), image, "uint8" if bits == 8 else "uint16")
+
+
+def write_jpeg(path: str | os.PathLike, image: np.ndarray) -> None:
+    """image: (H, W, 3) uint8 or float in [0, 1]."""
     if image.dtype != np.uint8:
         image = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
     _write(Path(path), image, "uint8")
 
 
-def write_exr(path: str | os.PathLike, image: np.ndarray) -> None:
-    """image: (H, W[, C]) float, written as 32-bit float EXR."""
-    _write(Path(path), image.astype(np.float32), "float")
+def srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float32)
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(x: np.ndarray) -> np.ndarray:
+    x = np.clip(np.asarray(x, dtype=np.float32), 0.0, None)
+    return np.where(x <= 0.0031308, x * 12.92, 1.055 * x ** (1 / 2.4) - 0.055).astype(np.float32)
+
+
+def write_exr(path: str | os.PathLike, image: np.ndarray, srgb: bool = False) -> None:
+    """image: (H, W[, C]) float, written as 32-bit float EXR; `srgb=True` converts sRGB colour to linear."""
+    image = srgb_to_linear(image) if srgb else image.astype(np.float32)
+    _write(Path(path), image, "float")
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
-    """(H, W, C) array in the file's own type (uint8 for 8-bit PNG, float32 for EXR)."""
+    """(H, W, C): uint8 for 8-bit files (PNG, JPEG), float32 otherwise (16-bit PNG in [0, 1], EXR as stored)."""
     import OpenImageIO as oiio
 
     config = oiio.ImageSpec()
@@ -89,3 +116,34 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 def colourise_labels(labels: np.ndarray) -> np.ndarray:
     """(H, W) integer labels -> (H, W, 3) uint8 palette colours."""
     return np.asarray(PALETTE, dtype=np.uint8)[labels]
+
+
+def labels_from_colours(image: np.ndarray, tolerance: float = 24.0, what: str = "mask") -> np.ndarray:
+    """(H, W, 3|4) palette-coloured mask (uint8, or float in [0, 1]) -> (H, W) uint8 labels.
+
+    Colours within `tolerance` (Euclidean, 0..255 units) of a palette colour snap to it; any other colour
+    raises NFEError naming the first few such colours and where they are.
+    """
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise NFEError(f"{what}: a label mask needs 3 (RGB) or 4 (RGBA) channels, found {image.shape[2] if image.ndim == 3 else 1}")
+    rgb = image[..., :3].astype(np.float32) * (255.0 if image.dtype != np.uint8 else 1.0)
+    palette = np.asarray(PALETTE, dtype=np.float32)
+    flat = rgb.reshape(-1, 3)
+    colours, inverse = np.unique(np.round(flat).astype(np.int32), axis=0, return_inverse=True)
+    dist = np.linalg.norm(colours[:, None, :] - palette[None], axis=-1)
+    nearest = dist.argmin(axis=1)
+    bad = dist[np.arange(len(colours)), nearest] > tolerance
+    if bad.any():
+        w = image.shape[1]
+        shown = []
+        for c in np.nonzero(bad)[0][:4]:
+            first = int(np.nonzero(inverse.reshape(-1) == c)[0][0])
+            shown.append(f"{tuple(int(v) for v in colours[c])} at (x={first % w}, y={first // w})")
+        raise NFEError(f"{what}: {int(bad.sum())} colour(s) are not label colours, e.g. {', '.join(shown)}; "
+                       "paint with the 15 palette colours (nfe_engine.labels.PALETTE)")
+    return nearest[inverse.reshape(-1)].reshape(image.shape[:2]).astype(np.uint8)
+
+
+def read_label_mask(path: str | os.PathLike, tolerance: float = 24.0) -> np.ndarray:
+    """A palette-coloured mask file -> (H, W) uint8 labels (see `labels_from_colours`)."""
+    return labels_from_colours(read_image(path), tolerance, what=str(path))

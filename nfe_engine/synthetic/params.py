@@ -185,6 +185,8 @@ EDITS = {
     "remove_hat": _set(("hat", "present"), False),
     "add_earrings": _set(("earrings", "present"), True),
     "remove_earrings": _set(("earrings", "present"), False),
+    "add_necklace": _set(("necklace", "present"), True),
+    "remove_necklace": _set(("necklace", "present"), False),
     "bigger_nose": _nose(0.9),
     "smaller_nose": _nose(-0.9),
     "open_mouth": _actions(jawOpen=0.6),

@@ -1,0 +1,165 @@
+"""Training Theta (the small BiSeNet) on the synthetic world, and measuring it.
+
+Data: `synthetic.dataset` views (rendered once and cached as .npz). Loss: cross-entropy on the main
+head plus 0.4 x each auxiliary head (BiSeNet's deep supervision), classes weighted by
+sqrt(median frequency / frequency) clipped to [1, 10] so thin parts (earrings, necklaces) count.
+Augmentation: horizontal flips (the labels have no left/right) and small scale/shift jitter.
+Adam, lr 2e-3 with cosine decay. The result is a safetensors file with its config in the metadata.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+
+from ..errors import CheckpointError, NFEError
+from ..image_io import atomic_path
+from ..labels import LABEL_NAMES, NUM_LABELS
+from ..parsing import IMAGENET_MEAN, IMAGENET_STD, BiSeNet, FaceParser
+
+PARSER_FORMAT = "nfe-parser"
+EMBEDDED_PARSER = Path(__file__).resolve().parent.parent / "models" / "parser.safetensors"
+
+
+@dataclass
+class ParserTrainConfig:
+    width: float = 0.25
+    size: int = 256
+    batch: int = 16
+    steps: int = 6000
+    lr: float = 2e-3
+    aux_weight: float = 0.4
+    seed: int = 0
+
+
+def save_parser(path: str | os.PathLike, net: BiSeNet, input_size: int, extra: dict | None = None) -> None:
+    meta = {"format": PARSER_FORMAT, "n_classes": str(net.n_classes), "width": str(net.width), "input_size": str(input_size),
+            "extra": json.dumps(extra or {})}
+    tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
+
+
+def load_parser(path: str | os.PathLike = EMBEDDED_PARSER) -> FaceParser:
+    """Our parser file, or the public BiSeNet `.pth` (19 classes) when the path ends in .pth."""
+    path = Path(path)
+    if path.suffix == ".pth":
+        from ..parsing import load_bisenet_pth
+
+        return load_bisenet_pth(path)
+    if not path.is_file():
+        raise CheckpointError(f"face parser {path} does not exist" + (" (train it with `nfe train parser`)" if path == EMBEDDED_PARSER else ""))
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata() or {}
+    if meta.get("format") != PARSER_FORMAT:
+        raise CheckpointError(f"{path} is not a face-parser file (format {meta.get('format')!r})")
+    net = BiSeNet(int(meta["n_classes"]), float(meta["width"]))
+    net.load_state_dict(load_file(str(path)), strict=True)
+    return FaceParser(net, input_size=int(meta["input_size"]))
+
+
+def _batch(rgb: np.ndarray, labels: np.ndarray, idx: np.ndarray, rng: np.random.Generator, size: int):
+    x = torch.from_numpy(rgb[idx]).permute(0, 3, 1, 2).float() / 255.0
+    y = torch.from_numpy(labels[idx]).long()
+    if x.shape[-1] != size:
+        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+        y = F.interpolate(y[:, None].float(), size=(size, size), mode="nearest")[:, 0].long()
+    flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
+    x[flip], y[flip] = x[flip].flip(-1), y[flip].flip(-1)
+    # scale / shift jitter by an affine grid (labels nearest)
+    n = len(idx)
+    scale = torch.from_numpy(rng.uniform(0.9, 1.1, n)).float()
+    shift = torch.from_numpy(rng.uniform(-0.06, 0.06, (n, 2))).float()
+    theta = torch.zeros(n, 2, 3)
+    theta[:, 0, 0] = theta[:, 1, 1] = scale
+    theta[:, :, 2] = shift
+    grid = F.affine_grid(theta, (n, 3, size, size), align_corners=False)
+    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    y = F.grid_sample(y[:, None].float(), grid, mode="nearest", padding_mode="border", align_corners=False)[:, 0].long()
+    x = (x - torch.tensor(IMAGENET_MEAN).reshape(1, 3, 1, 1)) / torch.tensor(IMAGENET_STD).reshape(1, 3, 1, 1)
+    return x, y
+
+
+def class_weights(labels: np.ndarray) -> torch.Tensor:
+    freq = np.bincount(labels.reshape(-1), minlength=NUM_LABELS).astype(np.float64)
+    freq = freq / freq.sum()
+    present = freq > 0
+    median = np.median(freq[present])
+    w = np.ones(NUM_LABELS)
+    w[present] = np.clip(np.sqrt(median / freq[present]), 1.0, 10.0)
+    return torch.tensor(w, dtype=torch.float32)
+
+
+def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, out: str | os.PathLike,
+                 max_minutes: float | None = None, log=print, eval_data: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """rgb (N, H, W, 3) uint8, labels (N, H, W) -> trains, writes `out`, returns the training record."""
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    net = BiSeNet(NUM_LABELS, cfg.width).train()
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    weights = class_weights(labels)
+    t0 = time.time()
+    record = {"config": asdict(cfg), "images": int(len(rgb)), "log": []}
+    step = 0
+    for step in range(1, cfg.steps + 1):
+        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
+        for group in opt.param_groups:
+            group["lr"] = lr
+        x, y = _batch(rgb, labels, rng.integers(0, len(rgb), cfg.batch), rng, cfg.size)
+        main, aux16, aux32 = net(x, aux=True)
+        loss = F.cross_entropy(main, y, weight=weights) + cfg.aux_weight * (F.cross_entropy(aux16, y, weight=weights) + F.cross_entropy(aux32, y, weight=weights))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        elapsed = time.time() - t0
+        if step % 50 == 0 or step == 1:
+            eta = elapsed / step * (cfg.steps - step)
+            entry = {"step": step, "loss": round(float(loss), 4), "lr": lr, "elapsed_s": round(elapsed, 1)}
+            record["log"].append(entry)
+            log(f"parser step {step}/{cfg.steps} loss {float(loss):.4f} lr {lr:.2e} elapsed {elapsed / 60:.1f} min eta {eta / 60:.1f} min")
+        if max_minutes is not None and elapsed > max_minutes * 60:
+            log(f"parser: stopping at step {step} after {max_minutes} minutes")
+            break
+    record["steps_done"] = step
+    record["minutes"] = (time.time() - t0) / 60
+    net.eval()
+    if eval_data is not None:
+        record["eval"] = evaluate_parser(FaceParser(net, input_size=cfg.size), *eval_data)
+    save_parser(out, net, cfg.size, {k: v for k, v in record.items() if k != "log"})
+    return record
+
+
+@torch.no_grad()
+def evaluate_parser(parser: FaceParser, rgb: np.ndarray, labels: np.ndarray, batch: int = 16) -> dict:
+    """Per-label IoU over the whole set (intersection and union summed over images) and their mean
+    over the labels that occur in the set."""
+    inter = np.zeros(NUM_LABELS)
+    union = np.zeros(NUM_LABELS)
+    for i in range(0, len(rgb), batch):
+        x = torch.from_numpy(rgb[i : i + batch]).permute(0, 3, 1, 2).float() / 255.0
+        pred = parser.labels(x).numpy()
+        y = labels[i : i + batch]
+        for c in range(NUM_LABELS):
+            p, t = pred == c, y == c
+            inter[c] += np.logical_and(p, t).sum()
+            union[c] += np.logical_or(p, t).sum()
+    present = union > 0
+    iou = {LABEL_NAMES[c]: float(inter[c] / union[c]) for c in range(NUM_LABELS) if present[c]}
+    return {"miou": float(np.mean(list(iou.values()))), "iou": iou, "images": int(len(rgb))}
+
+
+def load_views_npz(paths) -> tuple[np.ndarray, np.ndarray]:
+    parts = [np.load(p) for p in paths]
+    if not parts:
+        raise NFEError("no training data files given")
+    return np.concatenate([p["rgb"] for p in parts]), np.concatenate([p["labels"] for p in parts])

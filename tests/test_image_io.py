@@ -1,0 +1,49 @@
+import numpy as np
+import pytest
+
+from nfe_engine.errors import NFEError
+from nfe_engine.image_io import (colourise_labels, linear_to_srgb, read_image, read_label_mask, srgb_to_linear,
+                                 write_exr, write_jpeg, write_png)
+
+
+def test_png_8_and_16_bit_and_exr_round_trips(tmp_path):
+    rng = np.random.default_rng(0)
+    img8 = rng.integers(0, 256, (7, 5, 3), dtype=np.uint8)
+    write_png(tmp_path / "a.png", img8)
+    assert np.array_equal(read_image(tmp_path / "a.png"), img8)
+    f = rng.random((7, 5, 3)).astype(np.float32)
+    write_png(tmp_path / "b.png", f, bits=16)
+    back = read_image(tmp_path / "b.png")
+    assert back.dtype == np.float32 and np.abs(back - f).max() <= 0.5 / 65535 + 1e-7
+    depth = rng.random((7, 5)).astype(np.float32) * 3
+    write_exr(tmp_path / "d.exr", depth)
+    assert np.array_equal(read_image(tmp_path / "d.exr")[..., 0], depth)
+    write_exr(tmp_path / "c.exr", f, srgb=True)
+    np.testing.assert_allclose(linear_to_srgb(read_image(tmp_path / "c.exr")), f, atol=1e-5)
+    write_jpeg(tmp_path / "j.jpg", f)
+    assert read_image(tmp_path / "j.jpg").shape == (7, 5, 3)
+
+
+def test_srgb_transfer_is_inverted():
+    x = np.linspace(0, 1, 101, dtype=np.float32)
+    np.testing.assert_allclose(linear_to_srgb(srgb_to_linear(x)), x, atol=1e-6)
+
+
+def test_label_masks_round_trip_snap_and_refuse_unknown_colours(tmp_path):
+    labels = np.arange(15, dtype=np.uint8).repeat(4).reshape(6, 10)
+    write_png(tmp_path / "m.png", colourise_labels(labels))
+    assert np.array_equal(read_label_mask(tmp_path / "m.png"), labels)
+    noisy = colourise_labels(labels).astype(np.int16) + 6  # e.g. a painted stroke slightly off
+    write_png(tmp_path / "n.png", np.clip(noisy, 0, 255).astype(np.uint8))
+    assert np.array_equal(read_label_mask(tmp_path / "n.png"), labels)
+    odd = colourise_labels(labels)
+    odd[2, 3] = (128, 64, 200)
+    write_png(tmp_path / "o.png", odd)
+    with pytest.raises(NFEError, match=r"\(128, 64, 200\) at \(x=3, y=2\)"):
+        read_label_mask(tmp_path / "o.png")
+    write_png(tmp_path / "g.png", labels)
+    with pytest.raises(NFEError, match="found 1"):
+        read_label_mask(tmp_path / "g.png")
+    (tmp_path / "x.png").write_text("not an image")
+    with pytest.raises(NFEError, match="cannot read image"):
+        read_image(tmp_path / "x.png")
