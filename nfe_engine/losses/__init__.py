@@ -1,0 +1,1 @@
+"""Losses of the NeRFFaceEditing fine-tuning (paper Sec. 3.3)."""

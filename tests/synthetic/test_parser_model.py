@@ -1,0 +1,34 @@
+"""The shipped face parser Theta (nfe_engine/models/parser.safetensors) on held-out synthetic views."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nfe_engine.cli import main
+from nfe_engine.image_io import read_label_mask, write_png
+from nfe_engine.synthetic.dataset import HELD_OUT_FIRST_SEED, render_views, sample_views
+from nfe_engine.synthetic.world import SyntheticWorld
+from nfe_engine.training.parser import EMBEDDED_PARSER, evaluate_parser, load_parser
+
+
+@pytest.fixture(scope="module")
+def held_out():
+    # the first 40 views of the held-out set (seeds 900000 ...) that `nfe train parser` reports on
+    return render_views(SyntheticWorld(), sample_views(HELD_OUT_FIRST_SEED, 40), 256)
+
+
+def test_shipped_parser_is_small_and_accurate_on_held_out_views(held_out):
+    assert EMBEDDED_PARSER.stat().st_size < 5_000_000
+    result = evaluate_parser(load_parser(), held_out["rgb"], held_out["labels"])
+    assert result["miou"] > 0.85, result
+
+
+def test_segment_cli_writes_a_palette_mask(tmp_path, held_out, capsys):
+    write_png(tmp_path / "face.png", held_out["rgb"][0])
+    assert main(["segment", str(tmp_path / "face.png"), "--out", str(tmp_path / "mask.png"), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    labels = read_label_mask(tmp_path / "mask.png")
+    truth = held_out["labels"][0]
+    assert labels.shape == truth.shape and (labels == truth).mean() > 0.85
+    assert "skin" in result["labels"]
