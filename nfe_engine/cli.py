@@ -76,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.add_argument("what", choices=("parser",))
     p.add_argument("--views", type=int, default=4000, help="parser: synthetic training views")
+    p.add_argument("--held-out", type=int, default=200, help="parser: held-out views it is measured on")
     p.add_argument("--size", type=int, default=256, help="parser: image size")
     p.add_argument("--steps", type=int, default=6000)
     p.add_argument("--max-minutes", type=float, default=None, help="stop cleanly after this long")
@@ -232,7 +233,7 @@ def _cmd_train(args) -> dict:
         return np.concatenate([p["rgb"] for p in parts]), np.concatenate([p["labels"] for p in parts])
 
     rgb, labels = views(TRAIN_FIRST_SEED, args.views, "train")
-    held_out = views(HELD_OUT_FIRST_SEED, 200, "heldout")
+    held_out = views(HELD_OUT_FIRST_SEED, args.held_out, "heldout")
     cfg = ParserTrainConfig(size=args.size, steps=args.steps, seed=args.seed)
     record = train_parser(rgb, labels, cfg, args.out, args.max_minutes, log=lambda m: print(m, file=sys.stderr), eval_data=held_out)
     return {"outputs": {"parser": str(args.out)}, "steps": record["steps_done"], "minutes": record["minutes"], "eval": record["eval"]}

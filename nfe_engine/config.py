@@ -13,7 +13,6 @@ import json
 from dataclasses import dataclass, field
 
 from .errors import CheckpointError
-from .labels import NUM_LABELS
 
 PLANE_CHANNELS = 32  # channels of each of the three planes; the decoders' input width
 

@@ -12,7 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .config import NUM_LABELS, PLANE_CHANNELS
+from .config import PLANE_CHANNELS
+from .labels import NUM_LABELS
 from .networks.layers import FullyConnectedLayer
 
 

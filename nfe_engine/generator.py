@@ -11,7 +11,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .config import NUM_LABELS, PLANE_CHANNELS, GeneratorConfig
+from .config import PLANE_CHANNELS, GeneratorConfig
+from .labels import NUM_LABELS
 from .decoders import DisentangledDecoder, OSGDecoder
 from .disentangle import AppearanceStats, denormalise, normalise
 from .networks.backbone import Backbone

@@ -10,7 +10,6 @@ def pixel_rays(cam2world: torch.Tensor, intrinsics: torch.Tensor, resolution: in
 
     Rays run row by row (y down), pixel centres at (i + 0.5) / resolution.
     """
-    n = cam2world.shape[0]
     dev, dt = cam2world.device, cam2world.dtype
     coords = (torch.arange(resolution, device=dev, dtype=dt) + 0.5) / resolution
     v, u = torch.meshgrid(coords, coords, indexing="ij")

@@ -2,7 +2,6 @@
 
 import json
 
-import numpy as np
 import pytest
 
 from nfe_engine.cli import main
@@ -32,3 +31,15 @@ def test_segment_cli_writes_a_palette_mask(tmp_path, held_out, capsys):
     truth = held_out["labels"][0]
     assert labels.shape == truth.shape and (labels == truth).mean() > 0.85
     assert "skin" in result["labels"]
+
+
+def test_train_parser_command_renders_trains_and_reports(tmp_path, capsys):
+    out = tmp_path / "parser.safetensors"
+    args = ["train", "parser", "--views", "8", "--held-out", "4", "--size", "64", "--steps", "2",
+            "--cache", str(tmp_path / "cache"), "--out", str(out), "--json"]
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["steps"] == 2 and 0.0 <= result["eval"]["miou"] <= 1.0
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 2  # rendered once, reused by a rerun
+    parser = load_parser(out)
+    assert parser.net.width == 0.25 and parser.input_size == 64
