@@ -77,8 +77,10 @@ class Engine:
         model = str(model)
         if model.startswith("init:"):
             cfg = preset(model[5:])
-            torch.manual_seed(init_seed)
-            return cls(TriPlaneGenerator(cfg), f"init:{cfg.name}:seed{init_seed}", dev, "untrained initial weights", precision)
+            with torch.random.fork_rng(devices=[]):  # the caller's RNG state is left as it was
+                torch.manual_seed(init_seed)
+                generator = TriPlaneGenerator(cfg)
+            return cls(generator, f"init:{cfg.name}:seed{init_seed}", dev, "untrained initial weights", precision)
         if model == "default":
             if not EMBEDDED_MODEL.is_file():
                 raise NFEError(

@@ -116,3 +116,14 @@ def test_bad_requests_give_actionable_errors(tmp_path, tiny_engine):
     (tmp_path / "bad.nfe").write_text("hello")
     with pytest.raises(NFEError, match="not a face file"):
         Face.load(tmp_path / "bad.nfe")
+
+
+def test_untrained_weights_are_seeded_and_leave_the_global_rng_alone():
+    torch.manual_seed(5)
+    before = torch.rand(1)
+    torch.manual_seed(5)
+    a = Engine.load("init:tiny", init_seed=3)
+    after = torch.rand(1)
+    assert torch.equal(before, after)
+    b = Engine.load("init:tiny", init_seed=3)
+    assert all(torch.equal(x, y) for x, y in zip(a.generator.state_dict().values(), b.generator.state_dict().values()))
