@@ -209,7 +209,7 @@ def _cmd_train(args) -> dict:
     from .image_io import atomic_path
     from .synthetic.dataset import HELD_OUT_FIRST_SEED, TRAIN_FIRST_SEED, render_views, sample_views
     from .synthetic.world import SyntheticWorld
-    from .training.parser import ParserTrainConfig, train_parser
+    from .training.parser import ParserTrainConfig, load_views_npz, train_parser
 
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
@@ -229,8 +229,7 @@ def _cmd_train(args) -> dict:
                     np.savez(tmp, rgb=data["rgb"], labels=data["labels"])
                 print(f"parser: rendered {path.name}", file=sys.stderr)
             files.append(path)
-        parts = [np.load(p) for p in files]
-        return np.concatenate([p["rgb"] for p in parts]), np.concatenate([p["labels"] for p in parts])
+        return load_views_npz(files)
 
     rgb, labels = views(TRAIN_FIRST_SEED, args.views, "train")
     held_out = views(HELD_OUT_FIRST_SEED, args.held_out, "heldout")

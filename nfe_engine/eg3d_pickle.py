@@ -153,7 +153,7 @@ _RECORD_CLASSES = {(mod, name) for table in (_TORCH_NN, _PLAIN_EG3D) for mod, na
 def _fresh(obj):
     """A new wrapper per lookup, so that nothing a pickle is handed is an object shared with the process."""
     if isinstance(obj, type):
-        return obj  # builtin / extension types (tensors, dtypes, containers) cannot be modified by BUILD
+        return obj  # classes are handed out as they are: `load_build` refuses to set state on any class
     return functools.wraps(obj)(lambda *args: obj(*args))
 
 
