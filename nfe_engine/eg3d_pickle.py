@@ -27,6 +27,7 @@ import torch
 
 from .config import GeneratorConfig, RenderingConfig, preset
 from .errors import CheckpointError
+from .safe_pickle import NUMPY_GLOBALS
 
 
 @dataclasses.dataclass
@@ -81,19 +82,6 @@ def _rebuild_from_type_v2(func, new_type, args, state):
     return func(*args)
 
 
-def _numpy_scalar(dtype, data=None):
-    dtype = np.dtype(dtype)
-    if dtype.hasobject or not isinstance(data, bytes):
-        raise CheckpointError("numpy object scalars are not accepted in a network pickle")
-    return np.frombuffer(data, dtype=dtype)[0]
-
-
-def _numpy_reconstruct(cls, shape, dtype):
-    if cls is not np.ndarray:
-        raise CheckpointError("only plain numpy arrays are accepted in a network pickle")
-    return np.ndarray.__new__(np.ndarray, shape, dtype)
-
-
 def _copyreg_reconstructor(cls, base, state):
     if isinstance(cls, type) and issubclass(cls, (ModuleRecord, EasyDict)):
         return cls()
@@ -140,12 +128,7 @@ _ALLOWED: dict[tuple[str, str], Any] = {
     ("builtins", "frozenset"): frozenset,
     ("builtins", "slice"): slice,
     ("copyreg", "_reconstructor"): _copyreg_reconstructor,
-    ("numpy", "dtype"): np.dtype,
-    ("numpy", "ndarray"): np.ndarray,
-    ("numpy.core.multiarray", "scalar"): _numpy_scalar,
-    ("numpy._core.multiarray", "scalar"): _numpy_scalar,
-    ("numpy.core.multiarray", "_reconstruct"): _numpy_reconstruct,
-    ("numpy._core.multiarray", "_reconstruct"): _numpy_reconstruct,
+    **NUMPY_GLOBALS,
 }
 _RECORD_CLASSES = {(mod, name) for table in (_TORCH_NN, _PLAIN_EG3D) for mod, names in table.items() for name in names}
 
