@@ -27,13 +27,17 @@ PART_WEIGHTS = {
 
 
 def rgb_uv_histogram(image: torch.Tensor, mask: torch.Tensor | None = None, bins: int = BINS) -> torch.Tensor:
-    """image (N, 3, H, W) in [0, 1]; mask (N, H, W) weights or None -> histograms (N, 3, bins, bins), each summing to 1
-    (all zeros where the mask is empty). Differentiable in the image."""
+    """image (N, 3, H, W) in [0, 1]; mask None, (N, H, W) weights, or (N, K, H, W) for K masks at once ->
+    histograms (N, 3, bins, bins), or (N, K, 3, bins, bins), each summing to 1 (all zeros where its mask is
+    empty). Differentiable in the image. The kernels are computed once for all K masks."""
     n = image.shape[0]
     x = image.clamp(min=0).reshape(n, 3, -1)
     weight = torch.sqrt((x**2).sum(dim=1) + 1e-12)  # (N, P)
-    if mask is not None:
-        weight = weight * mask.reshape(n, -1).to(weight)
+    several = mask is not None and mask.dim() == 4
+    if mask is None:
+        weights = weight[:, None]
+    else:
+        weights = weight[:, None] * mask.reshape(n, mask.shape[1] if several else 1, -1).to(weight)  # (N, K, P)
     logs = torch.log(x + EPS)
     centres = torch.linspace(-RANGE, RANGE, bins, device=image.device, dtype=image.dtype)
     hists = []
@@ -42,10 +46,12 @@ def rgb_uv_histogram(image: torch.Tensor, mask: torch.Tensor | None = None, bins
         v = logs[:, c] - logs[:, c2]
         ku = 1.0 / (1.0 + ((u[:, :, None] - centres) / SIGMA) ** 2)  # (N, P, bins)
         kv = 1.0 / (1.0 + ((v[:, :, None] - centres) / SIGMA) ** 2)
-        hists.append(torch.einsum("np,npi,npj->nij", weight, ku, kv))
-    h = torch.stack(hists, dim=1)
-    total = h.sum(dim=(1, 2, 3), keepdim=True)
-    return torch.where(total > 0, h / total.clamp(min=1e-12), torch.zeros_like(h))
+        weighted_u = weights[:, :, :, None] * ku[:, None]  # (N, K, P, bins)
+        hists.append(torch.matmul(weighted_u.transpose(-1, -2), kv[:, None]))  # (N, K, bins, bins)
+    h = torch.stack(hists, dim=2)  # (N, K, 3, bins, bins)
+    total = h.sum(dim=(2, 3, 4), keepdim=True)
+    h = torch.where(total > 0, h / total.clamp(min=1e-12), torch.zeros_like(h))
+    return h if several else h[:, 0]
 
 
 def hellinger(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -61,15 +67,17 @@ def part_histogram_loss(images: torch.Tensor, labels: torch.Tensor, reference: i
     or soft masks (B, 15, H, W). Parts absent from either image of a pair contribute nothing.
     """
     weights = PART_WEIGHTS if weights is None else weights
-    total = images.new_zeros(())
-    for name, w in weights.items():
-        i = LABEL_NAMES.index(name)
-        mask = (labels == i).float() if labels.dim() == 3 else labels[:, i]
-        hist = rgb_uv_histogram(images, mask)
-        present = mask.flatten(1).sum(dim=1) > 0
-        ref = hist[reference : reference + 1].expand_as(hist)
-        pair = present & present[reference]
-        pair[reference] = False
-        if pair.any():
-            total = total + w * hellinger(hist[pair], ref[pair]).sum()
-    return total
+    index = [LABEL_NAMES.index(name) for name in weights]
+    if labels.dim() == 3:
+        masks = (labels[:, None] == torch.tensor(index, device=labels.device)[None, :, None, None]).to(images)
+    else:
+        masks = labels[:, index].to(images)
+    hist = rgb_uv_histogram(images, masks)  # (B, K, 3, bins, bins)
+    present = masks.flatten(2).sum(dim=2) > 0  # (B, K)
+    pair = present & present[reference : reference + 1]
+    pair[reference] = False
+    if not pair.any():
+        return images.new_zeros(())
+    dist = hellinger(hist[pair], hist[reference].expand_as(hist)[pair])
+    w = torch.tensor(list(weights.values()), device=images.device, dtype=images.dtype).expand_as(pair)[pair]
+    return (w * dist).sum()

@@ -1,0 +1,129 @@
+"""`nfe eval`: the default model (or any NeRFFaceEditing model and its base) against the synthetic oracle.
+
+A fixed held-out set: heads 900000..900049 of the world, two cameras each (yaw uniform +-35 deg, pitch
+N(0, 8 deg)), 128^2. Head s is the generator's seed s (same latent, truncation 1, frontal
+conditioning). Figures:
+- base: PSNR of G's super-resolved image vs the world's render, depth error on covered pixels / depth range;
+- reconstruction: PSNR and LPIPS of G~(w, F_app(w)) vs G(w) at the same camera (jitter off);
+- masks: per-label IoU and mIoU of G~'s rendered labels vs the world's true labels;
+- disentanglement: head a rendered with the appearance of head b = a + 1: label agreement with a's own
+  labels, depth change on covered pixels / depth range, PSNR vs the oracle's combine(a, b) render; the
+  same PSNR for the base generator's style mixing (ws of a for the first `mix_layer` layers, then b);
+- per-part histogram distance (L_Sim's weights and Hellinger distance) of the transfer to the donor b
+  and to the geometry source a.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .camera import Camera
+from .checkpoint import load_model
+from .engine import Engine
+from .generator import TriPlaneGenerator
+from .labels import LABEL_NAMES, NUM_LABELS
+from .losses.histogram import part_histogram_loss
+from .losses.lpips import LPIPS
+from .training.base import EVAL_SET, evaluate_base
+from .training.base_data import render_view_set
+
+EMBEDDED_BASE = Path(__file__).parent / "models" / "default_base.safetensors"
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    """a, b in [0, 1] -> PSNR in dB."""
+    return float(-10 * np.log10(max(np.mean((a.astype(np.float64) - b) ** 2), 1e-12)))
+
+
+def _chw(x: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None].float()
+
+
+def _iou(confusion: np.ndarray) -> dict[str, float]:
+    inter = np.diag(confusion)
+    union = confusion.sum(0) + confusion.sum(1) - inter
+    return {LABEL_NAMES[i]: float(inter[i] / union[i]) for i in range(NUM_LABELS) if confusion[i].sum() > 0}
+
+
+def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | None = None, cache: str | os.PathLike = "out/eval_data",
+             mix_layer: int = 6, log=None) -> dict:
+    engine = Engine.load(model, precision="fp32")
+    if not engine.generator.disentangled:
+        from .errors import NFEError
+
+        raise NFEError(f"{model} has no geometry decoder; nfe eval measures NeRFFaceEditing models (use --base for its base)")
+    base = base or (EMBEDDED_BASE if str(model) == "default" else None)
+    G: TriPlaneGenerator | None = load_model(base)[0].eval() if base else None
+    data = render_view_set(EVAL_SET, cache, log=log)
+    heads, views = data["rgb"].shape[:2]
+    size = data["rgb"].shape[2]
+    lpips = LPIPS.pretrained()
+    from .synthetic.world import SyntheticWorld
+
+    world = SyntheticWorld()
+    conf = np.zeros((NUM_LABELS, NUM_LABELS), np.int64)
+    rec_psnr, rec_lpips, own_psnr = [], [], []
+    agree, depth_change, st_psnr, mix_psnr, to_donor, to_source = [], [], [], [], [], []
+    depth_range = engine.cfg.rendering.ray_end - engine.cfg.rendering.ray_start
+    faces = [engine.generate(int(s), truncation=1.0) for s in data["seeds"]]
+    outputs = ("rgb", "labels", "depth", "opacity")
+    for h in range(heads):
+        for v in range(views):
+            cam = Camera.from_label(data["cameras"][h, v])
+            out = engine.render(faces[h], cam, size, outputs, jitter=False)
+            truth = data["rgb"][h, v] / 255.0
+            own_psnr.append(_psnr(out["rgb"], truth))
+            conf += np.bincount(data["labels"][h, v].reshape(-1).astype(np.int64) * NUM_LABELS + out["labels"].reshape(-1),
+                                minlength=NUM_LABELS**2).reshape(NUM_LABELS, NUM_LABELS)
+            if G is not None:
+                with torch.no_grad():
+                    ref = G(faces[h].ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
+                ref = ref.clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5
+                rec_psnr.append(_psnr(out["rgb"], ref))
+                rec_lpips.append(float(lpips(_chw(out["rgb"]) * 2 - 1, _chw(ref) * 2 - 1)))
+            if v:
+                continue
+            b = (h + 1) % heads
+            mixed = engine.render(faces[h], cam, size, outputs, appearance=faces[b], jitter=False)
+            donor = engine.render(faces[b], cam, size, outputs, jitter=False)
+            covered = out["opacity"] > 0.5
+            agree.append(float((mixed["labels"] == out["labels"]).mean()))
+            depth_change.append(float(np.abs(mixed["depth"] - out["depth"])[covered].mean() / depth_range))
+            oracle = world.render([SyntheticWorld.params(seed=int(data["seeds"][h]), appearance_of=int(data["seeds"][b]))], [cam], size)
+            st_psnr.append(_psnr(mixed["rgb"], oracle["rgb"][0]))
+            for other, sink in ((donor, to_donor), (out, to_source)):
+                images = torch.cat([_chw(other["rgb"]), _chw(mixed["rgb"])])
+                labels = torch.from_numpy(np.stack([other["labels"], mixed["labels"]]).astype(np.int64))
+                images = F.interpolate(images, size=(64, 64), mode="area")
+                labels = F.interpolate(labels[:, None].float(), size=(64, 64), mode="nearest")[:, 0].long()
+                sink.append(float(part_histogram_loss(images, labels, reference=0)))
+            if G is not None:
+                ws = faces[h].ws.clone()
+                ws[:, mix_layer:] = faces[b].ws[:, mix_layer:]
+                with torch.no_grad():
+                    img = G(ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
+                mix_psnr.append(_psnr(img.clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5, oracle["rgb"][0]))
+    iou = _iou(conf)
+    result = {
+        "set": {"first_seed": EVAL_SET.first_seed, "heads": heads, "views": heads * views, "size": size, "yaw_range": EVAL_SET.yaw_range},
+        "model_psnr_vs_world": float(np.mean(own_psnr)),
+        "masks": {"miou": float(np.mean(list(iou.values()))), "iou": iou},
+        "disentanglement": {
+            "label_agreement": float(np.mean(agree)),
+            "depth_change": float(np.mean(depth_change)),
+            "style_transfer_psnr_vs_oracle": float(np.mean(st_psnr)),
+            "histogram_distance_to_donor": float(np.mean(to_donor)),
+            "histogram_distance_to_source": float(np.mean(to_source)),
+        },
+    }
+    if G is not None:
+        result["reconstruction"] = {"psnr": float(np.mean(rec_psnr)), "lpips": float(np.mean(rec_lpips))}
+        result["base"] = evaluate_base(G, data)
+        result["disentanglement"]["style_mixing_psnr_vs_oracle"] = float(np.mean(mix_psnr))
+        result["disentanglement"]["style_mixing_layer"] = mix_layer
+    return result

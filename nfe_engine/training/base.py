@@ -1,0 +1,174 @@
+"""Stage 1: train an EG3D-structured generator to reproduce the synthetic world from its latent.
+
+The stand-in for pretrained EG3D. Head s of the world is the generator's seed s (same Gaussian
+latent), so training is supervised multi-view regression: for a batch of (head, camera) pairs,
+z -> mapping (conditioned as EG3D: on the rendering camera, swapped for a random pose with
+probability `swap_prob`) -> planes -> neural render at the model's resolution -> super-resolution,
+with
+  L = l1_raw * L1(raw RGB, target premultiplied on black, area-downsampled)
+    + l1 * L1(SR RGB, target) + lpips * LPIPS-VGG(SR RGB, target)
+    + depth * L1(depth, target depth) on covered pixels + opacity * L1(opacity, target coverage).
+The raw target is premultiplied because the neural field has no background: rays that hit nothing
+composite to zero features, and the super-resolution paints the world's backdrop from ws.
+Adam; w_avg tracked as EG3D does (for truncation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..camera import Camera, PoseDistribution
+from ..config import preset
+from ..generator import TriPlaneGenerator
+from ..losses.lpips import LPIPS
+from ..synthetic.world import world_latent
+from .base_data import ViewSet, render_view_set
+from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, save_checkpoint, start_run
+
+TRAIN_SET = ViewSet(first_seed=1_000_000, heads=2000, views=4, size=128, yaw_range=40.0)
+EVAL_SET = ViewSet(first_seed=900_000, heads=50, views=2, size=128, yaw_range=35.0)
+
+
+@dataclass
+class BaseTrainConfig:
+    preset: str = "tiny"
+    heads: int = TRAIN_SET.heads
+    views: int = TRAIN_SET.views
+    batch: int = 4
+    steps: int = 4000
+    lr: float = 2e-3
+    betas: tuple[float, float] = (0.9, 0.99)
+    swap_prob: float = 0.5
+    lpips_size: int = 64  # LPIPS on the SR image resized to this (VGG at 128^2 costs 4x)
+    weights: dict = field(default_factory=lambda: {"l1_raw": 1.0, "l1": 1.0, "lpips": 1.0, "depth": 5.0, "opacity": 1.0})
+    seed: int = 0
+    checkpoint_every: int = 100
+
+
+def _targets(data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int) -> dict[str, torch.Tensor]:
+    views = data["rgb"].shape[1]
+    h, v = idx // views, idx % views
+    rgb = torch.from_numpy(data["rgb"][h, v]).permute(0, 3, 1, 2).float() / 255  # (B, 3, S, S) in [0, 1]
+    opacity = torch.from_numpy(data["opacity"][h, v]).float()[:, None] / 255
+    depth = torch.from_numpy(data["depth"][h, v].astype(np.float32))[:, None]
+    factor = rgb.shape[-1] // raw_size
+    premult = F.avg_pool2d(rgb * opacity, factor)  # what a field with no backdrop shows, at the neural size
+    return {
+        "rgb": rgb * 2 - 1,
+        "raw": premult * 2 - 1,
+        "opacity_raw": F.avg_pool2d(opacity, factor),
+        "depth_raw": F.avg_pool2d(depth * opacity, factor) / F.avg_pool2d(opacity, factor).clamp(min=1e-6),
+        "covered_raw": (F.avg_pool2d(opacity, factor) > 0.99).float(),
+        "camera": torch.from_numpy(data["cameras"][h, v]),
+        "z": torch.from_numpy(np.stack([world_latent(int(s)).reshape(-1) for s in data["seeds"][h]])).float(),
+    }
+
+
+def base_losses(G: TriPlaneGenerator, t: dict[str, torch.Tensor], lpips: LPIPS | None, cfg: BaseTrainConfig,
+                cond: torch.Tensor, generator: torch.Generator | None = None, update_w_avg: bool = True) -> tuple[torch.Tensor, dict]:
+    """Weighted sum of the stage-1 losses for one batch, and each term."""
+    ws = G.backbone.mapping(t["z"], cond, update_w_avg=update_w_avg)
+    normalised, stats = G.normalised_planes(ws)
+    cam = t["camera"]
+    out = G.render_field(G.field(normalised, stats), cam[:, :16].reshape(-1, 4, 4), cam[:, 16:].reshape(-1, 3, 3),
+                         jitter=True, generator=generator)
+    image = G.superresolve(out["feature_image"], ws)
+    terms = {
+        "l1_raw": (out["rgb_raw"] - t["raw"]).abs().mean(),
+        "l1": (image - t["rgb"]).abs().mean(),
+        "depth": ((out["depth"] - t["depth_raw"]).abs() * t["covered_raw"]).sum() / t["covered_raw"].sum().clamp(min=1),
+        "opacity": (out["opacity"] - t["opacity_raw"]).abs().mean(),
+    }
+    if lpips is not None and cfg.weights.get("lpips", 0) > 0:
+        size = (cfg.lpips_size, cfg.lpips_size)
+        a = F.interpolate(image, size=size, mode="area")
+        b = F.interpolate(t["rgb"], size=size, mode="area")
+        terms["lpips"] = lpips(a, b).mean()
+    total = sum(cfg.weights[k] * v for k, v in terms.items())
+    return total, {k: float(v.detach()) for k, v in terms.items()}
+
+
+def _conditioning(cams: torch.Tensor, rng: np.random.Generator, swap_prob: float) -> torch.Tensor:
+    """EG3D's generator pose conditioning: the rendering camera, or a random FFHQ-like pose."""
+    swap = rng.random(cams.shape[0]) < swap_prob
+    if not swap.any():
+        return cams
+    others = PoseDistribution().sample(rng, int(swap.sum()))
+    cond = cams.clone()
+    cond[torch.from_numpy(swap)] = torch.from_numpy(np.stack([c.label() for c in others])).float()
+    return cond
+
+
+def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str | os.PathLike, device: str = "cpu",
+               max_minutes: float | None = None, resume: bool = True, log=print) -> dict:
+    """Train (or resume) stage 1; writes checkpoint.pt, log.jsonl, loss_curve.png and base.safetensors in out_dir."""
+    rank, world, dev = init_distributed(device)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    vs = ViewSet(TRAIN_SET.first_seed, cfg.heads, cfg.views, TRAIN_SET.size, TRAIN_SET.yaw_range)
+    data = render_view_set(vs, data_dir, log=log if rank == 0 else None)
+    torch.manual_seed(cfg.seed)
+    G = TriPlaneGenerator(dataclasses.replace(preset(cfg.preset), disentangled=False)).to(dev).train()  # EG3D's structure
+    lpips = LPIPS.pretrained().to(dev) if cfg.weights.get("lpips", 0) > 0 else None
+    model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
+    ckpt = out_dir / "checkpoint.pt"
+    deadline = Deadline(max_minutes)
+    n_views = cfg.heads * cfg.views
+    t0 = time.time()
+    raw_size = G.cfg.rendering.neural_rendering_resolution
+    while step < cfg.steps and not deadline.expired():
+        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
+        for group in opt.param_groups:
+            group["lr"] = lr
+        idx = rng.integers(0, n_views, cfg.batch)
+        t = {k: v.to(dev) for k, v in _targets(data, idx, raw_size).items()}
+        cond = _conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
+        loss, terms = model(t, lpips, cfg, cond)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        progress.update(step, all_reduce_mean(terms, world))
+        if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
+            save_checkpoint(ckpt, step, {"G": G}, {"G": opt}, rng, {"config": asdict(cfg)})
+    if rank == 0:
+        finish_run(out_dir, step, {"G": G}, {"G": opt}, rng, asdict(cfg), "base.safetensors", G,
+                   f"nfe train base --preset {cfg.preset}", "base")
+    return {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "model": str(out_dir / "base.safetensors")}
+
+
+@torch.no_grad()
+def evaluate_base(G: TriPlaneGenerator, data: dict[str, np.ndarray], batch: int = 8) -> dict:
+    """PSNR (dB, SR RGB vs the world's render), raw-RGB PSNR (premultiplied target) and depth error on
+    covered pixels as a fraction of the rendering depth range (ray_end - ray_start)."""
+    G = G.eval()
+    frontal = torch.from_numpy(Camera.frontal().label()).float()
+    heads, views = data["rgb"].shape[:2]
+    raw_size = G.cfg.rendering.neural_rendering_resolution
+    mse, mse_raw, depth_err, covered = [], [], 0.0, 0.0
+    for start in range(0, heads * views, batch):
+        idx = np.arange(start, min(start + batch, heads * views))
+        t = _targets(data, idx, raw_size)
+        ws = G.mapping(t["z"], frontal.expand(len(idx), -1))
+        out = G(ws, t["camera"], jitter=False)
+        image = out["image"]
+        if image.shape[-1] != t["rgb"].shape[-1]:
+            image = F.interpolate(image, size=t["rgb"].shape[-2:], mode="area")
+        mse.append(((image.clamp(-1, 1) - t["rgb"]) / 2).square().mean((1, 2, 3)))
+        mse_raw.append(((out["rgb_raw"].clamp(-1, 1) - t["raw"]) / 2).square().mean((1, 2, 3)))
+        depth_err += float(((out["depth"] - t["depth_raw"]).abs() * t["covered_raw"]).sum())
+        covered += float(t["covered_raw"].sum())
+    psnr = -10 * torch.log10(torch.cat(mse))
+    psnr_raw = -10 * torch.log10(torch.cat(mse_raw))
+    depth_range = G.cfg.rendering.ray_end - G.cfg.rendering.ray_start
+    return {"psnr": float(psnr.mean()), "psnr_raw": float(psnr_raw.mean()),
+            "depth_error": depth_err / max(covered, 1) / depth_range, "views": int(heads * views)}

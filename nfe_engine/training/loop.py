@@ -1,0 +1,207 @@
+"""What both training stages share: resumable checkpoints, progress with ETA, a JSONL log, a loss
+curve, a clean stop after `--max-minutes`, and multi-process runs under `torchrun`.
+
+Checkpoints hold state dicts, optimiser states, the step and the RNG states as plain tensors and
+containers, so they load with `torch.load(weights_only=True)`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from ..image_io import atomic_path
+
+
+# -------------------------------------------------------------------------------------------------
+# processes
+def init_distributed(device: str) -> tuple[int, int, torch.device]:
+    """(rank, world size, device). Under torchrun (WORLD_SIZE set) joins the process group: nccl on
+    GPUs (one per LOCAL_RANK), gloo on the CPU. Without torchrun: rank 0 of 1."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if device == "cuda" and not torch.cuda.is_available():
+        from ..errors import NFEError
+
+        raise NFEError("--device cuda was asked for but this PyTorch sees no CUDA GPU; use --device cpu")
+    if world == 1:
+        return 0, 1, torch.device(device)
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "cuda":
+        torch.cuda.set_device(local)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device == "cuda" else "gloo")
+    dev = torch.device("cuda", local) if device == "cuda" else torch.device("cpu")
+    return dist.get_rank(), dist.get_world_size(), dev
+
+
+def all_reduce_mean(values: dict[str, float], world: int) -> dict[str, float]:
+    if world == 1:
+        return values
+    t = torch.tensor(list(values.values()), dtype=torch.float64)
+    dist.all_reduce(t)
+    return dict(zip(values, (t / world).tolist()))
+
+
+# -------------------------------------------------------------------------------------------------
+# checkpoints
+def save_checkpoint(path: str | os.PathLike, step: int, modules: dict[str, nn.Module], optimisers: dict[str, torch.optim.Optimizer],
+                    rng: np.random.Generator, extra: dict | None = None) -> None:
+    state = {
+        "step": step,
+        "modules": {k: m.state_dict() for k, m in modules.items()},
+        "optimisers": {k: o.state_dict() for k, o in optimisers.items()},
+        "torch_rng": torch.get_rng_state(),
+        "numpy_rng": json.dumps(rng.bit_generator.state),
+        "extra": json.dumps(extra or {}),
+    }
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+class LossModule(nn.Module):
+    """A network with its loss function, so that DistributedDataParallel sees the whole step's forward:
+    `module(*args)` = `fn(net, *args)` -> (loss, terms); gradients are averaged across processes."""
+
+    def __init__(self, net: nn.Module, fn):
+        super().__init__()
+        self.net = net
+        self.fn = fn
+
+    def forward(self, *args):
+        return self.fn(self.net, *args)
+
+
+def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, betas: tuple[float, float], seed: int, rank: int,
+              world: int, resume: bool, total_steps: int, log) -> tuple[nn.Module, torch.optim.Optimizer, np.random.Generator, int, Progress]:
+    """Optimiser over the trainable parameters, per-rank RNG, resume from out_dir/checkpoint.pt, progress.
+    Returns (the loss module, DDP-wrapped under torchrun; optimiser; rng; step; progress)."""
+    model = LossModule(net, loss_fn)
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=lr, betas=tuple(betas))
+    rng = np.random.default_rng([seed, rank])
+    step = 0
+    if resume and (out_dir / "checkpoint.pt").exists():
+        step, _ = load_checkpoint(out_dir / "checkpoint.pt", {name: net}, {name: opt}, rng)
+        log(f"resumed at step {step}")
+    return model, opt, rng, step, Progress(total_steps, out_dir / "log.jsonl", step, enabled=rank == 0)
+
+
+def finish_run(out_dir: Path, step: int, modules: dict[str, nn.Module], optimisers: dict[str, torch.optim.Optimizer],
+               rng: np.random.Generator, config: dict, model_name: str, generator: nn.Module, source: str, stage: str) -> Path:
+    """End of a run (rank 0): last checkpoint, the model file, the loss curve. Returns the model's path."""
+    from ..checkpoint import save_model
+
+    save_checkpoint(out_dir / "checkpoint.pt", step, modules, optimisers, rng, {"config": config})
+    save_model(out_dir / model_name, generator.eval(), source=source, extra={"stage": stage, "steps": step, "config": config})
+    if (out_dir / "log.jsonl").exists():
+        loss_curve_png(out_dir / "log.jsonl", out_dir / "loss_curve.png")
+    return out_dir / model_name
+
+
+def load_checkpoint(path: str | os.PathLike, modules: dict[str, nn.Module], optimisers: dict[str, torch.optim.Optimizer],
+                    rng: np.random.Generator) -> tuple[int, dict]:
+    """Restore modules, optimisers and RNGs in place; returns (step, extra)."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    for k, m in modules.items():
+        m.load_state_dict(state["modules"][k])
+    for k, o in optimisers.items():
+        o.load_state_dict(state["optimisers"][k])
+    torch.set_rng_state(state["torch_rng"])
+    rng.bit_generator.state = json.loads(state["numpy_rng"])
+    return int(state["step"]), json.loads(state["extra"])
+
+
+# -------------------------------------------------------------------------------------------------
+# progress
+class Progress:
+    """One line per `every` steps (losses, s/step, ETA) on stderr and one JSON record per line in `log_path`."""
+
+    def __init__(self, total: int, log_path: str | os.PathLike | None, start_step: int = 0, every: int = 10,
+                 enabled: bool = True, stream=None):
+        self.total, self.every, self.enabled = total, every, enabled
+        self.log_path = Path(log_path) if log_path else None
+        self.stream = stream or sys.stderr
+        self.t0, self.s0 = time.time(), start_step
+        self.sums: dict[str, float] = {}
+        self.count = 0
+
+    def update(self, step: int, losses: dict[str, float]) -> None:
+        for k, v in losses.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+        self.count += 1
+        if not self.enabled or (step % self.every and step != self.total):
+            return
+        mean = {k: v / self.count for k, v in self.sums.items()}
+        self.sums, self.count = {}, 0
+        elapsed = time.time() - self.t0
+        rate = elapsed / max(step - self.s0, 1)
+        eta = rate * (self.total - step)
+        text = " ".join(f"{k} {v:.4f}" for k, v in mean.items())
+        print(f"step {step}/{self.total} | {text} | {rate:.2f} s/step | ETA {_hms(eta)}", file=self.stream, flush=True)
+        if self.log_path:
+            with open(self.log_path, "a") as f:
+                f.write(json.dumps({"step": step, "time": round(elapsed, 1), **{k: round(v, 6) for k, v in mean.items()}}) + "\n")
+
+    def log_event(self, record: dict) -> None:
+        if self.enabled and self.log_path:
+            with open(self.log_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+
+def _hms(seconds: float) -> str:
+    s = int(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+class Deadline:
+    """`--max-minutes`: `expired()` becomes true once the time is up (checked between steps)."""
+
+    def __init__(self, minutes: float | None):
+        self.end = None if minutes is None else time.time() + 60 * minutes
+
+    def expired(self) -> bool:
+        return self.end is not None and time.time() >= self.end
+
+
+def loss_curve_png(log_path: str | os.PathLike, png_path: str | os.PathLike, size: tuple[int, int] = (720, 400)) -> None:
+    """Plot every loss of a JSONL log against its step (log scale) with Pillow; one colour per loss."""
+    from PIL import Image, ImageDraw
+
+    records = [json.loads(line) for line in Path(log_path).read_text().splitlines() if line.strip()]
+    records = [r for r in records if "step" in r]
+    keys = [k for k in (records[0] if records else {}) if k not in ("step", "time")]
+    img = Image.new("RGB", size, "white")
+    draw = ImageDraw.Draw(img)
+    w, h = size
+    left, top, right, bottom = 50, 20, w - 150, h - 30
+    draw.rectangle([left, top, right, bottom], outline=(0, 0, 0))
+    if records and keys:
+        steps = np.array([r["step"] for r in records], dtype=float)
+        colours = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127)]
+        vals = {k: np.log10(np.clip([r.get(k, np.nan) for r in records], 1e-6, None)) for k in keys}
+        lo = min(np.nanmin(v) for v in vals.values())
+        hi = max(np.nanmax(v) for v in vals.values())
+        hi = hi if hi > lo else lo + 1
+        sx = (right - left) / max(steps.max() - steps.min(), 1)
+        for i, k in enumerate(keys):
+            pts = [(left + (s - steps.min()) * sx, bottom - (v - lo) / (hi - lo) * (bottom - top))
+                   for s, v in zip(steps, vals[k]) if np.isfinite(v)]
+            colour = colours[i % len(colours)]
+            if len(pts) > 1:
+                draw.line(pts, fill=colour, width=2)
+            draw.text((right + 10, top + 16 * i), k, fill=colour)
+        draw.text((5, top), f"1e{hi:.1f}", fill=(0, 0, 0))
+        draw.text((5, bottom - 10), f"1e{lo:.1f}", fill=(0, 0, 0))
+        draw.text((left, bottom + 8), f"step {int(steps.min())}", fill=(0, 0, 0))
+        draw.text((right - 70, bottom + 8), f"step {int(steps.max())}", fill=(0, 0, 0))
+    with atomic_path(png_path) as tmp:
+        img.save(tmp, format="PNG")

@@ -1,0 +1,188 @@
+"""Stage 2: NeRFFaceEditing fine-tuning (paper Sec. 3.3) of a frozen base generator G.
+
+G~ starts as a copy of G (synthesis f~ and super-resolution copied, Psi_geo / Psi_app initialised from
+G's decoder as the authors' code does) and trains against G on random latents and FFHQ-like cameras:
+
+  L_Recon = 15 L1(I, I') + 15 LPIPS(I, I') + 1 CE(Theta(I), S') + 5 L1(d, d')
+  L_Sim   = 15 sum_i w_i sum_j L_h(H(I^_j * M_ij), H(I^_k * M_ik))
+
+I, d: G's image and depth; I', S', d': G~'s image, rendered semantic logits and depth with its own
+F_app; I^_j: G~'s render of sample j with the appearance of sample k (k = the first of each batch of
+B = 3), M_ij: the masks of label i that Psi_geo renders for I^_j; w_i the official part weights.
+L1 and LPIPS apply to the neural render and, as the supplement's high-resolution term, to the
+super-resolved image. Adam, beta = (0, 0.99), lr 0.002. The mapping network stays G's.
+
+Ablations (`--ablation`, the paper's baselines for the style-transfer comparison):
+  no-sim           L_Sim off;
+  whole-image-hist one histogram of the whole image instead of part-based ones;
+  parser-masks     L_Sim masks from Theta on the rendered images instead of Psi_geo's masks.
+(Style mixing needs no training: `nfe eval` measures it on the base generator.)
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..camera import PoseDistribution
+from ..checkpoint import load_model
+from ..disentangle import AppearanceStats
+from ..errors import NFEError
+from ..generator import TriPlaneGenerator
+from ..losses.histogram import part_histogram_loss
+from ..losses.lpips import LPIPS
+from ..parsing import FaceParser
+from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, save_checkpoint, start_run
+from .parser import load_parser
+
+ABLATIONS = ("no-sim", "whole-image-hist", "parser-masks")
+
+
+@dataclass
+class NFETrainConfig:
+    batch: int = 3
+    steps: int = 1500
+    lr: float = 2e-3
+    betas: tuple[float, float] = (0.0, 0.99)
+    truncation: float = 1.0
+    lambdas: dict = field(default_factory=lambda: {"l1": 15.0, "lpips": 15.0, "ce": 1.0, "depth": 5.0, "sim": 15.0})
+    lpips_size: int = 64
+    histogram_size: int = 64
+    reference: int = 0  # k: whose appearance the L_Sim renders take (the paper's k = 1, the first)
+    ablations: tuple[str, ...] = ()
+    seed: int = 0
+    checkpoint_every: int = 50
+
+
+def disentangled_copy(G: TriPlaneGenerator) -> TriPlaneGenerator:
+    """G~: G's structure with NeRFFaceEditing's decoders; synthesis, SR and mapping copied from G."""
+    if G.disentangled:
+        return copy.deepcopy(G)
+    cfg = dataclasses.replace(G.cfg, disentangled=True, name=f"{G.cfg.name}_nfe")
+    Gt = TriPlaneGenerator(cfg)
+    Gt.backbone.load_state_dict(G.backbone.state_dict())
+    Gt.superresolution.load_state_dict(G.superresolution.state_dict())
+    Gt.dataset_label_std.copy_(G.dataset_label_std)
+    Gt.decoder.init_from(G.decoder)
+    return Gt
+
+
+def _render(G: TriPlaneGenerator, normalised, stats: AppearanceStats, ws, cams, generator=None) -> dict[str, torch.Tensor]:
+    out = G.render_field(G.field(normalised, stats), cams[:, :16].reshape(-1, 4, 4), cams[:, 16:].reshape(-1, 3, 3),
+                         jitter=True, generator=generator)
+    out["image"] = G.superresolve(out["feature_image"], ws)
+    return out
+
+
+def _photo_terms(a: dict, b: dict, lpips: LPIPS, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """L1 and LPIPS between two renders, on the neural image and on the super-resolved image."""
+    l1 = (a["rgb_raw"] - b["rgb_raw"]).abs().mean() + (a["image"] - b["image"]).abs().mean()
+    down = (lambda x: F.interpolate(x, size=(size, size), mode="area") if x.shape[-1] > size else x)  # noqa: E731
+    lp = lpips(a["rgb_raw"], b["rgb_raw"]).mean() + lpips(down(a["image"]), down(b["image"])).mean()
+    return l1, lp
+
+
+def nfe_losses(G: TriPlaneGenerator, Gt: TriPlaneGenerator, parser: FaceParser, lpips: LPIPS, cfg: NFETrainConfig,
+               z: torch.Tensor, cond: torch.Tensor, cams: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_Recon + L_Sim for one batch (B samples). z (B, z_dim), cond/cams (B, 25)."""
+    lam = cfg.lambdas
+    with torch.no_grad():
+        ws = G.mapping(z, cond, cfg.truncation)
+        target = G(ws, cams)
+        target_labels = parser.logits(target["image"].clamp(-1, 1) * 0.5 + 0.5)
+        r = target["rgb_raw"].shape[-1]
+        target_labels = F.adaptive_avg_pool2d(target_labels, r).argmax(1)  # Theta(I) at the neural resolution
+    normalised, stats = Gt.normalised_planes(ws)
+    recon = _render(Gt, normalised, stats, ws, cams)
+    l1, lp = _photo_terms(recon, target, lpips, cfg.lpips_size)
+    terms = {
+        "l1": l1,
+        "lpips": lp,
+        "ce": F.cross_entropy(recon["logits"], target_labels),
+        "depth": (recon["depth"] - target["depth"]).abs().mean(),
+    }
+    if "no-sim" not in cfg.ablations and lam["sim"] > 0:
+        k = cfg.reference
+        others = [j for j in range(z.shape[0]) if j != k]
+        swapped = AppearanceStats(stats.mean[k : k + 1].expand(len(others), -1, -1), stats.std[k : k + 1].expand(len(others), -1, -1))
+        sim = _render(Gt, normalised[others], swapped, ws[others], cams[others])
+        order = [k, *others]
+        images = torch.cat([recon["image"][k : k + 1], sim["image"]])[torch.argsort(torch.tensor(order))] * 0.5 + 0.5
+        size = min(cfg.histogram_size, images.shape[-1])
+        images = F.interpolate(images, size=(size, size), mode="area")  # as HistoGAN, histograms of 64^2 images
+        if "parser-masks" in cfg.ablations:
+            with torch.no_grad():
+                labels = parser.labels(images.clamp(0, 1))
+        else:
+            logits = torch.cat([recon["logits"][k : k + 1], sim["logits"]])[torch.argsort(torch.tensor(order))]
+            labels = F.interpolate(logits.detach(), size=(size, size), mode="bilinear", align_corners=False).argmax(1)
+        if "whole-image-hist" in cfg.ablations:
+            terms["sim"] = part_histogram_loss(images, torch.zeros_like(labels), k, {"background": 1.0})
+        else:
+            terms["sim"] = part_histogram_loss(images, labels, k)
+    total = sum(lam[name] * value for name, value in terms.items())
+    return total, {name: float(value.detach()) for name, value in terms.items()}
+
+
+def load_base(path: str | os.PathLike) -> TriPlaneGenerator:
+    path = Path(path)
+    if path.suffix == ".pkl":
+        from ..eg3d_pickle import import_generator
+
+        G = import_generator(path)
+    else:
+        G, _ = load_model(path)
+    if G.disentangled:
+        raise NFEError(f"{path} is already a NeRFFaceEditing model; --base takes the plain EG3D-style generator")
+    return G
+
+
+def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.PathLike, device: str = "cpu",
+              max_minutes: float | None = None, resume: bool = True, log=print) -> dict:
+    """Train (or resume) stage 2; writes checkpoint.pt, log.jsonl, loss_curve.png and nfe.safetensors in out_dir."""
+    unknown = [a for a in cfg.ablations if a not in ABLATIONS]
+    if unknown:
+        raise NFEError(f"unknown ablation {', '.join(unknown)}; accepted: {', '.join(ABLATIONS)}")
+    rank, world, dev = init_distributed(device)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    G = load_base(base).to(dev).eval().requires_grad_(False)
+    Gt = disentangled_copy(G).to(dev).train()
+    Gt.backbone.mapping.requires_grad_(False)
+    lpips = LPIPS.pretrained().to(dev)
+    parser = load_parser()
+    parser.net.to(dev).requires_grad_(False)
+    model, opt, rng, step, progress = start_run(out_dir, "G~", Gt, lambda net, *a: nfe_losses(G, net, *a), cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
+    ckpt = out_dir / "checkpoint.pt"
+    deadline = Deadline(max_minutes)
+    poses = PoseDistribution()
+    t0 = time.time()
+    z_dim = G.cfg.mapping.z_dim
+    while step < cfg.steps and not deadline.expired():
+        for group in opt.param_groups:
+            group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
+        z = torch.from_numpy(rng.standard_normal((cfg.batch, z_dim))).float().to(dev)
+        cams = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
+        cond = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
+        loss, terms = model(parser, lpips, cfg, z, cond, cams)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        progress.update(step, all_reduce_mean(terms, world))
+        if rank == 0 and step % cfg.checkpoint_every == 0:
+            save_checkpoint(ckpt, step, {"G~": Gt}, {"G~": opt}, rng, {"config": asdict(cfg)})
+    if rank == 0:
+        finish_run(out_dir, step, {"G~": Gt}, {"G~": opt}, rng, asdict(cfg), "nfe.safetensors", Gt,
+                   f"nfe train nfe --base {Path(base).name}", "nfe")
+    return {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "model": str(out_dir / "nfe.safetensors")}

@@ -1,0 +1,111 @@
+"""Both training stages run, log, checkpoint and resume (a couple of steps on the tiny preset)."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from nfe_engine.checkpoint import load_model, save_model
+from nfe_engine.config import preset
+from nfe_engine.engine import Engine
+from nfe_engine.errors import NFEError
+from nfe_engine.generator import TriPlaneGenerator
+from nfe_engine.training.base import BaseTrainConfig, evaluate_base, train_base
+from nfe_engine.training.base_data import ViewSet, render_view_set
+from nfe_engine.training.loop import Progress, load_checkpoint, loss_curve_png, save_checkpoint
+from nfe_engine.training.nfe import NFETrainConfig, disentangled_copy, train_nfe
+
+
+def test_checkpoint_round_trip_restores_rng_and_optimiser(tmp_path):
+    net = torch.nn.Linear(3, 2)
+    opt = torch.optim.Adam(net.parameters())
+    net(torch.randn(4, 3)).sum().backward()
+    opt.step()
+    rng = np.random.default_rng(5)
+    save_checkpoint(tmp_path / "c.pt", 7, {"net": net}, {"net": opt}, rng, {"note": "x"})
+    expected = rng.random(3)
+    torch_expected = torch.rand(2)
+    net2 = torch.nn.Linear(3, 2)
+    opt2 = torch.optim.Adam(net2.parameters())
+    rng2 = np.random.default_rng(0)
+    torch.manual_seed(123)
+    step, extra = load_checkpoint(tmp_path / "c.pt", {"net": net2}, {"net": opt2}, rng2)
+    assert step == 7 and extra == {"note": "x"}
+    assert torch.equal(net.weight, net2.weight)
+    assert opt2.state_dict()["state"][0]["step"] == 1
+    np.testing.assert_array_equal(rng2.random(3), expected)
+    assert torch.equal(torch.rand(2), torch_expected)  # torch RNG restored to the saved state
+    torch.load(tmp_path / "c.pt", weights_only=True)  # loadable without executing code
+
+
+def test_progress_log_and_curve(tmp_path):
+    import io
+
+    stream = io.StringIO()
+    p = Progress(4, tmp_path / "log.jsonl", every=2, stream=stream)
+    for step in range(1, 5):
+        p.update(step, {"l1": 1.0 / step, "lpips": 0.5})
+    lines = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [2, 4]
+    assert lines[0]["l1"] == pytest.approx(0.75)
+    assert "ETA" in stream.getvalue()
+    loss_curve_png(tmp_path / "log.jsonl", tmp_path / "curve.png")
+    assert (tmp_path / "curve.png").stat().st_size > 1000
+
+
+@pytest.fixture(scope="module")
+def tiny_views(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("views")
+    render_view_set(ViewSet(1_000_000, 2, 2, 128, 40.0), cache, workers=1)
+    return cache
+
+
+def test_base_training_runs_resumes_and_saves(tmp_path, tiny_views):
+    cfg = BaseTrainConfig(heads=2, views=2, batch=2, steps=1, checkpoint_every=1)
+    r1 = train_base(cfg, tmp_path, tiny_views, log=lambda m: None)
+    assert r1["steps"] == 1
+    r2 = train_base(dataclasses.replace(cfg, steps=2), tmp_path, tiny_views, log=lambda m: None)
+    assert r2["steps"] == 2
+    steps = [json.loads(x)["step"] for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert steps == [1, 2]
+    assert (tmp_path / "loss_curve.png").exists()
+    G, meta = load_model(tmp_path / "base.safetensors")
+    assert not G.disentangled
+    assert float(G.backbone.mapping.w_avg.abs().sum()) > 0  # tracked as EG3D does, for truncation
+    data = render_view_set(ViewSet(1_000_000, 2, 2, 128, 40.0), tiny_views, workers=1)
+    figures = evaluate_base(G, data)
+    assert figures["views"] == 4 and 0 < figures["psnr"] < 60 and figures["depth_error"] >= 0
+
+
+def test_nfe_training_makes_a_model_with_labels(tmp_path):
+    torch.manual_seed(0)
+    G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False))
+    save_model(tmp_path / "base.safetensors", G)
+    cfg = NFETrainConfig(steps=1, checkpoint_every=1)
+    result = train_nfe(cfg, tmp_path / "base.safetensors", tmp_path / "run", log=lambda m: None)
+    assert result["steps"] == 1
+    engine = Engine.load(tmp_path / "run" / "nfe.safetensors")
+    face = engine.generate(seed=3)
+    out = engine.render(face, engine_camera(), size=32, outputs=("rgb", "labels"))
+    assert out["labels"].shape == (32, 32)
+    with pytest.raises(NFEError, match="ablation"):
+        train_nfe(NFETrainConfig(steps=1, ablations=("nonsense",)), tmp_path / "base.safetensors", tmp_path / "run2")
+    with pytest.raises(NFEError, match="already a NeRFFaceEditing model"):
+        train_nfe(cfg, tmp_path / "run" / "nfe.safetensors", tmp_path / "run3")
+
+
+def test_disentangled_copy_starts_from_the_base():
+    torch.manual_seed(0)
+    G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False)).eval()
+    Gt = disentangled_copy(G).eval()
+    ws = torch.randn(1, G.backbone.mapping.num_ws, G.cfg.mapping.w_dim)
+    assert torch.equal(G.synthesis(ws), Gt.synthesis(ws))
+    assert torch.equal(Gt.decoder.app_net[2].weight, G.decoder.net[2].weight[1:])
+
+
+def engine_camera():
+    from nfe_engine.camera import Camera
+
+    return Camera.orbit(20, 5)
