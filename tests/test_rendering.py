@@ -105,3 +105,17 @@ def test_fast_marching_equals_reference_renderer():
     assert ref[2].max() > 0.5  # the blobs are hit
     for a, b in zip(fast, ref):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_empty_rays_give_finite_depth_gradients():
+    """A ray whose weights are all zero has depth inf (clamped later, as EG3D) and no NaN gradient."""
+    from nfe_engine.rendering.ray_marcher import composite_depth
+
+    w = torch.zeros(1, 2, 5, 1)
+    w[0, 0] = 0.1
+    w.requires_grad_()
+    mids = torch.linspace(2, 3, 5).reshape(1, 1, 5, 1).expand(1, 2, 5, 1)
+    depth = composite_depth(w, mids)
+    assert depth[0, 0, 0].item() == pytest.approx(2.5) and depth[0, 1, 0].item() == float("inf")
+    depth.clamp(2, 3).sum().backward()
+    assert torch.isfinite(w.grad).all()

@@ -29,8 +29,11 @@ def interval_weights(densities: torch.Tensor, depths: torch.Tensor) -> tuple[tor
 
 def composite_depth(weights: torch.Tensor, depths_mid: torch.Tensor) -> torch.Tensor:
     """Weighted mean depth (N, R, 1); inf where the weights sum to 0. EG3D then clamps it to the range
-    of all depths sampled in the batch, which the renderer does once all ray chunks are done."""
-    return torch.nan_to_num(torch.sum(weights * depths_mid, dim=-2) / weights.sum(dim=2), float("inf"))
+    of all depths sampled in the batch, which the renderer does once all ray chunks are done. The division
+    is guarded so that empty rays give no NaN gradient (EG3D's 0/0 -> nan_to_num does in backward)."""
+    total = weights.sum(dim=2)
+    depth = torch.sum(weights * depths_mid, dim=-2) / total.clamp(min=torch.finfo(total.dtype).tiny)
+    return torch.where(total > 0, depth, torch.full_like(depth, float("inf")))
 
 
 def march(features: torch.Tensor, densities: torch.Tensor, depths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

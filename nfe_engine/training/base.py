@@ -32,7 +32,7 @@ from ..generator import TriPlaneGenerator
 from ..losses.lpips import LPIPS
 from ..synthetic.world import world_latent
 from .base_data import ViewSet, render_view_set
-from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, save_checkpoint, start_run
+from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, optimiser_step, save_checkpoint, start_run
 
 TRAIN_SET = ViewSet(first_seed=1_000_000, heads=2000, views=4, size=128, yaw_range=40.0)
 EVAL_SET = ViewSet(first_seed=900_000, heads=50, views=2, size=128, yaw_range=35.0)
@@ -122,6 +122,7 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
     ckpt = out_dir / "checkpoint.pt"
     deadline = Deadline(max_minutes)
+    skipped = 0  # steps with a non-finite loss or gradient
     n_views = cfg.heads * cfg.views
     t0 = time.time()
     raw_size = G.cfg.rendering.neural_rendering_resolution
@@ -133,11 +134,9 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
         t = {k: v.to(dev) for k, v in _targets(data, idx, raw_size).items()}
         cond = _conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
         loss, terms = model(t, lpips, cfg, cond)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        skipped += not optimiser_step(loss, opt)
         step += 1
-        progress.update(step, all_reduce_mean(terms, world))
+        progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
         if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
             save_checkpoint(ckpt, step, {"G": G}, {"G": opt}, rng, {"config": asdict(cfg)})
     if rank == 0:

@@ -79,6 +79,24 @@ class LossModule(nn.Module):
         return self.fn(self.net, *args)
 
 
+def optimiser_step(loss: torch.Tensor, opt: torch.optim.Optimizer) -> bool:
+    """Backward and step, unless the loss or a gradient is not finite (then the step is skipped, the
+    weights stay as they were, and False is returned so the caller can count it)."""
+    opt.zero_grad(set_to_none=True)
+    finite = torch.isfinite(loss.detach()).float()
+    if dist.is_initialized():  # every process skips together, or DDP's gradient all-reduce would wait forever
+        dist.all_reduce(finite, op=dist.ReduceOp.MIN)
+    if not finite:
+        return False
+    loss.backward()
+    grads = [p.grad for group in opt.param_groups for p in group["params"] if p.grad is not None]
+    if grads and not torch.isfinite(torch.stack([g.abs().sum() for g in grads]).sum()):
+        opt.zero_grad(set_to_none=True)
+        return False
+    opt.step()
+    return True
+
+
 def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, betas: tuple[float, float], seed: int, rank: int,
               world: int, resume: bool, total_steps: int, log) -> tuple[nn.Module, torch.optim.Optimizer, np.random.Generator, int, Progress]:
     """Optimiser over the trainable parameters, per-rank RNG, resume from out_dir/checkpoint.pt, progress.
@@ -178,7 +196,7 @@ def loss_curve_png(log_path: str | os.PathLike, png_path: str | os.PathLike, siz
 
     records = [json.loads(line) for line in Path(log_path).read_text().splitlines() if line.strip()]
     records = [r for r in records if "step" in r]
-    keys = [k for k in (records[0] if records else {}) if k not in ("step", "time")]
+    keys = [k for k in (records[0] if records else {}) if k not in ("step", "time", "skipped")]
     img = Image.new("RGB", size, "white")
     draw = ImageDraw.Draw(img)
     w, h = size

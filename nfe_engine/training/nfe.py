@@ -41,7 +41,7 @@ from ..generator import TriPlaneGenerator
 from ..losses.histogram import part_histogram_loss
 from ..losses.lpips import LPIPS
 from ..parsing import FaceParser
-from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, save_checkpoint, start_run
+from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, optimiser_step, save_checkpoint, start_run
 from .parser import load_parser
 
 ABLATIONS = ("no-sim", "whole-image-hist", "parser-masks")
@@ -165,6 +165,7 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
     model, opt, rng, step, progress = start_run(out_dir, "G~", Gt, lambda net, *a: nfe_losses(G, net, *a), cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
     ckpt = out_dir / "checkpoint.pt"
     deadline = Deadline(max_minutes)
+    skipped = 0  # steps with a non-finite loss or gradient
     poses = PoseDistribution()
     t0 = time.time()
     z_dim = G.cfg.mapping.z_dim
@@ -175,11 +176,9 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
         cams = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
         cond = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
         loss, terms = model(parser, lpips, cfg, z, cond, cams)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        skipped += not optimiser_step(loss, opt)
         step += 1
-        progress.update(step, all_reduce_mean(terms, world))
+        progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
         if rank == 0 and step % cfg.checkpoint_every == 0:
             save_checkpoint(ckpt, step, {"G~": Gt}, {"G~": opt}, rng, {"config": asdict(cfg)})
     if rank == 0:
