@@ -38,10 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="render a face file from a camera")
     _common(p)
     p.add_argument("face", help="face file (.nfe)")
-    p.add_argument("--yaw", type=float, default=0.0, help="degrees, camera toward the head's left")
-    p.add_argument("--pitch", type=float, default=0.0, help="degrees, camera above")
-    p.add_argument("--fov", type=float, default=None,
-                   help="true vertical field of view in degrees (default 13.37, FFHQ focal 4.2647; EG3D scripts' --fov-deg 18.837 is the same camera)")
+    _camera_args(p)
     p.add_argument("--size", type=int, default=None, help="output size in pixels (default: the model's)")
     p.add_argument("--out", required=True, help="RGB image (.png)")
     p.add_argument("--raw", help="also write the low-resolution neural render (.png)")
@@ -49,6 +46,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", help="also write depth (.exr)")
     p.add_argument("--appearance", help="render with this face file's appearance (the CAM)")
     p.add_argument("--no-jitter", action="store_true", help="no random ray jitter")
+
+    p = sub.add_parser("edit", help="edit a face's geometry to match a painted label mask seen from a camera")
+    _common(p)
+    p.add_argument("face", help="face file (.nfe)")
+    p.add_argument("--mask", required=True, help="target label mask in palette colours (PNG, any size)")
+    p.add_argument("--roi", help="region of interest (white = may change); default: the changed labels, dilated")
+    _camera_args(p)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--out", required=True, help="edited face file (.nfe)")
+
+    p = sub.add_parser("style", help="give a face another face's appearance (its geometry stays exactly)")
+    _common(p)
+    p.add_argument("face", help="geometry: face file (.nfe)")
+    p.add_argument("--appearance", required=True, help="appearance donor: face file (.nfe)")
+    p.add_argument("--mix", type=float, default=1.0, help="0 = own look, 1 = the donor's; in between interpolates")
+    p.add_argument("--out", required=True, help="face file to write (.nfe)")
 
     p = sub.add_parser("convert", help="import an EG3D / NeRFFaceEditing network pickle safely")
     _common(p)
@@ -121,24 +134,79 @@ def _cmd_generate(args) -> dict:
     return {"outputs": {"face": str(args.out)}, "model_id": engine.model_id, "seed": args.seed, "truncation": args.truncation}
 
 
-def _cmd_render(args) -> dict:
-    from .camera import Camera, focal_from_fov, FFHQ_FOCAL
-    from .engine import Engine
+def _load_faces(engine, *paths):
+    """Face files (None stays None), checked against the engine's latent shape."""
     from .face import Face
+
+    faces = []
+    for path in paths:
+        f = Face.load(path) if path else None
+        if f is not None and tuple(f.ws.shape[1:]) != (engine.cfg.num_ws, engine.cfg.mapping.w_dim):
+            raise NFEError(f"{path}: face latent has shape {tuple(f.ws.shape)}, but model {engine.model_id} expects "
+                           f"(1, {engine.cfg.num_ws}, {engine.cfg.mapping.w_dim}); use the model it was made with ({f.model_id})")
+        faces.append(f)
+    return faces
+
+
+def _camera(args):
+    from .camera import FFHQ_FOCAL, Camera, focal_from_fov
+
+    return Camera.orbit(args.yaw, args.pitch, focal=focal_from_fov(args.fov) if args.fov else FFHQ_FOCAL)
+
+
+def _camera_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--yaw", type=float, default=0.0, help="degrees, camera toward the head's left")
+    p.add_argument("--pitch", type=float, default=0.0, help="degrees, camera above")
+    p.add_argument("--fov", type=float, default=None,
+                   help="true vertical field of view in degrees (default 13.37, FFHQ focal 4.2647; EG3D scripts' --fov-deg 18.837 is the same camera)")
+
+
+def _cmd_edit(args) -> dict:
+    import numpy as np
+
+    from .engine import Engine
+    from .image_io import read_image, read_label_mask
+
+    if Path(args.out).suffix != ".nfe":
+        raise NFEError(f"{args.out}: the edited face is written as a .nfe face file")
+    engine = Engine.load(args.model, args.device)
+    (face,) = _load_faces(engine, args.face)
+    target = read_label_mask(args.mask)
+    roi = None
+    if args.roi:
+        pixels = read_image(args.roi)
+        roi = (pixels if pixels.ndim == 2 else pixels[..., :3].max(axis=-1)) > 0.5
+    edited = engine.edit(face, _camera(args), target, roi, steps=args.steps,
+                         progress=lambda s, n, losses: print(f"edit {s}/{n} " + " ".join(f"{k} {v:.4f}" for k, v in losses.items()),
+                                                             file=sys.stderr) if s % 10 == 0 or s == n else None)
+    edited.save(args.out)
+    return {"outputs": {"face": str(args.out)}, "edit": edited.history[-1], "mask_pixels": int(np.prod(target.shape))}
+
+
+def _cmd_style(args) -> dict:
+    from .engine import Engine
+
+    if Path(args.out).suffix != ".nfe":
+        raise NFEError(f"{args.out}: the result is written as a .nfe face file")
+    if not 0.0 <= args.mix <= 1.0:
+        raise NFEError(f"--mix must be between 0 (the face's own look) and 1 (the donor's), got {args.mix}")
+    engine = Engine.load(args.model, args.device)
+    face, donor = _load_faces(engine, args.face, args.appearance)
+    styled = engine.style(face, donor, args.mix)
+    styled.save(args.out)
+    return {"outputs": {"face": str(args.out)}, "mix": args.mix}
+
+
+def _cmd_render(args) -> dict:
+    from .engine import Engine
     from .image_io import colourise_labels, write_exr, write_png
 
     for path, suffix in ((args.out, ".png"), (args.raw, ".png"), (args.labels, ".png"), (args.depth, ".exr")):
         if path and Path(path).suffix.lower() != suffix:
             raise NFEError(f"{path}: expected a {suffix} file name")
     engine = Engine.load(args.model, args.device)
-    face = Face.load(args.face)
-    appearance = Face.load(args.appearance) if args.appearance else None
-    for f in (face, appearance):
-        if f is not None and tuple(f.ws.shape[1:]) != (engine.cfg.num_ws, engine.cfg.mapping.w_dim):
-            raise NFEError(f"face latent has shape {tuple(f.ws.shape)}, but model {engine.model_id} expects "
-                           f"(1, {engine.cfg.num_ws}, {engine.cfg.mapping.w_dim}); render it with the model it was made with ({f.model_id})")
-    focal = focal_from_fov(args.fov) if args.fov else FFHQ_FOCAL
-    camera = Camera.orbit(args.yaw, args.pitch, focal=focal)
+    face, appearance = _load_faces(engine, args.face, args.appearance)
+    camera = _camera(args)
     outputs = ["rgb"] + (["rgb_raw"] if args.raw else []) + (["labels"] if args.labels else []) + (["depth"] if args.depth else [])
     result = engine.render(face, camera, size=args.size, outputs=outputs, appearance=appearance, jitter=not args.no_jitter, seed=args.seed)
     write_png(args.out, result["rgb"])
@@ -310,7 +378,7 @@ def _cmd_bench(args) -> dict:
     return bench_render(args.preset, repeats=args.repeats, device=args.device, reference=not args.no_reference)
 
 
-COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "convert": _cmd_convert, "synth": _cmd_synth,
+COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "edit": _cmd_edit, "style": _cmd_style, "convert": _cmd_convert, "synth": _cmd_synth,
             "segment": _cmd_segment, "train": _cmd_train, "eval": _cmd_eval, "weights": _cmd_weights,
             "bench": _cmd_bench}
 

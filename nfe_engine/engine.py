@@ -65,6 +65,7 @@ class Engine:
         self.source = source
         self._planes: collections.OrderedDict[bytes, tuple[torch.Tensor, AppearanceStats]] = collections.OrderedDict()
         self.synthesis_runs = 0  # how often the synthesis network ran (the cache keeps this low)
+        self._lpips = None
 
     # ----------------------------------------------------------------------------------------------
     @classmethod
@@ -201,6 +202,33 @@ class Engine:
                 if name in outputs:
                     result[name] = _resize(out[name], size)[0, 0].cpu().numpy()
         return result
+
+
+    # ----------------------------------------------------------------------------------------------
+    def lpips(self):
+        """LPIPS-VGG on this engine's device (loaded once; `nfe weights fetch` provides the weights)."""
+        if self._lpips is None:
+            from .losses.lpips import LPIPS
+
+            self._lpips = LPIPS.pretrained().to(self.device)
+        return self._lpips
+
+    def style(self, geometry: Face, appearance: Face, mix: float = 1.0) -> Face:
+        """`geometry`'s face with `appearance`'s F_app (the CAM); `mix` in [0, 1] interpolates the statistics
+        from the face's own (0) to the donor's (1). The W+ latent, hence the geometry, is kept exactly."""
+        stats = geometry.appearance.lerp(appearance.appearance, float(mix))
+        op = {"op": "style", "appearance_seed": appearance.seed, "mix": float(mix)}
+        return Face(geometry.ws.clone(), stats, geometry.model_id, geometry.seed, geometry.truncation, [*geometry.history, op])
+
+    def edit(self, face: Face, camera: Camera, target: np.ndarray, roi: np.ndarray | None = None, steps: int = 100,
+             progress=None, cancel=None, **options) -> Face:
+        """Mask-guided edit (see `editing.py`): a new face whose label mask at `camera` is `target`
+        ((H, W) uint8 labels, any size); `roi` (H, W) bool limits the change (default: where the labels
+        change, dilated). `progress(step, total, losses)` is called after each step; `cancel()` returning
+        True stops between steps with `editing.Cancelled` and leaves `face` as it was."""
+        from .editing import EditConfig, edit_face
+
+        return edit_face(self, face, camera, target, roi, EditConfig(steps=steps, **options), progress, cancel)
 
 
 def _resize(x: torch.Tensor, size: int) -> torch.Tensor:

@@ -1,0 +1,117 @@
+"""Mask-guided geometry editing (paper Sec. 3.4): optimise an offset dw+ of a face's W+ latent so that
+the semantic mask Psi_geo renders at one camera becomes the target mask, while the image outside the
+region of interest stays as it was.
+
+  L = ce * CE(rendered logits, target labels)                       (all pixels)
+    + lpips * LPIPS(I ⊙ (1 - r), I0 ⊙ (1 - r)) + mse * MSE(I ⊙ (1 - r), I0 ⊙ (1 - r))
+
+I0 is the face's render before the edit, r the region of interest: the pixels whose label changes,
+dilated by `dilate` pixels, unless given. The appearance statistics F_app stay the face's own (frozen):
+the edit changes geometry only. Adam on dw+, `steps` steps; progress callback and cancellation
+between steps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .camera import Camera
+from .errors import NFEError
+from .face import Face
+from .labels import LABEL_NAMES, NUM_LABELS
+
+
+class Cancelled(NFEError):
+    """The operation was cancelled between steps; nothing was changed."""
+
+
+@dataclass
+class EditConfig:
+    steps: int = 100
+    lr: float = 0.01
+    ce: float = 1.0
+    lpips: float = 1.0
+    mse: float = 10.0
+    dilate: int = 3  # pixels the label change is grown by to make the region of interest
+    size: int | None = None  # image size the losses are taken at (default: the model's output)
+
+
+def _dilate(mask: torch.Tensor, pixels: int) -> torch.Tensor:
+    """mask (H, W) bool -> grown by `pixels` (square structuring element)."""
+    if pixels <= 0:
+        return mask
+    k = 2 * pixels + 1
+    return F.max_pool2d(mask[None, None].float(), k, stride=1, padding=pixels)[0, 0] > 0
+
+
+def resize_labels(labels: np.ndarray, size: int) -> np.ndarray:
+    """(H, W) labels of any size -> (size, size), nearest neighbour (labels are never blended)."""
+    if labels.ndim != 2:
+        raise NFEError(f"a label mask must be a single-channel (H, W) image, got shape {labels.shape}")
+    if labels.shape == (size, size):
+        return labels
+    t = torch.from_numpy(labels.astype(np.int64))[None, None].float()
+    return F.interpolate(t, size=(size, size), mode="nearest")[0, 0].to(torch.uint8).numpy()
+
+
+def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.ndarray | None = None, cfg: EditConfig | None = None,
+              progress: Callable[[int, int, dict], None] | None = None, cancel: Callable[[], bool] | None = None) -> Face:
+    """A new Face whose Psi_geo mask at `camera` is `target` (H, W) uint8 labels; `roi` (H, W) bool optional."""
+    cfg = cfg or EditConfig()
+    g = engine.generator
+    if not g.disentangled:
+        raise NFEError(f"model {engine.model_id} has no geometry decoder, so its faces cannot be edited by masks")
+    if target.dtype != np.uint8 or target.max(initial=0) >= NUM_LABELS:
+        raise NFEError(f"target mask labels must be 0..{NUM_LABELS - 1} (uint8); got values up to {int(target.max())}")
+    size = cfg.size or engine.cfg.image_resolution
+    target = resize_labels(target, size)
+    before = engine.render(face, camera, size, ("rgb", "labels"), jitter=False)
+    if roi is None:
+        roi_t = _dilate(torch.from_numpy(target != before["labels"]), cfg.dilate)
+    else:
+        roi_t = torch.from_numpy(resize_labels(roi.astype(np.uint8), size) > 0)
+    if not roi_t.any():
+        raise NFEError("the target mask equals the face's current mask at this camera: nothing to edit")
+    dev = engine.device
+    keep = (~roi_t).float().to(dev)[None, None]
+    target_t = torch.from_numpy(target.astype(np.int64)).to(dev)[None]
+    image0 = torch.from_numpy(before["rgb"]).permute(2, 0, 1)[None].to(dev) * 2 - 1
+    stats = face.appearance.to(dev)
+    ws0 = face.ws.to(dev)
+    delta = torch.zeros_like(ws0, requires_grad=True)
+    opt = torch.optim.Adam([delta], lr=cfg.lr)
+    cam2world = torch.from_numpy(camera.cam2world).to(dev)[None]
+    intrinsics = torch.from_numpy(camera.intrinsics).to(dev)[None]
+    lpips = engine.lpips()
+    gen = torch.Generator(device=dev).manual_seed(0)
+    for step in range(1, cfg.steps + 1):
+        if cancel is not None and cancel():
+            raise Cancelled("edit cancelled; the face is unchanged")
+        ws = ws0 + delta
+        normalised, _ = g.normalised_planes(ws)
+        out = g.render_field(g.field(normalised, stats), cam2world, intrinsics, jitter=False, generator=gen)
+        logits = F.interpolate(out["logits"], size=(size, size), mode="bilinear", align_corners=False)
+        image = g.superresolve(out["feature_image"], ws)
+        if image.shape[-1] != size:
+            image = F.interpolate(image, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+        terms = {
+            "ce": F.cross_entropy(logits, target_t),
+            "mse": ((image - image0) * keep).square().mean(),
+            "lpips": lpips(image * keep, image0 * keep).mean(),
+        }
+        loss = cfg.ce * terms["ce"] + cfg.mse * terms["mse"] + cfg.lpips * terms["lpips"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if progress is not None:
+            progress(step, cfg.steps, {k: float(v.detach()) for k, v in terms.items()})
+    changed = sorted({LABEL_NAMES[i] for i in np.unique(np.concatenate([target[roi_t.numpy()], before["labels"][roi_t.numpy()]]))})
+    op = {"op": "edit", "camera": camera.label().round(6).tolist(), "steps": cfg.steps, "roi_pixels": int(roi_t.sum()),
+          "labels": changed}
+    return Face(ws0.detach().cpu() + delta.detach().cpu(), face.appearance, face.model_id, face.seed, face.truncation,
+                [*face.history, op])

@@ -1,0 +1,93 @@
+"""Mask-guided editing and style transfer on the tiny preset (untrained weights: behaviour, not quality)."""
+
+import numpy as np
+import pytest
+
+from nfe_engine.camera import Camera
+from nfe_engine.cli import main
+from nfe_engine.editing import Cancelled, resize_labels
+from nfe_engine.errors import NFEError
+from nfe_engine.face import Face
+from nfe_engine.image_io import colourise_labels, write_png
+from nfe_engine.labels import label_index
+
+CAM = Camera.orbit(20, 5)
+
+
+def _target(engine, face, camera=CAM):
+    labels = engine.render(face, camera, 64, ("labels",), jitter=False)["labels"]
+    target = labels.copy()
+    target[8:24, 16:48] = label_index("hair")
+    target[40:52, 24:40] = label_index("lip")
+    return labels, target
+
+
+def test_style_keeps_geometry_exactly_and_mix_interpolates(tiny_engine):
+    a, b = tiny_engine.generate(seed=1), tiny_engine.generate(seed=2)
+    styled = tiny_engine.style(a, b)
+    outs = ("rgb", "labels", "depth", "opacity")
+    ra = tiny_engine.render(a, CAM, 64, outs, jitter=False)
+    rs = tiny_engine.render(styled, CAM, 64, outs, jitter=False)
+    for name in ("labels", "depth", "opacity"):
+        np.testing.assert_array_equal(ra[name], rs[name])
+    assert np.abs(ra["rgb"] - rs["rgb"]).max() > 1e-3
+    own = tiny_engine.style(a, b, mix=0.0)
+    np.testing.assert_array_equal(tiny_engine.render(own, CAM, 64, ("rgb",), jitter=False)["rgb"], ra["rgb"])
+    assert styled.history[-1] == {"op": "style", "appearance_seed": 2, "mix": 1.0}
+
+
+def test_edit_moves_the_mask_toward_the_target_and_records_history(tiny_engine):
+    face = tiny_engine.generate(seed=3)
+    before, target = _target(tiny_engine, face)
+    losses = []
+    edited = tiny_engine.edit(face, CAM, target, steps=4, size=64, lr=0.05, progress=lambda s, n, l: losses.append(l["ce"]))
+    assert len(losses) == 4 and losses[-1] < losses[0]
+    assert edited.history[-1]["op"] == "edit" and edited.history[-1]["steps"] == 4
+    assert "hair" in edited.history[-1]["labels"]
+    assert edited.appearance.mean.equal(face.appearance.mean) and edited.appearance.std.equal(face.appearance.std)
+    assert not edited.ws.equal(face.ws)
+    again = tiny_engine.edit(edited, CAM, target, steps=1, size=64)  # edits stack up in the history
+    assert [h["op"] for h in again.history] == ["generate", "edit", "edit"]
+
+
+def test_edit_cancel_and_bad_masks(tiny_engine):
+    face = tiny_engine.generate(seed=4)
+    ws = face.ws.clone()
+    before, target = _target(tiny_engine, face)
+    with pytest.raises(Cancelled):
+        tiny_engine.edit(face, CAM, target, steps=5, size=64, cancel=lambda: True)
+    assert face.ws.equal(ws)
+    with pytest.raises(NFEError, match="nothing to edit"):
+        tiny_engine.edit(face, CAM, before, steps=1, size=64)
+    with pytest.raises(NFEError, match="0..14"):
+        tiny_engine.edit(face, CAM, np.full((64, 64), 20, np.uint8), steps=1, size=64)
+    with pytest.raises(NFEError, match="single-channel"):
+        resize_labels(np.zeros((4, 4, 3), np.uint8), 8)
+
+
+def test_resize_labels_is_nearest():
+    labels = np.zeros((4, 4), np.uint8)
+    labels[:2] = 3
+    out = resize_labels(labels, 8)
+    assert set(np.unique(out)) == {0, 3} and (out[:4] == 3).all() and (out[4:] == 0).all()
+
+
+def test_cli_edit_and_style(tmp_path, tiny_engine):
+    assert main(["generate", "--model", "init:tiny", "--seed", "5", "--out", str(tmp_path / "a.nfe")]) == 0
+    assert main(["generate", "--model", "init:tiny", "--seed", "6", "--out", str(tmp_path / "b.nfe")]) == 0
+    face = Face.load(tmp_path / "a.nfe")
+    _, target = _target(tiny_engine, face, Camera.orbit(10, 0))
+    big = np.repeat(np.repeat(target, 3, axis=0), 3, axis=1)  # another size: resized with nearest
+    write_png(tmp_path / "mask.png", colourise_labels(big))
+    assert main(["edit", str(tmp_path / "a.nfe"), "--model", "init:tiny", "--mask", str(tmp_path / "mask.png"), "--yaw", "10",
+                 "--steps", "2", "--out", str(tmp_path / "edited.nfe")]) == 0
+    assert Face.load(tmp_path / "edited.nfe").history[-1]["op"] == "edit"
+    assert main(["style", str(tmp_path / "a.nfe"), "--model", "init:tiny", "--appearance", str(tmp_path / "b.nfe"), "--mix", "0.5",
+                 "--out", str(tmp_path / "s.nfe")]) == 0
+    assert Face.load(tmp_path / "s.nfe").history[-1]["mix"] == 0.5
+    assert main(["style", str(tmp_path / "a.nfe"), "--model", "init:tiny", "--appearance", str(tmp_path / "b.nfe"), "--mix", "2",
+                 "--out", str(tmp_path / "s2.nfe")]) == 2
+    write_png(tmp_path / "bad.png", np.full((8, 8, 3), 0.5, np.float32))
+    assert main(["edit", str(tmp_path / "a.nfe"), "--model", "init:tiny", "--mask", str(tmp_path / "bad.png"),
+                 "--out", str(tmp_path / "e2.nfe")]) == 2
+    assert not (tmp_path / "e2.nfe").exists()
