@@ -63,6 +63,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mix", type=float, default=1.0, help="0 = own look, 1 = the donor's; in between interpolates")
     p.add_argument("--out", required=True, help="face file to write (.nfe)")
 
+    p = sub.add_parser("mesh", help="extract a face's head as a mesh with UVs, baked texture and part labels")
+    _common(p)
+    p.add_argument("face", help="face file (.nfe)")
+    p.add_argument("--out", required=True, help="mesh file: .glb (texture embedded), .obj (+ .mtl, .png) or .ply (vertex colours)")
+    p.add_argument("--resolution", type=int, default=256, help="density grid per side")
+    p.add_argument("--texture-size", type=int, default=2048, help="texture size in pixels (0: no UVs, vertex colours only)")
+    p.add_argument("--level", type=float, default=None, help="raw density of the surface (default: read off the face's renders; EG3D's models: 10)")
+    p.add_argument("--max-faces", type=int, default=None, help="decimate the untextured mesh to this many faces")
+    p.add_argument("--uv-faces", type=int, default=20000, help="faces of the textured mesh (decimated before unwrapping)")
+    p.add_argument("--scale", type=float, default=1.0, help="multiply vertex positions (world units: the head is about 0.5 tall)")
+
     p = sub.add_parser("convert", help="import an EG3D / NeRFFaceEditing network pickle safely")
     _common(p)
     p.add_argument("pickle", help="network pickle (.pkl), e.g. ffhq512-128.pkl")
@@ -195,6 +206,19 @@ def _cmd_style(args) -> dict:
     styled = engine.style(face, donor, args.mix)
     styled.save(args.out)
     return {"outputs": {"face": str(args.out)}, "mix": args.mix}
+
+
+def _cmd_mesh(args) -> dict:
+    from .engine import Engine
+    from .mesh.export import FORMATS, export
+
+    if Path(args.out).suffix.lower() not in FORMATS:
+        raise NFEError(f"{args.out}: mesh files are {', '.join(FORMATS)}")
+    engine = Engine.load(args.model, args.device)
+    (face,) = _load_faces(engine, args.face)
+    mesh = engine.mesh(face, args.resolution, args.texture_size, progress=lambda stage: print(f"mesh: {stage}", file=sys.stderr),
+                       level=args.level, max_faces=args.max_faces, uv_faces=args.uv_faces, scale=args.scale)
+    return {"outputs": export(mesh, args.out), "mesh": mesh.stats}
 
 
 def _cmd_render(args) -> dict:
@@ -378,7 +402,7 @@ def _cmd_bench(args) -> dict:
     return bench_render(args.preset, repeats=args.repeats, device=args.device, reference=not args.no_reference)
 
 
-COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "edit": _cmd_edit, "style": _cmd_style, "convert": _cmd_convert, "synth": _cmd_synth,
+COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "edit": _cmd_edit, "style": _cmd_style, "mesh": _cmd_mesh, "convert": _cmd_convert, "synth": _cmd_synth,
             "segment": _cmd_segment, "train": _cmd_train, "eval": _cmd_eval, "weights": _cmd_weights,
             "bench": _cmd_bench}
 

@@ -220,6 +220,13 @@ class Engine:
         op = {"op": "style", "appearance_seed": appearance.seed, "mix": float(mix)}
         return Face(geometry.ws.clone(), stats, geometry.model_id, geometry.seed, geometry.truncation, [*geometry.history, op])
 
+    def mesh(self, face: Face, resolution: int = 256, texture_size: int = 2048, progress=None, **options):
+        """The face's head as a `mesh.extract.HeadMesh` (vertices, faces, normals, UVs, baked texture,
+        label texture, per-vertex colours and labels); options as `mesh.extract.MeshConfig`."""
+        from .mesh.extract import MeshConfig, build_mesh
+
+        return build_mesh(self, face, MeshConfig(resolution=resolution, texture_size=texture_size, **options), progress)
+
     def edit(self, face: Face, camera: Camera, target: np.ndarray, roi: np.ndarray | None = None, steps: int = 100,
              progress=None, cancel=None, **options) -> Face:
         """Mask-guided edit (see `editing.py`): a new face whose label mask at `camera` is `target`

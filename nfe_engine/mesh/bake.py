@@ -1,0 +1,75 @@
+"""Textures in UV space: every texel centre inside a UV triangle gets the surface point it maps to
+(barycentric interpolation), where the field is queried (colour from the appearance decoder, labels
+from the geometry decoder); empty texels near charts are filled by dilation so seams show no black."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, size: int, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """-> texel rows, cols (K,) of covered texels, their face index (K,) and barycentrics (K, 3).
+    Texture row 0 is the top (v = 1)."""
+    uv = torch.from_numpy(uvs).double()
+    tri = uv[torch.from_numpy(faces)] * size - 0.5  # (F, 3, 2) in texel-centre coordinates (x = u, y = v)
+    rows, cols, fids, bary = [], [], [], []
+    lo = tri.amin(1).floor().clamp(0, size - 1).long()
+    hi = tri.amax(1).ceil().clamp(0, size - 1).long()
+    extent = (hi - lo + 1)
+    for start in range(0, len(faces), chunk):
+        sl = slice(start, min(start + chunk, len(faces)))
+        ex = extent[sl]
+        wmax, hmax = int(ex[:, 0].max()), int(ex[:, 1].max())
+        gx = lo[sl, 0, None, None] + torch.arange(wmax)[None, None, :]
+        gy = lo[sl, 1, None, None] + torch.arange(hmax)[None, :, None]
+        px = gx.expand(-1, hmax, wmax).double()
+        py = gy.expand(-1, hmax, wmax).double()
+        a, b, c = tri[sl, 0], tri[sl, 1], tri[sl, 2]
+        det = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+        det = torch.where(det.abs() < 1e-12, torch.full_like(det, 1e-12), det)[:, None, None]
+        l0 = ((b[:, 1] - c[:, 1])[:, None, None] * (px - c[:, 0, None, None]) + (c[:, 0] - b[:, 0])[:, None, None] * (py - c[:, 1, None, None])) / det
+        l1 = ((c[:, 1] - a[:, 1])[:, None, None] * (px - c[:, 0, None, None]) + (a[:, 0] - c[:, 0])[:, None, None] * (py - c[:, 1, None, None])) / det
+        l2 = 1 - l0 - l1
+        inside = (l0 >= -1e-9) & (l1 >= -1e-9) & (l2 >= -1e-9)
+        inside &= (px <= hi[sl, 0, None, None]) & (py <= hi[sl, 1, None, None])
+        f, y, x = torch.nonzero(inside, as_tuple=True)
+        rows.append(size - 1 - gy[f, y, 0])
+        cols.append(gx[f, 0, x])
+        fids.append(f + start)
+        bary.append(torch.stack([l0[f, y, x], l1[f, y, x], l2[f, y, x]], -1))
+    rows, cols, fids, bary = (torch.cat(t) for t in (rows, cols, fids, bary))
+    # a texel on a shared edge belongs to one face only
+    key = rows * size + cols
+    order = torch.argsort(key, stable=True)
+    keep = torch.ones_like(key, dtype=torch.bool)
+    keep[1:] = key[order][1:] != key[order][:-1]
+    sel = order[keep]
+    return rows[sel].numpy(), cols[sel].numpy(), fids[sel].numpy(), bary[sel].float().numpy()
+
+
+def dilate(texture: np.ndarray, covered: np.ndarray, pixels: int = 8) -> np.ndarray:
+    """Grow each chart's colours into empty texels for `pixels` steps (mean of covered neighbours)."""
+    t = torch.from_numpy(texture.astype(np.float32)).permute(2, 0, 1)[None]
+    m = torch.from_numpy(covered.astype(np.float32))[None, None]
+    kernel = torch.ones(1, 1, 3, 3)
+    for _ in range(pixels):
+        total = F.conv2d(t * m, kernel.expand(t.shape[1], 1, 3, 3), padding=1, groups=t.shape[1])
+        count = F.conv2d(m, kernel, padding=1)
+        grow = (count > 0) & (m == 0)
+        t = torch.where(grow, total / count.clamp(min=1), t)
+        m = torch.where(grow, torch.ones_like(m), m)
+    return t[0].permute(1, 2, 0).numpy()
+
+
+def dilate_labels(labels: np.ndarray, covered: np.ndarray, pixels: int = 8) -> np.ndarray:
+    """The same for a label texture: empty texels take a covered neighbour's label (no blending)."""
+    lab = torch.from_numpy(labels.astype(np.int64))[None, None].float()
+    m = torch.from_numpy(covered)[None, None]
+    for _ in range(pixels):
+        grown = F.max_pool2d(torch.where(m, lab + 1, torch.zeros_like(lab)), 3, stride=1, padding=1)
+        new = (~m) & (grown > 0)
+        lab = torch.where(new, grown - 1, lab)
+        m = m | new
+    return lab[0, 0].to(torch.uint8).numpy()

@@ -1,0 +1,86 @@
+"""Writing a HeadMesh: GLB with the texture embedded, OBJ + MTL + PNG, PLY with vertex colours.
+
+Every file is written atomically. Textures are PNGs written by OpenImageIO (`image_io`); the GLB
+embeds the same PNG bytes. Per-vertex labels travel as a custom vertex attribute `_LABEL` (GLB),
+a `label` property (PLY) and a `<name>_labels.png` label texture beside OBJ/GLB files.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from ..errors import NFEError
+from ..image_io import atomic_path, colourise_labels, write_png
+from .extract import HeadMesh
+
+FORMATS = (".glb", ".obj", ".ply")
+
+
+def _png_bytes(image: np.ndarray) -> bytes:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "t.png"
+        write_png(path, image)
+        return path.read_bytes()
+
+
+def _textured(mesh: HeadMesh, image_bytes: bytes | None) -> trimesh.Trimesh:
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_normals=mesh.normals, process=False)
+    if mesh.uvs is not None and image_bytes is not None:
+        import io
+
+        from PIL import Image
+
+        image = Image.open(io.BytesIO(image_bytes))
+        material = trimesh.visual.material.PBRMaterial(name="face", baseColorTexture=image, metallicFactor=0.0, roughnessFactor=0.6)
+        tm.visual = trimesh.visual.TextureVisuals(uv=mesh.uvs, material=material)
+    else:
+        tm.visual.vertex_colors = np.concatenate([np.round(mesh.vertex_colours * 255), np.full((len(mesh.vertices), 1), 255)], 1).astype(np.uint8)
+    return tm
+
+
+def export(mesh: HeadMesh, path: str | os.PathLike) -> list[str]:
+    """Write `path` (.glb, .obj or .ply) and its companions; returns every path written."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in FORMATS:
+        raise NFEError(f"{path}: mesh files are {', '.join(FORMATS)}")
+    if not path.parent.exists():
+        raise NFEError(f"cannot write {path}: folder {path.parent} does not exist")
+    written = []
+    if suffix == ".ply":
+        tm = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_normals=mesh.normals, process=False)
+        tm.visual.vertex_colors = np.concatenate([np.round(mesh.vertex_colours * 255), np.full((len(mesh.vertices), 1), 255)], 1).astype(np.uint8)
+        tm.vertex_attributes["label"] = mesh.vertex_labels.astype(np.uint8)
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(tm.export(file_type="ply", include_attributes=True))
+        return [str(path)]
+    texture_bytes = _png_bytes(mesh.texture) if mesh.texture is not None else None
+    if mesh.label_texture is not None:
+        label_path = path.with_name(path.stem + "_labels.png")
+        write_png(label_path, colourise_labels(mesh.label_texture))
+        written.append(str(label_path))
+    tm = _textured(mesh, texture_bytes)
+    if suffix == ".glb":
+        tm.vertex_attributes["_LABEL"] = mesh.vertex_labels.astype(np.float32)
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(tm.export(file_type="glb", include_normals=True))
+        return [str(path), *written]
+    # OBJ + MTL + PNG: trimesh names the companions; write them all through atomic paths
+    files = trimesh.exchange.obj.export_obj(tm, include_normals=True, include_texture=True, return_texture=True,
+                                            mtl_name=path.stem + ".mtl")
+    text, extras = files if isinstance(files, tuple) else (files, {})
+    for name, data in extras.items():
+        target = path.with_name(name)
+        if target.suffix.lower() == ".png" and texture_bytes is not None:
+            data = texture_bytes  # the texture as OpenImageIO wrote it
+        with atomic_path(target) as tmp:
+            tmp.write_bytes(data)
+        written.append(str(target))
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return [str(path), *written]

@@ -1,0 +1,152 @@
+"""`Engine.mesh`: a face's head as a textured, labelled triangle mesh.
+
+Steps: the raw density of the geometry decoder on a grid over the box (coarse to fine, `grid.py`),
+EG3D's border trim, marching cubes at `level` (EG3D's 10), cleanup (small components dropped), a copy
+decimated to `uv_faces` for xatlas (in a child process, `uv.py`), the texture baked at the surface
+points the texels map to (colour from the appearance decoder with the face's F_app, seams dilated,
+`bake.py`), per-vertex colours and labels from the same decoders. Vertices are in world units (y up,
+the face toward +z, as glTF), `scale` multiplies them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import trimesh
+
+from ..errors import NFEError
+from . import bake, grid, surface, uv
+
+
+@dataclass
+class MeshConfig:
+    resolution: int = 256
+    level: float | None = None  # raw density of the surface; None: calibrated per face (see `calibrate_level`)
+    coarse: int = 64
+    trim: float = grid.EG3D_TRIM
+    keep_fraction: float = 0.01  # components smaller than this fraction of the largest (by area) are dropped
+    max_faces: int | None = None  # decimate the final mesh to this budget (default: keep all)
+    uv_faces: int = 20000  # the unwrapped (and textured) mesh is decimated to this
+    texture_size: int = 2048
+    scale: float = 1.0
+    chunk: int = 1 << 18
+
+
+@dataclass
+class HeadMesh:
+    vertices: np.ndarray  # (V, 3) float32, world units * scale
+    faces: np.ndarray  # (F, 3) int64
+    normals: np.ndarray  # (V, 3) smooth vertex normals
+    uvs: np.ndarray | None  # (V, 2) in [0, 1], v up
+    texture: np.ndarray | None  # (T, T, 3) float in [0, 1], sRGB, row 0 = v 1
+    label_texture: np.ndarray | None  # (T, T) uint8
+    vertex_colours: np.ndarray  # (V, 3) float in [0, 1]
+    vertex_labels: np.ndarray  # (V,) uint8
+    stats: dict = field(default_factory=dict)
+
+
+def _query(field_, points: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarray]:
+    """Colour (M, 3) in [0, 1] and label (M,) of the field at world points (M, 3)."""
+    colours, labels = [], []
+    with torch.no_grad():
+        for i in range(0, len(points), chunk):
+            p = torch.from_numpy(np.ascontiguousarray(points[i : i + chunk], np.float32))[None]
+            _, feats = field_(p)
+            colours.append(feats[0, :, :3].clamp(0, 1).numpy())
+            labels.append(feats[0, :, 32:].argmax(-1).to(torch.uint8).numpy())
+    return np.concatenate(colours), np.concatenate(labels)
+
+
+def calibrate_level(engine, face, field_, resolution: int = 64) -> float:
+    """The raw density at the depth the renderer reports, median over covered pixels of three views.
+
+    EG3D's FFHQ model meshes well at level 10; a smaller model's density has another scale, and the
+    surface a user expects is the one the renders show, so the level is read off the renders."""
+    from ..camera import Camera
+
+    values = []
+    for yaw in (-30.0, 0.0, 30.0):
+        cam = Camera.orbit(yaw, 0.0)
+        out = engine.render(face, cam, resolution, ("depth", "opacity"), jitter=False, neural_resolution=resolution)
+        covered = out["opacity"] > 0.5
+        if not covered.any():
+            continue
+        from ..rendering.rays import pixel_rays
+
+        origins, dirs = pixel_rays(torch.from_numpy(cam.cam2world)[None], torch.from_numpy(cam.intrinsics)[None], resolution)
+        depth = torch.from_numpy(out["depth"]).reshape(1, -1, 1)
+        pts = (origins + dirs * depth)[0][torch.from_numpy(covered.reshape(-1))]
+        with torch.no_grad():
+            values.append(field_(pts[None].to(engine.device))[0][0, :, 0].float().cpu().numpy())
+    if not values:
+        raise NFEError("the face renders no opaque pixel from the front or the sides: there is no surface to mesh")
+    return float(np.median(np.concatenate(values)))
+
+
+def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> HeadMesh:
+    cfg = cfg or MeshConfig()
+    g = engine.generator
+    if not g.disentangled:
+        raise NFEError(f"model {engine.model_id} has no geometry decoder; meshes need one (for labels)")
+    if not 32 <= cfg.resolution <= 1024:
+        raise NFEError(f"mesh resolution must be between 32 and 1024, got {cfg.resolution}")
+    if cfg.texture_size and not 64 <= cfg.texture_size <= 8192:
+        raise NFEError(f"texture size must be between 64 and 8192, got {cfg.texture_size}")
+    report = progress or (lambda stage: None)
+    t0 = time.perf_counter()
+    normalised, _ = engine._synthesise(face.ws)
+    field_ = g.field(normalised, face.appearance.to(engine.device))
+    box = g.cfg.rendering.box_warp
+
+    def density(points: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return field_(points[None].to(engine.device))[0][0, :, 0].float().cpu()
+
+    level = calibrate_level(engine, face, field_) if cfg.level is None else float(cfg.level)
+    report("density grid")
+    values, counts = grid.coarse_to_fine_grid(density, cfg.resolution, box, level, cfg.coarse, chunk=cfg.chunk)
+    grid.trim_box(values, cfg.trim)
+    t_grid = time.perf_counter()
+    report("surface")
+    verts, faces = surface.marching_cubes(values, level, box)
+    mesh = surface.clean(verts, faces, cfg.keep_fraction)
+    if cfg.max_faces:
+        mesh = surface.decimate(mesh, cfg.max_faces)
+    t_surface = time.perf_counter()
+    watertight = bool(mesh.is_watertight)
+    normals = np.asarray(mesh.vertex_normals, np.float32)
+    uvs = texture = label_texture = None
+    if cfg.texture_size:
+        report("uv unwrap")
+        low = surface.decimate(mesh, cfg.uv_faces)
+        v, f, uvs, vmapping = uv.unwrap(low, cfg.texture_size)
+        normals = np.asarray(low.vertex_normals, np.float32)[vmapping]  # smooth across UV seams
+        mesh = trimesh.Trimesh(v, f, process=False)
+        t_uv = time.perf_counter()
+        report("bake")
+        rows, cols, fids, bary = bake.rasterize_uv(uvs, f, cfg.texture_size)
+        points = np.einsum("kj,kjd->kd", bary, v[f[fids]])
+        colours, labels = _query(field_, points, cfg.chunk)
+        size = cfg.texture_size
+        texture = np.zeros((size, size, 3), np.float32)
+        label_texture = np.zeros((size, size), np.uint8)
+        covered = np.zeros((size, size), bool)
+        texture[rows, cols] = colours
+        label_texture[rows, cols] = labels
+        covered[rows, cols] = True
+        texture = bake.dilate(texture, covered, pixels=max(4, size // 128))
+        label_texture = bake.dilate_labels(label_texture, covered, pixels=max(4, size // 128))
+        coverage = float(covered.mean())
+    else:
+        t_uv = t_surface
+        coverage = 0.0
+    vertex_colours, vertex_labels = _query(field_, np.asarray(mesh.vertices), cfg.chunk)
+    t_end = time.perf_counter()
+    stats = {**counts, "level": level, "faces": int(len(mesh.faces)), "vertices": int(len(mesh.vertices)), "watertight": watertight,
+             "uv_coverage": coverage, "seconds": {"grid": round(t_grid - t0, 2), "surface": round(t_surface - t_grid, 2),
+                                                  "uv": round(t_uv - t_surface, 2), "bake": round(t_end - t_uv, 2)}}
+    return HeadMesh(np.asarray(mesh.vertices, np.float32) * cfg.scale, np.asarray(mesh.faces, np.int64),
+                    normals, uvs, texture, label_texture, vertex_colours, vertex_labels, stats)

@@ -1,0 +1,126 @@
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from nfe_engine.errors import NFEError
+from nfe_engine.mesh import bake, grid, surface, uv
+from nfe_engine.mesh.export import export
+from nfe_engine.mesh.extract import HeadMesh
+
+
+def blob(points: torch.Tensor) -> torch.Tensor:
+    """A sphere of radius 0.25 and a thin slab (a 'glasses' bar), as raw density: 10 on their surfaces."""
+    r = points.norm(dim=-1)
+    sphere = 10 + 200 * (0.25 - r)
+    slab = 10 + 400 * (0.02 - torch.maximum((points[:, 1] - 0.05).abs(), (points[:, 0].abs() - 0.3).clamp(min=0)))
+    slab = torch.where(points[:, 2] > 0.26, torch.minimum(slab, 10 + 400 * (0.02 - (points[:, 2] - 0.3).abs())), torch.full_like(slab, -50))
+    return torch.maximum(sphere, slab)
+
+
+def test_coarse_to_fine_gives_the_dense_surface_with_fewer_evaluations():
+    dense = grid.dense_grid(blob, 97)
+    fast, counts = grid.coarse_to_fine_grid(blob, 97, level=10.0, coarse=25)
+    v1, f1 = surface.marching_cubes(dense, 10.0)
+    v2, f2 = surface.marching_cubes(fast, 10.0)
+    assert v1.shape == v2.shape and np.abs(np.sort(v1, 0) - np.sort(v2, 0)).max() < 1e-5
+    assert counts["fine_evaluated"] + counts["coarse_evaluated"] < 0.4 * counts["dense"]
+
+
+def test_trim_box_and_empty_grids():
+    g = np.full((20, 20, 20), 50.0, np.float32)
+    grid.trim_box(g, 0.1)
+    assert (g[:2] == grid.PAD_VALUE).all() and (g[-2:] == grid.PAD_VALUE).all() and g[10, 10, 10] == 50
+    with pytest.raises(NFEError, match="no surface"):
+        surface.marching_cubes(np.zeros((8, 8, 8), np.float32), 10.0)
+
+
+def _sphere_mesh(res=48):
+    g = grid.dense_grid(blob, res)
+    v, f = surface.marching_cubes(g, 10.0)
+    return v, f
+
+
+def test_clean_keeps_parts_drops_floaters_and_faces_out():
+    v, f = _sphere_mesh()
+    floater_v = np.array([[0.4, 0.4, 0.4], [0.401, 0.4, 0.4], [0.4, 0.401, 0.4]], np.float32)
+    mesh = surface.clean(np.concatenate([v, floater_v]), np.concatenate([f, [[len(v), len(v) + 1, len(v) + 2]]]))
+    assert len(mesh.split(only_watertight=False)) == 2  # sphere and slab; the floater is gone
+    centre_dir = mesh.triangles_center - mesh.vertices.mean(0)
+    assert np.sum(np.einsum("ij,ij->i", mesh.face_normals, centre_dir) > 0) > 0.9 * len(mesh.faces)
+    small = surface.decimate(mesh, 500)
+    assert len(small.faces) <= 500
+
+
+def test_unwrap_bake_and_dilate():
+    v, f = _sphere_mesh(40)
+    mesh = surface.decimate(surface.clean(v, f, keep_fraction=1.0), 1500)
+    verts, faces, uvs, vmapping = uv.unwrap(mesh, 256)
+    assert uvs.min() >= 0 and uvs.max() <= 1 and len(uvs) == len(verts) and np.allclose(verts, mesh.vertices[vmapping])
+    rows, cols, fids, bary = bake.rasterize_uv(uvs, faces, 256)
+    assert len(np.unique(rows * 256 + cols)) == len(rows)  # one face per texel
+    np.testing.assert_allclose(bary.sum(1), 1, atol=1e-5)
+    covered = np.zeros((256, 256), bool)
+    covered[rows, cols] = True
+    assert 0.3 < covered.mean() < 0.95
+    tex = np.zeros((256, 256, 3), np.float32)
+    tex[covered] = 1.0
+    grown = bake.dilate(tex, covered, 4)
+    assert (grown > 0.99).all(-1).mean() > covered.mean()
+    with pytest.raises(NFEError, match="did not finish"):
+        uv.unwrap(mesh, 256, timeout=0.01)
+
+
+def test_uv_rasteriser_covers_a_triangle_exactly():
+    uvs = np.array([[0, 0], [1, 0], [0, 1]], np.float32)
+    rows, cols, fids, bary = bake.rasterize_uv(uvs, np.array([[0, 1, 2]]), 16)
+    assert len(rows) == 16 * 17 // 2 - 8 or 100 < len(rows) < 150  # about half of the texels
+    # texel (row 15, col 0) is the corner at uv (0, 0)
+    assert (15, 0) in set(zip(rows.tolist(), cols.tolist()))
+    labels = np.zeros((16, 16), np.uint8)
+    cov = np.zeros((16, 16), bool)
+    labels[rows, cols] = 7
+    cov[rows, cols] = True
+    assert (bake.dilate_labels(labels, cov, 20) == 7).all()
+
+
+def _head_mesh():
+    v, f = _sphere_mesh(40)
+    mesh = surface.decimate(surface.clean(v, f, keep_fraction=1.0), 1000)
+    verts, faces, uvs, vmap = uv.unwrap(mesh, 128)
+    n = len(verts)
+    return HeadMesh(verts, faces, np.asarray(mesh.vertex_normals, np.float32)[vmap], uvs, np.full((128, 128, 3), 0.5, np.float32),
+                    np.full((128, 128), 2, np.uint8), np.full((n, 3), 0.25, np.float32), np.full(n, 3, np.uint8))
+
+
+def test_export_glb_obj_ply(tmp_path):
+    m = _head_mesh()
+    written = export(m, tmp_path / "head.glb")
+    assert (tmp_path / "head_labels.png").exists() and len(written) == 2
+    scene = trimesh.load(tmp_path / "head.glb")
+    geom = next(iter(scene.geometry.values()))
+    assert len(geom.faces) == len(m.faces) and geom.visual.uv is not None
+    written = export(m, tmp_path / "head.obj")
+    assert {p.split("/")[-1] for p in written} >= {"head.obj", "head.mtl", "head_labels.png"}
+    assert any(p.endswith(".png") and "labels" not in p for p in written)
+    export(m, tmp_path / "head.ply")
+    ply = (tmp_path / "head.ply").read_bytes()
+    assert b"property uchar label" in ply.split(b"end_header")[0]
+    with pytest.raises(NFEError, match="mesh files"):
+        export(m, tmp_path / "head.stl")
+
+
+def test_engine_mesh_on_tiny(tiny_engine):
+    face = tiny_engine.generate(seed=1)
+    with pytest.raises(NFEError, match="no opaque pixel"):  # untrained weights: a transparent fog
+        tiny_engine.mesh(face, resolution=64, texture_size=128)
+    normalised, _ = tiny_engine._synthesise(face.ws)
+    field = tiny_engine.generator.field(normalised, face.appearance)
+    with torch.no_grad():
+        values = grid.dense_grid(lambda p: field(p[None])[0][0, :, 0], 32)
+    level = float(np.percentile(values, 90))  # some surface inside the fog
+    m = tiny_engine.mesh(face, resolution=64, texture_size=128, uv_faces=2000, level=level)
+    assert m.vertices.shape[1] == 3 and m.faces.max() < len(m.vertices)
+    assert m.texture.shape == (128, 128, 3) and m.label_texture.shape == (128, 128)
+    assert m.vertex_labels.shape == (len(m.vertices),) and m.vertex_labels.max() < 15
+    assert m.stats["fine_evaluated"] < m.stats["dense"]
