@@ -22,6 +22,9 @@ from .rendering.renderer import render_rays
 from .triplane import prepare_planes, sample_from_planes, sample_from_planes_reference
 
 
+BACKGROUND_LOGIT = 10.0  # logit for "background" given to the transmittance left at the end of a ray
+
+
 class TriPlaneField:
     """Planes of N faces ready to be queried at points: normalised planes with F_app through a decoder.
 
@@ -130,7 +133,10 @@ class TriPlaneGenerator(nn.Module):
         feature_image = image(feats[..., :PLANE_CHANNELS]) * 2 - 1
         out = {"feature_image": feature_image, "rgb_raw": feature_image[:, :3], "depth": image(depth), "opacity": image(opacity)}
         if field.disentangled:
-            out["logits"] = image(feats[..., PLANE_CHANNELS:])
+            # what the rays do not hit is background: the light left over after the march votes for it
+            # (EG3D-style models are opaque everywhere through their backdrop, so this changes nothing there)
+            logits = image(feats[..., PLANE_CHANNELS:])
+            out["logits"] = torch.cat([logits[:, :1] + BACKGROUND_LOGIT * (1 - out["opacity"]), logits[:, 1:]], dim=1)
         return out
 
     def superresolve(self, feature_image: torch.Tensor, ws: torch.Tensor, reference: bool = False) -> torch.Tensor:

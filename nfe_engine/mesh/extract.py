@@ -31,6 +31,8 @@ class MeshConfig:
     max_faces: int | None = None  # decimate the final mesh to this budget (default: keep all)
     uv_faces: int = 20000  # the unwrapped (and textured) mesh is decimated to this
     texture_size: int = 2048
+    bake: str = "views"  # "views": project super-resolved renders (see bake.project_views); "decoder": the field's colour
+    bake_render_size: int | None = None  # size of the renders projected (default: the model's output)
     scale: float = 1.0
     chunk: int = 1 << 18
 
@@ -86,11 +88,24 @@ def calibrate_level(engine, face, field_, resolution: int = 64) -> float:
     return float(np.median(np.concatenate(values)))
 
 
+def _colours(engine, face, field_, points: np.ndarray, normals: np.ndarray, cfg: MeshConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Colour (K, 3) and label (K,) at surface points: the decoders', with colour from the renders
+    where views see the point (blended by the view weight), when cfg.bake == "views"."""
+    colours, labels = _query(field_, points, cfg.chunk)
+    if cfg.bake == "views":
+        viewed, weight = bake.project_views(engine, face, points, normals, cfg.bake_render_size or engine.cfg.image_resolution)
+        t = np.clip(weight / 0.25, 0, 1)[:, None]
+        colours = t * viewed + (1 - t) * colours
+    return colours.astype(np.float32), labels
+
+
 def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> HeadMesh:
     cfg = cfg or MeshConfig()
     g = engine.generator
     if not g.disentangled:
         raise NFEError(f"model {engine.model_id} has no geometry decoder; meshes need one (for labels)")
+    if cfg.bake not in ("views", "decoder"):
+        raise NFEError(f"bake must be 'views' (project the renders) or 'decoder' (the field's colour), got {cfg.bake!r}")
     if not 32 <= cfg.resolution <= 1024:
         raise NFEError(f"mesh resolution must be between 32 and 1024, got {cfg.resolution}")
     if cfg.texture_size and not 64 <= cfg.texture_size <= 8192:
@@ -129,7 +144,9 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         report("bake")
         rows, cols, fids, bary = bake.rasterize_uv(uvs, f, cfg.texture_size)
         points = np.einsum("kj,kjd->kd", bary, v[f[fids]])
-        colours, labels = _query(field_, points, cfg.chunk)
+        texel_normals = np.einsum("kj,kjd->kd", bary, normals[f[fids]])
+        texel_normals /= np.linalg.norm(texel_normals, axis=1, keepdims=True).clip(1e-9)
+        colours, labels = _colours(engine, face, field_, points, texel_normals, cfg)
         size = cfg.texture_size
         texture = np.zeros((size, size, 3), np.float32)
         label_texture = np.zeros((size, size), np.uint8)
@@ -143,7 +160,7 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
     else:
         t_uv = t_surface
         coverage = 0.0
-    vertex_colours, vertex_labels = _query(field_, np.asarray(mesh.vertices), cfg.chunk)
+    vertex_colours, vertex_labels = _colours(engine, face, field_, np.asarray(mesh.vertices), normals, cfg)
     t_end = time.perf_counter()
     stats = {**counts, "level": level, "faces": int(len(mesh.faces)), "vertices": int(len(mesh.vertices)), "watertight": watertight,
              "uv_coverage": coverage, "seconds": {"grid": round(t_grid - t0, 2), "surface": round(t_surface - t_grid, 2),

@@ -17,7 +17,7 @@ import torch
 from ..camera import Camera
 from ..labels import NUM_LABELS, label_index
 from .params import HeadParams, apply_edit, combine, params_from_latent
-from .raster import downsample_mean, downsample_mode, interpolate, rasterize
+from ..raster import downsample_mean, downsample_mode, interpolate, rasterize
 from .scene import AMBIENT, LIGHT, HeadAssembler, Scene
 
 _EYE = label_index("eye")

@@ -1,4 +1,4 @@
-"""A batched triangle rasteriser in plain torch, for the synthetic head world (no OpenGL, no GPU).
+"""A batched triangle rasteriser in plain torch (no OpenGL, no GPU): the synthetic world and mesh previews.
 
 Cameras are the engine's: OpenCV cam2world (4, 4) and intrinsics normalised by the image size.
 Each pixel is supersampled on an s x s grid; per sub-sample the nearest triangle wins (z-buffer by
