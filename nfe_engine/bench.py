@@ -99,3 +99,55 @@ def bench_synth(batch: int = 8, size: int = 128, repeats: int = 3) -> dict:
     return {"benchmark": "synth", "batch": batch, "size": size, "supersample": 2, "threads": torch.get_num_threads(),
             "load_s": load, "batch_s": t_batch, "build_s": t_build, "per_head_s": t_batch / batch,
             "repeats": repeats, "peak_rss_mb": _peak_rss_mb()}
+
+
+def bench_mesh(model: str = "default", resolution: int = 256, texture_size: int = 2048, grid_preset: str = "ffhq512",
+               seed: int = 0) -> dict:
+    """The whole mesh pipeline on `model` (grid + marching cubes + UVs + bake, seconds per stage), and the
+    density grid of `grid_preset` (untrained weights drawn from `seed`) coarse-to-fine against dense
+    sampling of every voxel, with the Chamfer distance between their surfaces."""
+    import numpy as np
+
+    from .mesh import grid, surface
+
+    engine = Engine.load(model)
+    face = engine.generate(seed=seed, truncation=0.7)
+    t0 = time.perf_counter()
+    mesh = engine.mesh(face, resolution, texture_size)
+    pipeline = {"model": engine.model_id, "resolution": resolution, "texture_size": texture_size,
+                "seconds": round(time.perf_counter() - t0, 2), "stages": mesh.stats["seconds"], "faces": mesh.stats["faces"],
+                "uv_coverage": mesh.stats["uv_coverage"], "watertight": mesh.stats["watertight"]}
+
+    big = Engine.load(f"init:{grid_preset}", init_seed=seed)
+    bface = big.generate(seed=seed)
+    normalised, _ = big._synthesise(bface.ws)
+    field = big.generator.field(normalised, bface.appearance)
+
+    def density(points):
+        with torch.no_grad():
+            return field(points[None])[0][0, :, 0].float()
+
+    t0 = time.perf_counter()
+    dense = grid.dense_grid(density, resolution)
+    t_dense = time.perf_counter() - t0
+    level = float(np.percentile(dense, 95))  # untrained weights: a surface inside their fog
+    t0 = time.perf_counter()
+    fast, counts = grid.coarse_to_fine_grid(density, resolution, level=level)
+    t_fast = time.perf_counter() - t0
+    va, _ = surface.marching_cubes(dense, level)
+    vb, _ = surface.marching_cubes(fast, level)
+    chamfer = _chamfer(va, vb)
+    return {"pipeline": pipeline, "grid": {"preset": grid_preset, "resolution": resolution, "dense_s": round(t_dense, 2),
+                                           "coarse_to_fine_s": round(t_fast, 2), "speedup": round(t_dense / t_fast, 2),
+                                           "evaluated": counts, "chamfer_box_fraction": chamfer, "level": level}}
+
+
+def _chamfer(a, b, sample: int = 20000) -> float:
+    """Symmetric mean nearest-neighbour distance between two point sets (subsampled), in box units."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    a = a[rng.choice(len(a), min(sample, len(a)), replace=False)]
+    b = b[rng.choice(len(b), min(sample, len(b)), replace=False)]
+    return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2)

@@ -127,10 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks")
     _common(p)
-    p.add_argument("what", choices=("render", "synth"))
+    p.add_argument("what", choices=("render", "synth", "mesh"))
     p.add_argument("--batch", type=int, default=8, help="synth: heads per batch")
     p.add_argument("--size", type=int, default=128, help="synth: image size")
-    p.add_argument("--preset", default="tiny")
+    p.add_argument("--preset", default=None, help="render: preset timed (default tiny); mesh: preset whose density grid is timed (default ffhq512)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-reference", action="store_true", help="skip timing the reference implementations")
     return parser
@@ -393,13 +393,17 @@ def _cmd_weights(args) -> dict:
 
 
 def _cmd_bench(args) -> dict:
+    if args.what == "mesh":
+        from .bench import bench_mesh
+
+        return bench_mesh(args.model, grid_preset=args.preset or "ffhq512", seed=args.seed)
     if args.what == "synth":
         from .bench import bench_synth
 
         return bench_synth(batch=args.batch, size=args.size, repeats=args.repeats)
     from .bench import bench_render
 
-    return bench_render(args.preset, repeats=args.repeats, device=args.device, reference=not args.no_reference)
+    return bench_render(args.preset or "tiny", repeats=args.repeats, device=args.device, reference=not args.no_reference)
 
 
 COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "edit": _cmd_edit, "style": _cmd_style, "mesh": _cmd_mesh, "convert": _cmd_convert, "synth": _cmd_synth,

@@ -7,8 +7,9 @@ region of interest stays as it was.
 
 I0 is the face's render before the edit, r the region of interest: the pixels whose label changes,
 dilated by `dilate` pixels, unless given. The appearance statistics F_app stay the face's own (frozen):
-the edit changes geometry only. Adam on dw+, `steps` steps; progress callback and cancellation
-between steps.
+the edit changes geometry only. As the official code: the offset starts at N(0, 0.01^2), shared by
+all layers of W+ (`per_layer=True` optimises one per layer), Adam lr 0.02, about 100 steps; progress
+callback and cancellation between steps.
 """
 
 from __future__ import annotations
@@ -33,7 +34,9 @@ class Cancelled(NFEError):
 @dataclass
 class EditConfig:
     steps: int = 100
-    lr: float = 0.01
+    lr: float = 0.02
+    init_std: float = 0.01  # the offset starts at N(0, 0.01^2), as the official editing code
+    per_layer: bool = False  # False: one offset shared by every layer of W+ (the official code); True: one per layer
     ce: float = 1.0
     lpips: float = 1.0
     mse: float = 10.0
@@ -83,7 +86,9 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
     image0 = torch.from_numpy(before["rgb"]).permute(2, 0, 1)[None].to(dev) * 2 - 1
     stats = face.appearance.to(dev)
     ws0 = face.ws.to(dev)
-    delta = torch.zeros_like(ws0, requires_grad=True)
+    shape = ws0.shape if cfg.per_layer else (1, 1, ws0.shape[-1])
+    init = torch.Generator().manual_seed(0)
+    delta = (torch.randn(shape, generator=init) * cfg.init_std).to(dev).requires_grad_()
     opt = torch.optim.Adam([delta], lr=cfg.lr)
     cam2world = torch.from_numpy(camera.cam2world).to(dev)[None]
     intrinsics = torch.from_numpy(camera.intrinsics).to(dev)[None]
@@ -113,5 +118,5 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
     changed = sorted({LABEL_NAMES[i] for i in np.unique(np.concatenate([target[roi_t.numpy()], before["labels"][roi_t.numpy()]]))})
     op = {"op": "edit", "camera": camera.label().round(6).tolist(), "steps": cfg.steps, "roi_pixels": int(roi_t.sum()),
           "labels": changed}
-    return Face(ws0.detach().cpu() + delta.detach().cpu(), face.appearance, face.model_id, face.seed, face.truncation,
+    return Face((ws0 + delta).detach().cpu(), face.appearance, face.model_id, face.seed, face.truncation,
                 [*face.history, op])
