@@ -74,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--uv-faces", type=int, default=20000, help="faces of the textured mesh (decimated before unwrapping)")
     p.add_argument("--scale", type=float, default=1.0, help="multiply vertex positions (world units: the head is about 0.5 tall)")
 
+    p = sub.add_parser("worker", help="serve JSON requests on stdin (one per line) for the Blender add-on")
+    _common(p)
+
     p = sub.add_parser("convert", help="import an EG3D / NeRFFaceEditing network pickle safely")
     _common(p)
     p.add_argument("pickle", help="network pickle (.pkl), e.g. ffhq512-128.pkl")
@@ -219,6 +222,13 @@ def _cmd_mesh(args) -> dict:
     mesh = engine.mesh(face, args.resolution, args.texture_size, progress=lambda stage: print(f"mesh: {stage}", file=sys.stderr),
                        level=args.level, max_faces=args.max_faces, uv_faces=args.uv_faces, scale=args.scale)
     return {"outputs": export(mesh, args.out), "mesh": mesh.stats}
+
+
+def _cmd_worker(args) -> dict:
+    from .worker import serve
+
+    serve(args.model, args.device)
+    raise SystemExit(0)
 
 
 def _cmd_render(args) -> dict:
@@ -406,7 +416,7 @@ def _cmd_bench(args) -> dict:
     return bench_render(args.preset or "tiny", repeats=args.repeats, device=args.device, reference=not args.no_reference)
 
 
-COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "edit": _cmd_edit, "style": _cmd_style, "mesh": _cmd_mesh, "convert": _cmd_convert, "synth": _cmd_synth,
+COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "edit": _cmd_edit, "style": _cmd_style, "mesh": _cmd_mesh, "worker": _cmd_worker, "convert": _cmd_convert, "synth": _cmd_synth,
             "segment": _cmd_segment, "train": _cmd_train, "eval": _cmd_eval, "weights": _cmd_weights,
             "bench": _cmd_bench}
 

@@ -1,0 +1,90 @@
+"""The worker process: requests in, events out, cancellation, errors that keep it serving."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nfe_engine.image_io import colourise_labels, read_image, write_png
+from nfe_engine.labels import label_index
+
+
+class Client:
+    def __init__(self):
+        self.proc = subprocess.Popen([sys.executable, "-m", "nfe_engine", "worker", "--model", "init:tiny"], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+
+    def send(self, request_id, op, **params):
+        self.proc.stdin.write(json.dumps({"id": request_id, "op": op, "params": params}) + "\n")
+        self.proc.stdin.flush()
+
+    def until_done(self, job):
+        events = []
+        while True:
+            line = self.proc.stdout.readline()
+            assert line, self.proc.stderr.read()[-2000:]
+            event = json.loads(line)
+            if event["id"] != job:
+                continue
+            events.append(event)
+            if event["event"] in ("result", "error"):
+                return events
+
+
+@pytest.fixture(scope="module")
+def client():
+    c = Client()
+    yield c
+    c.send("bye", "shutdown")
+    assert c.proc.wait(timeout=60) == 0
+
+
+def test_generate_render_style(client, tmp_path):
+    client.send("1", "generate", seed=3, truncation=0.7, out=str(tmp_path / "a.nfe"), thumbnail=str(tmp_path / "a.png"), thumbnail_size=32)
+    assert client.until_done("1")[-1]["result"]["face"] == str(tmp_path / "a.nfe")
+    assert read_image(tmp_path / "a.png").shape == (32, 32, 3)
+    client.send("2", "render", face=str(tmp_path / "a.nfe"), camera={"yaw": 20, "pitch": 5}, size=48, outputs=["rgb", "labels", "depth"],
+                out_dir=str(tmp_path / "r"))
+    outputs = client.until_done("2")[-1]["result"]["outputs"]
+    assert set(outputs) == {"rgb", "labels", "depth"} and read_image(outputs["labels"]).shape == (48, 48, 3)
+    client.send("3", "generate", seed=4, out=str(tmp_path / "b.nfe"))
+    client.until_done("3")
+    client.send("4", "style", face=str(tmp_path / "a.nfe"), appearance=str(tmp_path / "b.nfe"), mix=0.5, out=str(tmp_path / "s.nfe"))
+    assert client.until_done("4")[-1]["event"] == "result"
+
+
+def test_edit_reports_progress_and_cancel_leaves_nothing(client, tmp_path):
+    client.send("g", "generate", seed=5, out=str(tmp_path / "a.nfe"))
+    client.until_done("g")
+    client.send("r", "render", face=str(tmp_path / "a.nfe"), camera={"yaw": 0}, size=64, outputs=["labels"], out_dir=str(tmp_path))
+    client.until_done("r")
+    from nfe_engine.image_io import read_label_mask
+
+    labels = read_label_mask(tmp_path / "labels.png")
+    labels[10:30, 10:50] = label_index("hair")
+    write_png(tmp_path / "mask.png", colourise_labels(labels))
+    client.send("e", "edit", face=str(tmp_path / "a.nfe"), mask=str(tmp_path / "mask.png"), camera={"yaw": 0}, steps=2, out=str(tmp_path / "e.nfe"))
+    events = client.until_done("e")
+    assert [e["event"] for e in events] == ["progress", "progress", "result"] and events[1]["fraction"] == 1.0
+    client.send("e2", "edit", face=str(tmp_path / "a.nfe"), mask=str(tmp_path / "mask.png"), camera={"yaw": 0}, steps=500, out=str(tmp_path / "e2.nfe"))
+    client.send("c", "cancel", job="e2")
+    events = client.until_done("e2")
+    assert events[-1]["event"] == "error" and events[-1]["cancelled"]
+    assert not (tmp_path / "e2.nfe").exists()
+
+
+def test_errors_keep_the_worker_serving(client, tmp_path):
+    client.send("x", "nonsense")
+    assert "unknown op" in client.until_done("x")[-1]["message"]
+    client.send("y", "render", face=str(tmp_path / "missing.nfe"), camera={"yaw": 0}, out_dir=str(tmp_path))
+    assert client.until_done("y")[-1]["event"] == "error"
+    write_png(tmp_path / "bad.png", np.full((8, 8, 3), 0.5, np.float32))
+    client.send("g", "generate", seed=1, out=str(tmp_path / "a.nfe"))
+    client.until_done("g")
+    client.send("z", "edit", face=str(tmp_path / "a.nfe"), mask=str(tmp_path / "bad.png"), camera={"yaw": 0}, out=str(tmp_path / "z.nfe"))
+    message = client.until_done("z")[-1]["message"]
+    assert "colour" in message or "palette" in message
+    client.send("p", "ping")
+    assert client.until_done("p")[-1]["result"]["protocol"] == 1
