@@ -1,5 +1,5 @@
 # Entry points. Each sets up .venv itself (scripts/setup_env.sh) on a fresh machine.
-.PHONY: demo test bench setup
+.PHONY: demo test bench setup addon
 
 setup:
 	./scripts/setup_env.sh
@@ -13,3 +13,6 @@ test: setup
 bench: setup
 	.venv/bin/nfe bench render --preset tiny --json
 	.venv/bin/nfe bench render --preset ffhq512 --json
+
+addon: setup
+	./scripts/build_addon.sh

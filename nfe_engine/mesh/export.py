@@ -2,7 +2,8 @@
 
 Every file is written atomically. Textures are PNGs written by OpenImageIO (`image_io`); the GLB
 embeds the same PNG bytes. Per-vertex labels travel as a custom vertex attribute `_LABEL` (GLB),
-a `label` property (PLY) and a `<name>_labels.png` label texture beside OBJ/GLB files.
+a `label` property (PLY), a `<name>_labels.png` label texture and `<name>_vertex_labels.npz`
+(vertex positions and labels, for importers that reorder vertices) beside OBJ/GLB files.
 """
 
 from __future__ import annotations
@@ -60,6 +61,11 @@ def export(mesh: HeadMesh, path: str | os.PathLike) -> list[str]:
             tmp.write_bytes(tm.export(file_type="ply", include_attributes=True))
         return [str(path)]
     texture_bytes = _png_bytes(mesh.texture) if mesh.texture is not None else None
+    sidecar = path.with_name(path.stem + "_vertex_labels.npz")  # positions + labels: importers may reorder vertices
+    with atomic_path(sidecar) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, vertices=mesh.vertices.astype(np.float32), labels=mesh.vertex_labels.astype(np.uint8))
+    written.append(str(sidecar))
     if mesh.label_texture is not None:
         label_path = path.with_name(path.stem + "_labels.png")
         write_png(label_path, colourise_labels(mesh.label_texture))

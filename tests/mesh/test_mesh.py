@@ -96,7 +96,9 @@ def _head_mesh():
 def test_export_glb_obj_ply(tmp_path):
     m = _head_mesh()
     written = export(m, tmp_path / "head.glb")
-    assert (tmp_path / "head_labels.png").exists() and len(written) == 2
+    assert (tmp_path / "head_labels.png").exists() and len(written) == 3
+    sidecar = np.load(tmp_path / "head_vertex_labels.npz")
+    assert sidecar["labels"].shape == (len(m.vertices),) and np.allclose(sidecar["vertices"], m.vertices)
     scene = trimesh.load(tmp_path / "head.glb")
     geom = next(iter(scene.geometry.values()))
     assert len(geom.faces) == len(m.faces) and geom.visual.uv is not None

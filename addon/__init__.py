@@ -1,0 +1,34 @@
+"""NeRFFaceEditing for Blender: generate 3D faces, edit them by painting label masks on camera views,
+transfer appearance, and import them as textured, labelled meshes. The engine (PyTorch) runs in its
+own process (`nfe worker`); this add-on never imports torch."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.app.handlers import persistent
+
+from . import engine, operators, panels, preferences, properties, storage
+
+_CLASSES = (*properties.CLASSES, preferences.NFE_Preferences, *operators.CLASSES, *panels.CLASSES)
+
+
+@persistent
+def _before_save(filepath, *_):
+    for scene in bpy.data.scenes:
+        storage.adopt_unsaved_faces(scene, filepath if isinstance(filepath, str) else bpy.data.filepath)
+
+
+def register():
+    for cls in _CLASSES:
+        bpy.utils.register_class(cls)
+    properties.register_props()
+    bpy.app.handlers.save_pre.append(_before_save)
+
+
+def unregister():
+    engine.shutdown()
+    if _before_save in bpy.app.handlers.save_pre:
+        bpy.app.handlers.save_pre.remove(_before_save)
+    properties.unregister_props()
+    for cls in reversed(_CLASSES):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,160 @@
+"""The engine connection: an `nfe worker` child process spoken to in JSON lines (see
+nfe_engine/worker.py). No bpy and no torch here, so it is usable (and tested) anywhere.
+
+The client starts the worker with the Python the preferences name, keeps it alive between jobs,
+restarts it at the next request after a crash, and stops it on unregister. Events are read by a
+thread into a queue; `poll()` hands them out without blocking (the modal operators call it from a
+timer), `wait()` blocks (background mode and scripts).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import queue
+import subprocess
+import threading
+import time
+
+
+class EngineError(Exception):
+    """The engine reported an error (its message is meant for the user) or could not be started."""
+
+    def __init__(self, message: str, cancelled: bool = False):
+        super().__init__(message)
+        self.cancelled = cancelled
+
+
+class EngineClient:
+    def __init__(self, python: str, model: str = "default", device: str = "cpu", env: dict | None = None):
+        self.python, self.model, self.device = python, model, device
+        self.env = env
+        self.proc: subprocess.Popen | None = None
+        self.events: dict[str, queue.Queue] = {}
+        self.ids = itertools.count(1)
+        self.lock = threading.Lock()
+        self.stderr_tail: list[str] = []
+
+    # -- process ------------------------------------------------------------------------------------
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def start(self) -> None:
+        if self.alive:
+            return
+        if not self.python or not os.path.exists(self.python):
+            raise EngineError(f"the engine's Python ({self.python or 'not set'}) does not exist; set it in the add-on's "
+                              "preferences or press Install engine")
+        cmd = [self.python, "-m", "nfe_engine", "worker", "--model", self.model, "--device", self.device]
+        env = {**os.environ, **(self.env or {})}
+        env.pop("PYTHONPATH", None)  # Blender's own modules must not shadow the engine's environment
+        env.pop("PYTHONHOME", None)
+        try:
+            self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                         bufsize=1, env=env)
+        except OSError as exc:
+            raise EngineError(f"could not start the engine ({' '.join(cmd)}): {exc}") from exc
+        threading.Thread(target=self._read, args=(self.proc,), daemon=True).start()
+        threading.Thread(target=self._read_stderr, args=(self.proc,), daemon=True).start()
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            try:
+                event = json.loads(line)
+            except ValueError:
+                continue
+            q = self.events.get(str(event.get("id")))
+            if q is not None:
+                q.put(event)
+        # the process ended: every job still waiting gets an error
+        for job, q in list(self.events.items()):
+            q.put({"id": job, "event": "error", "message": "the engine stopped unexpectedly"
+                   + (f": {self.stderr_tail[-1]}" if self.stderr_tail else "") + " (it restarts at the next operation)"})
+
+    def _read_stderr(self, proc: subprocess.Popen) -> None:
+        for line in proc.stderr:
+            self.stderr_tail = (self.stderr_tail + [line.rstrip()])[-20:]
+
+    def stop(self, timeout: float = 5.0) -> None:
+        if not self.alive:
+            self.proc = None
+            return
+        try:
+            self._write({"id": "shutdown", "op": "shutdown", "params": {}})
+            self.proc.wait(timeout=timeout)
+        except (OSError, subprocess.TimeoutExpired):
+            self.proc.kill()
+        self.proc = None
+
+    def restart(self) -> None:
+        self.stop()
+        self.start()
+
+    # -- requests -----------------------------------------------------------------------------------
+    def _write(self, request: dict) -> None:
+        with self.lock:
+            self.proc.stdin.write(json.dumps(request) + "\n")
+            self.proc.stdin.flush()
+
+    def submit(self, op: str, **params) -> str:
+        """Send a request (starting the worker if needed); returns its job id."""
+        self.start()
+        job = f"j{next(self.ids)}"
+        self.events[job] = queue.Queue()
+        try:
+            self._write({"id": job, "op": op, "params": params})
+        except OSError:  # it died since: start afresh once
+            self.proc = None
+            self.start()
+            self._write({"id": job, "op": op, "params": params})
+        return job
+
+    def cancel(self, job: str) -> None:
+        if self.alive:
+            self._write({"id": f"cancel-{job}", "op": "cancel", "params": {"job": job}})
+
+    def poll(self, job: str) -> list[dict]:
+        """Events of `job` that have arrived (non-blocking)."""
+        q = self.events.get(job)
+        out = []
+        while q is not None:
+            try:
+                out.append(q.get_nowait())
+            except queue.Empty:
+                break
+        if out and out[-1]["event"] in ("result", "error"):
+            self.events.pop(job, None)
+        return out
+
+    def wait(self, job: str, on_progress=None, timeout: float | None = None) -> dict:
+        """Block until `job` ends: its result, or EngineError with the engine's message."""
+        q = self.events[job]
+        end = None if timeout is None else time.time() + timeout
+        while True:
+            try:
+                event = q.get(timeout=None if end is None else max(0.0, end - time.time()))
+            except queue.Empty as exc:
+                raise EngineError(f"the engine did not answer within {timeout:.0f} s") from exc
+            if event["event"] == "progress":
+                if on_progress:
+                    on_progress(event["fraction"], event["message"])
+                continue
+            self.events.pop(job, None)
+            if event["event"] == "error":
+                raise EngineError(event["message"], bool(event.get("cancelled")))
+            return event["result"]
+
+    def call(self, op: str, on_progress=None, timeout: float | None = None, **params) -> dict:
+        return self.wait(self.submit(op, **params), on_progress, timeout)
+
+
+def result_of(events: list[dict]) -> dict | None:
+    """The result among polled events (None while running); raises EngineError for an error event."""
+    for event in events:
+        if event["event"] == "error":
+            raise EngineError(event["message"], bool(event.get("cancelled")))
+        if event["event"] == "result":
+            return event["result"]
+    return None

@@ -1,0 +1,117 @@
+"""The add-on's one engine client, and running jobs: modal with a progress bar and ESC to cancel in the
+UI, blocking in background mode (`bpy.app.background`) so that scripts work."""
+
+from __future__ import annotations
+
+import bpy
+
+from .client import EngineClient, EngineError, result_of
+from .preferences import prefs
+
+_client: EngineClient | None = None
+
+
+def client() -> EngineClient:
+    global _client
+    p = prefs()
+    python = p.resolved_python()
+    if _client is None or (_client.python, _client.model, _client.device) != (python, p.model, p.device):
+        if _client is not None:
+            _client.stop()
+        _client = EngineClient(python, p.model, p.device)
+    return _client
+
+
+def shutdown() -> None:
+    global _client
+    if _client is not None:
+        _client.stop()
+        _client = None
+
+
+def status_text() -> str:
+    if _client is None or not _client.alive:
+        return "stopped (starts at the first operation)"
+    return f"running ({_client.model}, {_client.device})"
+
+
+class JobOperator:
+    """Mixin for operators that run one engine job. Subclasses define `request(context)` ->
+    (op, params) or None, and `finish(context, result)`; errors are reported and change nothing."""
+
+    _job: str | None = None
+    _timer = None
+
+    def _settings(self, context):
+        return context.scene.nfe
+
+    def execute(self, context):
+        try:
+            req = self.request(context)
+        except EngineError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        if req is None:
+            return {"CANCELLED"}
+        op, params = req
+        settings = self._settings(context)
+        if settings.busy and not bpy.app.background:
+            self.report({"ERROR"}, "another face operation is running; wait or press Cancel")
+            return {"CANCELLED"}
+        try:
+            c = client()
+            if bpy.app.background:  # scripts: block until done
+                result = c.call(op, **params)
+                self.finish(context, result)
+                return {"FINISHED"}
+            self._job = c.submit(op, **params)
+        except EngineError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        settings.busy, settings.progress, settings.status = True, 0.0, f"{op}..."
+        context.scene["nfe_job"] = self._job
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, 1)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        settings = self._settings(context)
+        if event.type == "ESC" or context.scene.get("nfe_cancel_requested"):
+            context.scene["nfe_cancel_requested"] = False
+            client().cancel(self._job)
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        try:
+            events = client().poll(self._job)
+            for e in events:
+                if e["event"] == "progress":
+                    settings.progress, settings.status = e["fraction"], e["message"]
+                    context.window_manager.progress_update(e["fraction"])
+            result = result_of(events)
+        except EngineError as exc:
+            self._end(context)
+            self.report({"WARNING" if exc.cancelled else "ERROR"}, str(exc))
+            return {"CANCELLED"}
+        for area in context.screen.areas if context.screen else []:
+            area.tag_redraw()
+        if result is None:
+            return {"PASS_THROUGH"}
+        self._end(context)
+        try:
+            self.finish(context, result)
+        except EngineError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+    def _end(self, context):
+        settings = self._settings(context)
+        settings.busy, settings.progress, settings.status = False, 0.0, ""
+        context.scene.pop("nfe_job", None)
+        wm = context.window_manager
+        wm.progress_end()
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None

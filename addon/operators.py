@@ -1,0 +1,307 @@
+"""The add-on's operators. Each works from a script with keyword arguments (e.g.
+`bpy.ops.nfe.generate(seed=7)`) and acts on the active face unless `face_index` says otherwise."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import bpy
+from bpy.props import FloatProperty, IntProperty, StringProperty
+
+from . import engine, scene_build, storage
+from .cameras import engine_camera
+from .client import EngineError
+from .preferences import install_commands, prefs, run_install_step, venv_python
+
+
+def _face(context, index: int):
+    faces = context.scene.nfe_faces
+    i = context.scene.nfe_active if index < 0 else index
+    if not 0 <= i < len(faces):
+        raise EngineError("no face selected: generate one first (Face panel > Generate)")
+    return faces[i]
+
+
+def _camera(context, item):
+    cam = context.scene.camera
+    if cam is None or cam.type != "CAMERA":
+        raise EngineError("the scene has no active camera: add one and make it active (Ctrl+Numpad 0)")
+    r, d = context.scene.render, cam.data
+    head = item.mesh_object.matrix_world if item.mesh_object else None
+    return engine_camera([list(row) for row in cam.matrix_world], d.lens, d.sensor_width, d.sensor_height, d.sensor_fit,
+                         r.resolution_x, r.resolution_y, r.pixel_aspect_x, r.pixel_aspect_y, d.shift_x, d.shift_y,
+                         [list(row) for row in head] if head is not None else None)
+
+
+def _new_face(context, name: str, result: dict, history_op: dict | None = None):
+    item = context.scene.nfe_faces.add()
+    item.name = name
+    item.path = result["face"]
+    item.seed = int(result.get("seed") if result.get("seed") is not None else -1)
+    item.history = json.dumps([history_op] if history_op else [])
+    if result.get("thumbnail"):
+        item.thumbnail = scene_build.load_image(result["thumbnail"], f"NFE {name}")
+        item.thumbnail.preview_ensure()
+    context.scene.nfe_active = len(context.scene.nfe_faces) - 1
+    return item
+
+
+def _unique(context, base: str) -> str:
+    names = {f.name for f in context.scene.nfe_faces}
+    name, n = base, 2
+    while name in names:
+        name, n = f"{base}.{n}", n + 1
+    return name
+
+
+class NFE_OT_generate(engine.JobOperator, bpy.types.Operator):
+    """Generate a new face from a seed"""
+
+    bl_idname = "nfe.generate"
+    bl_label = "Generate"
+    seed: IntProperty(name="Seed", default=-1, description="-1: the panel's seed")
+    truncation: FloatProperty(name="Truncation", default=-1.0, description="-1: the panel's truncation")
+
+    def request(self, context):
+        s = context.scene.nfe
+        seed = s.seed if self.seed < 0 else self.seed
+        trunc = s.truncation if self.truncation < 0 else self.truncation
+        self._name = _unique(context, f"Face {seed}")
+        out = storage.face_path(self._name)
+        return "generate", {"seed": seed, "truncation": trunc, "out": out, "thumbnail": out[:-4] + "_thumb.png", "thumbnail_size": 128}
+
+    def finish(self, context, result):
+        _new_face(context, self._name, result, {"op": "generate", "seed": result.get("seed")})
+
+
+class NFE_OT_preview(engine.JobOperator, bpy.types.Operator):
+    """Render the face from the active camera into an image (and the camera's background)"""
+
+    bl_idname = "nfe.preview"
+    bl_label = "Preview"
+    face_index: IntProperty(default=-1)
+    size: IntProperty(name="Size", default=0, description="0: the panel's preview size")
+
+    def request(self, context):
+        item = _face(context, self.face_index)
+        self._item_name = item.name
+        self._dir = storage.job_dir(f"preview_{item.name}")
+        size = self.size or context.scene.nfe.preview_size
+        return "render", {"face": item.path, "camera": _camera(context, item), "size": size, "outputs": ["rgb"], "out_dir": self._dir}
+
+    def finish(self, context, result):
+        image = scene_build.load_image(result["outputs"]["rgb"], f"NFE Preview {self._item_name}")
+        if context.scene.camera is not None:
+            scene_build.set_camera_background(context.scene.camera, image)
+
+
+class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
+    """Render the face's label mask from the active camera and open it for painting with the label palette"""
+
+    bl_idname = "nfe.paint_mask"
+    bl_label = "Paint Mask"
+    face_index: IntProperty(default=-1)
+    size: IntProperty(name="Size", default=0)
+
+    def request(self, context):
+        item = _face(context, self.face_index)
+        self._index = list(context.scene.nfe_faces).index(item)
+        self._camera = _camera(context, item)
+        self._dir = storage.job_dir(f"mask_{item.name}")
+        size = self.size or context.scene.nfe.preview_size
+        return "render", {"face": item.path, "camera": self._camera, "size": size, "outputs": ["labels"], "out_dir": self._dir}
+
+    def finish(self, context, result):
+        item = context.scene.nfe_faces[self._index]
+        image = scene_build.load_image(result["outputs"]["labels"], f"NFE Mask {item.name}")
+        image.colorspace_settings.name = "Non-Color"  # palette values are painted and read back as they are
+        item.mask_image = image
+        item.mask_camera = json.dumps(self._camera)
+        palette = scene_build.label_palette()
+        paint = context.tool_settings.image_paint
+        paint.palette = palette
+        brush = paint.brush
+        if brush is not None:
+            brush.curve_preset = "CONSTANT"  # hard edges: every pixel a palette colour
+        if not bpy.app.background:
+            for area in context.screen.areas:
+                if area.type == "IMAGE_EDITOR":
+                    area.spaces.active.image = image
+                    area.spaces.active.ui_mode = "PAINT"
+                    break
+
+
+class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
+    """Edit the face so its mask from the mask's camera becomes the painted one"""
+
+    bl_idname = "nfe.apply_edit"
+    bl_label = "Apply Edit"
+    face_index: IntProperty(default=-1)
+    steps: IntProperty(name="Steps", default=0, description="0: the panel's edit steps")
+
+    def request(self, context):
+        item = _face(context, self.face_index)
+        if item.mask_image is None or not item.mask_camera:
+            raise EngineError("paint a mask first (Paint Mask renders it from the active camera)")
+        self._index = list(context.scene.nfe_faces).index(item)
+        job = storage.job_dir(f"edit_{item.name}")
+        mask_path = os.path.join(job, "painted.png")
+        image = item.mask_image
+        saved = image.filepath_raw, image.file_format
+        image.filepath_raw, image.file_format = mask_path, "PNG"
+        image.save()
+        image.filepath_raw, image.file_format = saved
+        base, _ = os.path.splitext(item.path)
+        self._out = f"{base.rsplit('@', 1)[0]}@{len(json.loads(item.history or '[]')) + 1}.nfe"
+        steps = self.steps or context.scene.nfe.edit_steps
+        return "edit", {"face": item.path, "mask": mask_path, "camera": json.loads(item.mask_camera), "steps": steps, "out": self._out}
+
+    def finish(self, context, result):
+        item = context.scene.nfe_faces[self._index]
+        item.path = result["face"]
+        history = json.loads(item.history or "[]")
+        item.history = json.dumps([*history, result["edit"]])
+        if item.mesh_object is not None:
+            bpy.ops.nfe.import_mesh(face_index=self._index)
+
+
+class NFE_OT_style_transfer(engine.JobOperator, bpy.types.Operator):
+    """A new face with this face's geometry and the donor's appearance"""
+
+    bl_idname = "nfe.style_transfer"
+    bl_label = "Style Transfer"
+    face_index: IntProperty(default=-1)
+    donor_index: IntProperty(default=-1, description="-1: the panel's donor")
+    mix: FloatProperty(default=-1.0, description="-1: the panel's mix")
+
+    def request(self, context):
+        item = _face(context, self.face_index)
+        donor = _face(context, context.scene.nfe.donor_index if self.donor_index < 0 else self.donor_index)
+        mix = context.scene.nfe.mix if self.mix < 0 else self.mix
+        self._name = _unique(context, f"{item.name} x {donor.name}")
+        self._op = {"op": "style", "geometry": item.name, "appearance": donor.name, "mix": mix}
+        return "style", {"face": item.path, "appearance": donor.path, "mix": mix, "out": storage.face_path(self._name)}
+
+    def finish(self, context, result):
+        _new_face(context, self._name, result, self._op)
+
+
+class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
+    """Import the face as a textured mesh with part vertex groups (re-import replaces it in place)"""
+
+    bl_idname = "nfe.import_mesh"
+    bl_label = "Import Mesh"
+    face_index: IntProperty(default=-1)
+    resolution: IntProperty(default=0, description="0: the panel's resolution")
+    texture_size: IntProperty(default=0, description="0: the panel's texture size")
+
+    def request(self, context):
+        item = _face(context, self.face_index)
+        self._index = list(context.scene.nfe_faces).index(item)
+        s = context.scene.nfe
+        self._glb = os.path.join(storage.job_dir(f"mesh_{item.name}"), "head.glb")
+        return "mesh", {"face": item.path, "out": self._glb, "resolution": self.resolution or s.mesh_resolution,
+                        "texture_size": self.texture_size or s.texture_size}
+
+    def finish(self, context, result):
+        item = context.scene.nfe_faces[self._index]
+        labels = next(p for p in result["outputs"] if p.endswith("_vertex_labels.npz"))
+        item.mesh_object = scene_build.import_head(self._glb, labels, item.name, replace=item.mesh_object)
+
+
+class NFE_OT_cancel(bpy.types.Operator):
+    """Cancel the running face operation"""
+
+    bl_idname = "nfe.cancel"
+    bl_label = "Cancel"
+
+    def execute(self, context):
+        context.scene["nfe_cancel_requested"] = True
+        return {"FINISHED"}
+
+
+class NFE_OT_restart_engine(bpy.types.Operator):
+    """Restart the engine process"""
+
+    bl_idname = "nfe.restart_engine"
+    bl_label = "Restart Engine"
+
+    def execute(self, context):
+        try:
+            engine.shutdown()
+            engine.client().start()
+        except EngineError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class NFE_OT_install_engine(bpy.types.Operator):
+    """Create a Python environment in the extension's user folder and install the engine into it"""
+
+    bl_idname = "nfe.install_engine"
+    bl_label = "Install Engine"
+    source: StringProperty(name="Engine source", default="", subtype="DIR_PATH")
+    _timer = None
+
+    def _steps(self, context):
+        source = bpy.path.abspath(self.source or prefs().engine_source)
+        if not source or not os.path.exists(os.path.join(source, "pyproject.toml")):
+            raise EngineError("set the engine source: the NeRFFaceEditing project folder (with pyproject.toml)")
+        venv = storage.user_dir("engine-venv")
+        return install_commands(source, venv), venv
+
+    def execute(self, context):
+        try:
+            steps, venv = self._steps(context)
+        except EngineError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        if bpy.app.background:
+            for cmd in steps:
+                proc = run_install_step(cmd)
+                out, _ = proc.communicate()
+                if proc.returncode:
+                    self.report({"ERROR"}, f"{' '.join(cmd[:4])} failed: {out.strip()[-300:]}")
+                    return {"CANCELLED"}
+            prefs().python = venv_python(venv)
+            return {"FINISHED"}
+        self._queue, self._venv, self._proc = list(steps), venv, None
+        self._total = len(steps)
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.5, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            if self._proc:
+                self._proc.kill()
+            return self._done(context, "install cancelled", {"CANCELLED"})
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        s = context.scene.nfe
+        if self._proc is not None and self._proc.poll() is None:
+            return {"PASS_THROUGH"}
+        if self._proc is not None and self._proc.returncode:
+            return self._done(context, f"install step failed: {self._proc.stdout.read()[-300:]}", {"CANCELLED"})
+        if not self._queue:
+            prefs().python = venv_python(self._venv)
+            return self._done(context, None, {"FINISHED"})
+        cmd = self._queue.pop(0)
+        s.busy, s.progress, s.status = True, (self._total - len(self._queue) - 1) / self._total, " ".join(cmd[2:5])
+        self._proc = run_install_step(cmd)
+        return {"PASS_THROUGH"}
+
+    def _done(self, context, error, status):
+        context.window_manager.event_timer_remove(self._timer)
+        s = context.scene.nfe
+        s.busy, s.progress, s.status = False, 0.0, ""
+        if error:
+            self.report({"ERROR"}, error)
+        return status
+
+
+CLASSES = (NFE_OT_generate, NFE_OT_preview, NFE_OT_paint_mask, NFE_OT_apply_edit, NFE_OT_style_transfer, NFE_OT_import_mesh,
+           NFE_OT_cancel, NFE_OT_restart_engine, NFE_OT_install_engine)

@@ -1,0 +1,68 @@
+"""The sidebar panel (3D viewport, tab "Face") and the faces list."""
+
+from __future__ import annotations
+
+import bpy
+
+from . import engine
+
+
+class NFE_UL_faces(bpy.types.UIList):
+    def draw_item(self, context, layout, data, item, icon, active_data, active_prop, index):
+        icon_value = item.thumbnail.preview.icon_id if item.thumbnail and item.thumbnail.preview else 0
+        row = layout.row()
+        row.label(text=item.name, icon_value=icon_value) if icon_value else row.label(text=item.name, icon="USER")
+        if item.mesh_object:
+            row.label(text="", icon="MESH_DATA")
+
+
+class NFE_PT_face(bpy.types.Panel):
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Face"
+    bl_label = "NeRFFaceEditing"
+
+    def draw(self, context):
+        layout = self.layout
+        s = context.scene.nfe
+        box = layout.box()
+        box.label(text=f"Engine: {engine.status_text()}")
+        row = box.row()
+        row.operator("nfe.restart_engine", icon="FILE_REFRESH")
+        if s.busy:
+            box.prop(s, "progress", text=s.status or "working", slider=True)
+            box.operator("nfe.cancel", icon="CANCEL")
+
+        col = layout.column(align=True)
+        col.label(text="Generate")
+        row = col.row(align=True)
+        row.prop(s, "seed")
+        row.prop(s, "truncation")
+        col.operator("nfe.generate", icon="ADD")
+
+        layout.template_list("NFE_UL_faces", "", context.scene, "nfe_faces", context.scene, "nfe_active", rows=4)
+
+        col = layout.column(align=True)
+        col.label(text="View and edit (active camera)")
+        col.prop(s, "preview_size")
+        col.operator("nfe.preview", icon="RENDER_STILL")
+        col.operator("nfe.paint_mask", icon="BRUSH_DATA")
+        col.prop(s, "edit_steps")
+        col.operator("nfe.apply_edit", icon="CHECKMARK")
+
+        col = layout.column(align=True)
+        col.label(text="Style")
+        if len(context.scene.nfe_faces):
+            col.prop(s, "donor_index", text=f"Donor: {context.scene.nfe_faces[min(s.donor_index, len(context.scene.nfe_faces) - 1)].name}")
+        col.prop(s, "mix")
+        col.operator("nfe.style_transfer", icon="SHADING_TEXTURE")
+
+        col = layout.column(align=True)
+        col.label(text="Mesh")
+        row = col.row(align=True)
+        row.prop(s, "mesh_resolution")
+        row.prop(s, "texture_size")
+        col.operator("nfe.import_mesh", icon="IMPORT")
+
+
+CLASSES = (NFE_UL_faces, NFE_PT_face)

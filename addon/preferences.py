@@ -1,0 +1,71 @@
+"""Add-on preferences: which Python runs the engine, the model, the device; and the engine installer."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import bpy
+from bpy.props import EnumProperty, StringProperty
+
+
+def venv_python(folder: str) -> str:
+    return os.path.join(folder, "Scripts", "python.exe") if sys.platform == "win32" else os.path.join(folder, "bin", "python")
+
+
+def find_engine_python() -> str:
+    """The engine's Python, found automatically: $NFE_PYTHON, the environment Install engine made in
+    the extension's user folder, then the project's .venv when $NFE_ENGINE_DIR names a checkout."""
+    candidates = [os.environ.get("NFE_PYTHON", "")]
+    try:
+        candidates.append(venv_python(bpy.utils.extension_path_user(__package__, path="engine-venv", create=False)))
+    except (ValueError, KeyError):
+        pass
+    if os.environ.get("NFE_ENGINE_DIR"):
+        candidates.append(venv_python(os.path.join(os.environ["NFE_ENGINE_DIR"], ".venv")))
+    for c in candidates:
+        if c and os.path.exists(c):
+            return c
+    return ""
+
+
+class NFE_Preferences(bpy.types.AddonPreferences):
+    bl_idname = __package__
+
+    python: StringProperty(name="Engine Python", subtype="FILE_PATH",
+                           description="Python of the environment where nfe_engine is installed (empty: found automatically)")
+    model: StringProperty(name="Model", default="default", description="default, or a model file (.safetensors / EG3D .pkl)")
+    device: EnumProperty(name="Device", items=[("cpu", "CPU", ""), ("cuda", "CUDA GPU", "")], default="cpu")
+    engine_source: StringProperty(name="Engine source", subtype="DIR_PATH",
+                                  description="Folder of the NeRFFaceEditing project (pyproject.toml) for Install engine")
+
+    def draw(self, context):
+        col = self.layout.column()
+        col.prop(self, "python")
+        col.label(text=f"Using: {self.resolved_python() or 'no engine found'}")
+        col.prop(self, "model")
+        col.prop(self, "device")
+        col.prop(self, "engine_source")
+        col.operator("nfe.install_engine")
+
+    def resolved_python(self) -> str:
+        return bpy.path.abspath(self.python) if self.python else find_engine_python()
+
+
+def prefs() -> NFE_Preferences:
+    return bpy.context.preferences.addons[__package__].preferences
+
+
+def install_commands(source: str, venv: str) -> list[list[str]]:
+    """The steps Install engine runs: a virtual environment, torch (the pinned CPU wheel spec), the engine."""
+    python = venv_python(venv)
+    base = shutil.which("python3.11") or shutil.which("python3") or sys.executable
+    return [[base, "-m", "venv", venv], [python, "-m", "pip", "install", "--upgrade", "pip"],
+            [python, "-m", "pip", "install", "torch==2.13.0"], [python, "-m", "pip", "install", source],
+            [python, "-m", "nfe_engine", "weights", "fetch"]]
+
+
+def run_install_step(cmd: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -1,0 +1,46 @@
+"""Scene data: the faces list (saved with the .blend) and the panel's settings."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty, CollectionProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+
+
+class NFE_FaceItem(bpy.types.PropertyGroup):
+    name: StringProperty(name="Name")
+    path: StringProperty(name="Face file", subtype="FILE_PATH")
+    seed: IntProperty(name="Seed", default=-1)
+    history: StringProperty(name="History", description="Operations that made this face (JSON)")
+    thumbnail: PointerProperty(name="Thumbnail", type=bpy.types.Image)
+    mask_image: PointerProperty(name="Mask", type=bpy.types.Image)
+    mask_camera: StringProperty(name="Mask camera", description="The engine camera the mask was rendered from (JSON)")
+    mesh_object: PointerProperty(name="Mesh", type=bpy.types.Object)
+
+
+class NFE_Settings(bpy.types.PropertyGroup):
+    seed: IntProperty(name="Seed", default=0, min=0)
+    truncation: FloatProperty(name="Truncation", default=0.7, min=0.0, max=1.0)
+    preview_size: IntProperty(name="Preview size", default=256, min=32, max=2048)
+    edit_steps: IntProperty(name="Edit steps", default=100, min=1, max=2000)
+    donor_index: IntProperty(name="Appearance donor", default=0, min=0)
+    mix: FloatProperty(name="Mix", default=1.0, min=0.0, max=1.0)
+    mesh_resolution: IntProperty(name="Resolution", default=256, min=32, max=1024)
+    texture_size: IntProperty(name="Texture", default=2048, min=64, max=8192)
+    busy: BoolProperty(name="Busy", default=False)
+    progress: FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
+    status: StringProperty(name="Status", default="")
+
+
+CLASSES = (NFE_FaceItem, NFE_Settings)
+
+
+def register_props() -> None:
+    bpy.types.Scene.nfe_faces = CollectionProperty(type=NFE_FaceItem)
+    bpy.types.Scene.nfe_active = IntProperty(name="Active face", default=0)
+    bpy.types.Scene.nfe = PointerProperty(type=NFE_Settings)
+
+
+def unregister_props() -> None:
+    del bpy.types.Scene.nfe
+    del bpy.types.Scene.nfe_active
+    del bpy.types.Scene.nfe_faces

@@ -1,0 +1,119 @@
+"""Building the scene from engine outputs: images, camera backgrounds, the imported head mesh with its
+material and per-part vertex groups, and the paint palette of the 15 labels."""
+
+from __future__ import annotations
+
+import os
+
+import bpy
+import numpy as np
+
+from .cameras import METRES_PER_UNIT
+from .labels import LABEL_NAMES, PALETTE
+
+
+def load_image(path: str, name: str) -> bpy.types.Image:
+    """Load (or reload in place) an image file under a fixed datablock name."""
+    image = bpy.data.images.get(name)
+    if image is not None and bpy.path.abspath(image.filepath) == path:
+        image.reload()
+        return image
+    if image is not None:
+        bpy.data.images.remove(image)
+    image = bpy.data.images.load(path, check_existing=False)
+    image.name = name
+    return image
+
+
+def set_camera_background(camera_obj, image) -> None:
+    cam = camera_obj.data
+    cam.show_background_images = True
+    bg = cam.background_images[0] if len(cam.background_images) else cam.background_images.new()
+    bg.image = image
+    bg.alpha = 1.0
+
+
+def label_palette() -> bpy.types.Palette:
+    palette = bpy.data.palettes.get("NFE Labels") or bpy.data.palettes.new("NFE Labels")
+    if len(palette.colors) != len(PALETTE):
+        palette.colors.clear()
+        for rgb in PALETTE:
+            c = palette.colors.new()
+            c.color = [v / 255.0 for v in rgb]  # palette colours are sRGB display values
+    return palette
+
+
+def import_head(glb_path: str, labels_path: str, name: str, replace: bpy.types.Object | None = None) -> bpy.types.Object:
+    """Import a GLB head (glTF's axis map: engine y-up -> Blender z-up), scale it to metres, smooth it,
+    add vertex groups per label (matched by position to the engine's per-vertex labels) and put it in
+    place of `replace` (same name and transform) if given."""
+    before = set(bpy.data.objects)
+    bpy.ops.import_scene.gltf(filepath=glb_path)
+    new = [o for o in bpy.data.objects if o not in before and o.type == "MESH"]
+    empties = [o for o in bpy.data.objects if o not in before and o.type != "MESH"]
+    if not new:
+        raise RuntimeError(f"{glb_path} held no mesh")
+    obj = new[0]
+    obj.parent = None
+    for o in empties:
+        bpy.data.objects.remove(o)
+    mesh = obj.data
+    mesh.transform(np_matrix_scale(METRES_PER_UNIT) @ obj.matrix_world)
+    obj.matrix_world = np_identity()
+    for poly in mesh.polygons:
+        poly.use_smooth = True
+    _vertex_groups(obj, labels_path)
+    if replace is not None:
+        matrix = replace.matrix_world.copy()
+        old_name = replace.name
+        old_mesh = replace.data
+        bpy.data.objects.remove(replace)
+        if old_mesh.users == 0:
+            bpy.data.meshes.remove(old_mesh)
+        obj.matrix_world = matrix
+        name = old_name
+    obj.name = name
+    mesh.name = name
+    return obj
+
+
+def np_matrix_scale(s: float):
+    from mathutils import Matrix
+
+    return Matrix.Scale(s, 4)
+
+
+def np_identity():
+    from mathutils import Matrix
+
+    return Matrix.Identity(4)
+
+
+def _vertex_groups(obj, labels_path: str) -> None:
+    from mathutils.kdtree import KDTree
+
+    data = np.load(labels_path)
+    verts = data["vertices"].astype(np.float64)
+    labels = data["labels"].astype(np.int64)
+    # engine coordinates -> Blender metres, glTF's axis map
+    pts = np.stack([verts[:, 0], -verts[:, 2], verts[:, 1]], axis=1) * METRES_PER_UNIT
+    tree = KDTree(len(pts))
+    for i, p in enumerate(pts):
+        tree.insert(p, i)
+    tree.balance()
+    groups = {}
+    for v in obj.data.vertices:
+        _, index, _ = tree.find(v.co)
+        label = int(labels[index])
+        if label not in groups:
+            groups[label] = (obj.vertex_groups.get(LABEL_NAMES[label]) or obj.vertex_groups.new(name=LABEL_NAMES[label]), [])
+        groups[label][1].append(v.index)
+    for group, members in groups.values():
+        group.add(members, 1.0, "REPLACE")
+
+
+def remove_file_quietly(path: str) -> None:
+    try:
+        os.remove(path)
+    except OSError:
+        pass

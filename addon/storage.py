@@ -1,0 +1,51 @@
+"""Where the add-on keeps files: never in its own folder. Face files live beside the saved .blend
+(`<name>_faces/`), or in the extension's user folder while the .blend is unsaved."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+
+import bpy
+
+
+def user_dir(*parts: str) -> str:
+    path = os.path.join(bpy.utils.extension_path_user(__package__, path="", create=True), *parts)
+    os.makedirs(path, exist_ok=True)
+    return path
+
+
+def faces_dir(blend_path: str | None = None) -> str:
+    blend_path = blend_path if blend_path is not None else bpy.data.filepath
+    if blend_path:
+        folder = os.path.splitext(blend_path)[0] + "_faces"
+    else:
+        folder = user_dir("unsaved_faces")
+    os.makedirs(folder, exist_ok=True)
+    return folder
+
+
+def job_dir(name: str) -> str:
+    return user_dir("jobs", re.sub(r"[^A-Za-z0-9_.-]", "_", name))
+
+
+def face_path(name: str) -> str:
+    return os.path.join(faces_dir(), re.sub(r"[^A-Za-z0-9_.-]", "_", name) + ".nfe")
+
+
+def adopt_unsaved_faces(scene, blend_path: str) -> None:
+    """Before a save to `blend_path`, copy face files kept elsewhere (the user folder, or beside the
+    .blend's old name) into the folder beside it, so the .blend and its faces travel together."""
+    if not blend_path:
+        return
+    target = faces_dir(blend_path)
+    for item in scene.nfe_faces:
+        if item.path and os.path.exists(item.path) and os.path.dirname(os.path.abspath(item.path)) != os.path.abspath(target):
+            dest = os.path.join(target, os.path.basename(item.path))
+            shutil.copy2(item.path, dest)
+            item.path = dest
+        for attr in ("thumbnail",):
+            image = getattr(item, attr)
+            if image is not None and not image.packed_file:
+                image.pack()  # thumbnails travel inside the .blend

@@ -1,0 +1,91 @@
+"""Run inside Blender's Python (the bpy module): install the built extension and drive it as a user's
+script would. Prints one JSON line with what it saw. argv: ZIP MODEL WORKDIR [--mesh]"""
+
+import json
+import os
+import sys
+
+import bpy
+
+zip_path, model, work = sys.argv[1:4]
+do_mesh = "--mesh" in sys.argv
+report = {}
+
+bpy.ops.wm.read_factory_settings(use_empty=True)
+bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+pkg = "bl_ext.user_default.nerf_face_editing"
+prefs = bpy.context.preferences.addons[pkg].preferences
+prefs.python = sys.executable
+prefs.model = model
+report["operators"] = sorted(name for name in dir(bpy.ops.nfe) if not name.startswith("_"))
+
+scene = bpy.context.scene
+scene.render.resolution_x = scene.render.resolution_y = 64
+cam_data = bpy.data.cameras.new("Cam")
+cam_data.lens = 4.2647 * cam_data.sensor_width  # the engine's frontal focal
+cam = bpy.data.objects.new("Cam", cam_data)
+scene.collection.objects.link(cam)
+scene.camera = cam
+cam.location = (0.0, -2.7 * 0.45, 0.2 * 0.45)  # engine (0, 0.2, 2.7) -> Blender metres
+cam.rotation_euler = (1.5707963, 0.0, 0.0)
+
+bpy.ops.nfe.generate(seed=7, truncation=0.7)
+bpy.ops.nfe.preview(size=64)
+report["faces"] = [f.name for f in scene.nfe_faces]
+report["preview"] = bool(bpy.data.images.get("NFE Preview Face 7"))
+bpy.ops.nfe.paint_mask(size=64)
+face = scene.nfe_faces[0]
+mask = face.mask_image
+px = list(mask.pixels)
+w, h = mask.size
+hair = (51 / 255, 204 / 255, 51 / 255)
+for y in range(h - 20, h - 8):  # a painted hair band near the top (Blender rows run bottom up)
+    for x in range(16, 48):
+        i = (y * w + x) * 4
+        px[i : i + 3] = hair
+mask.pixels[:] = px
+old_path = face.path
+bpy.ops.nfe.apply_edit(steps=2)
+report["edited"] = face.path != old_path and os.path.exists(face.path)
+report["history"] = [h["op"] for h in json.loads(face.history)]
+
+# a foreign colour in the mask: a message, nothing changed
+px[0:3] = (0.5, 0.1, 0.9)
+mask.pixels[:] = px
+path_before = face.path
+try:
+    bpy.ops.nfe.apply_edit(steps=1)
+    report["bad_mask"] = "accepted"
+except RuntimeError as exc:
+    report["bad_mask"] = str(exc)
+report["bad_mask_unchanged"] = face.path == path_before
+
+bpy.ops.nfe.generate(seed=8)
+bpy.ops.nfe.style_transfer(face_index=0, donor_index=1, mix=1.0)
+report["faces_after_style"] = [f.name for f in scene.nfe_faces]
+
+if do_mesh:
+    bpy.ops.nfe.import_mesh(face_index=0, resolution=64, texture_size=256)
+    obj = scene.nfe_faces[0].mesh_object
+    report["mesh"] = {"name": obj.name, "groups": sorted(g.name for g in obj.vertex_groups), "vertices": len(obj.data.vertices),
+                      "height_m": obj.dimensions.z, "material": obj.active_material.name if obj.active_material else None}
+    bpy.ops.nfe.import_mesh(face_index=0, resolution=64, texture_size=256)
+    report["mesh_objects_after_reimport"] = sum(1 for o in bpy.data.objects if o.type == "MESH")
+
+# a killed worker is restarted at the next operation
+from importlib import import_module  # noqa: E402
+
+eng = import_module(pkg + ".engine")
+eng.client().proc.kill()
+eng.client().proc.wait()
+bpy.ops.nfe.generate(seed=9)
+report["after_kill"] = len(scene.nfe_faces)
+
+blend = os.path.join(work, "faces.blend")
+bpy.ops.wm.save_as_mainfile(filepath=blend)
+bpy.ops.wm.open_mainfile(filepath=blend)
+scene = bpy.context.scene
+report["reopened"] = [(f.name, os.path.exists(f.path), os.path.dirname(f.path).endswith("faces_faces")) for f in scene.nfe_faces]
+bpy.ops.nfe.preview(face_index=0, size=32)
+report["preview_after_reopen"] = bool(bpy.data.images.get("NFE Preview Face 7"))
+print("REPORT " + json.dumps(report))

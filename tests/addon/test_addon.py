@@ -1,0 +1,54 @@
+"""The Blender extension, headless: built, validated, installed and driven by a script in Blender's
+Python (the bpy module), in a process of its own with its user folder in a temporary place."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def addon_zip():
+    pytest.importorskip("bpy")
+    proc = subprocess.run(["bash", str(ROOT / "scripts" / "build_addon.sh")], capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    return next((ROOT / "dist").glob("nerf_face_editing-*.zip"))
+
+
+def _session(addon_zip, tmp_path, model, *flags):
+    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
+    work = tmp_path / "work"
+    work.mkdir()
+    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "addon" / "blender_session.py"), str(addon_zip), model, str(work), *flags],
+                          capture_output=True, text=True, env=env, timeout=900, check=False)
+    line = next((x for x in proc.stdout.splitlines() if x.startswith("REPORT ")), None)
+    assert proc.returncode == 0 and line, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return json.loads(line[len("REPORT "):])
+
+
+def test_labels_travel_from_the_engine(addon_zip):
+    import zipfile
+
+    with zipfile.ZipFile(addon_zip) as z:
+        assert z.read("labels.py") == (ROOT / "nfe_engine" / "labels.py").read_bytes()
+        assert "blender_manifest.toml" in z.namelist()
+        assert not any("torch" in z.read(n).decode(errors="ignore") and n.endswith(".py") and "import torch" in z.read(n).decode()
+                       for n in z.namelist() if n.endswith(".py"))
+
+
+def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
+    r = _session(addon_zip, tmp_path, "init:tiny")
+    assert r["operators"] == ["apply_edit", "cancel", "generate", "import_mesh", "install_engine", "paint_mask", "preview",
+                              "restart_engine", "style_transfer"]
+    assert r["faces"] == ["Face 7"] and r["preview"]
+    assert r["edited"] and r["history"] == ["generate", "edit"]
+    assert "not label colours" in r["bad_mask"] and r["bad_mask_unchanged"]
+    assert r["faces_after_style"] == ["Face 7", "Face 8", "Face 7 x Face 8"]
+    assert r["after_kill"] == 4  # the killed worker came back for the next operation
+    assert all(exists and beside for _, exists, beside in r["reopened"]) and len(r["reopened"]) == 4
+    assert r["preview_after_reopen"]
