@@ -34,6 +34,14 @@ def _camera(context, item):
                          [list(row) for row in head] if head is not None else None)
 
 
+def _render_request(context, index: int, size: int, kind: str, output: str):
+    """(face item, ("render", params)) for one output of the active face from the active camera."""
+    item = _face(context, index)
+    params = {"face": item.path, "camera": _camera(context, item), "size": size or context.scene.nfe.preview_size,
+              "outputs": [output], "out_dir": storage.job_dir(f"{kind}_{item.name}")}
+    return item, ("render", params)
+
+
 def _new_face(context, name: str, result: dict, history_op: dict | None = None):
     item = context.scene.nfe_faces.add()
     item.name = name
@@ -84,11 +92,9 @@ class NFE_OT_preview(engine.JobOperator, bpy.types.Operator):
     size: IntProperty(name="Size", default=0, description="0: the panel's preview size")
 
     def request(self, context):
-        item = _face(context, self.face_index)
+        item, request = _render_request(context, self.face_index, self.size, "preview", "rgb")
         self._item_name = item.name
-        self._dir = storage.job_dir(f"preview_{item.name}")
-        size = self.size or context.scene.nfe.preview_size
-        return "render", {"face": item.path, "camera": _camera(context, item), "size": size, "outputs": ["rgb"], "out_dir": self._dir}
+        return request
 
     def finish(self, context, result):
         image = scene_build.load_image(result["outputs"]["rgb"], f"NFE Preview {self._item_name}")
@@ -105,12 +111,10 @@ class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
     size: IntProperty(name="Size", default=0)
 
     def request(self, context):
-        item = _face(context, self.face_index)
+        item, request = _render_request(context, self.face_index, self.size, "mask", "labels")
         self._index = list(context.scene.nfe_faces).index(item)
-        self._camera = _camera(context, item)
-        self._dir = storage.job_dir(f"mask_{item.name}")
-        size = self.size or context.scene.nfe.preview_size
-        return "render", {"face": item.path, "camera": self._camera, "size": size, "outputs": ["labels"], "out_dir": self._dir}
+        self._camera = request[1]["camera"]
+        return request
 
     def finish(self, context, result):
         item = context.scene.nfe_faces[self._index]
