@@ -11,6 +11,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from .errors import NFEError
 
 
@@ -62,6 +64,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--appearance", required=True, help="appearance donor: face file (.nfe)")
     p.add_argument("--mix", type=float, default=1.0, help="0 = own look, 1 = the donor's; in between interpolates")
     p.add_argument("--out", required=True, help="face file to write (.nfe)")
+
+    p = sub.add_parser("invert", help="turn a photo into a face (landmarks, alignment, pose, W/W+ optimisation, pivotal tuning)")
+    _common(p)
+    p.add_argument("photo", help="photo with one face (PNG, JPEG, ...)")
+    p.add_argument("--out", required=True, help="face file (.nfe); the generator tuning is written beside it")
+    p.add_argument("--yaw", type=float, default=None, help="camera yaw in degrees (default: estimated from the landmarks)")
+    p.add_argument("--pitch", type=float, default=None, help="camera pitch in degrees (default: estimated)")
+    p.add_argument("--w-steps", type=int, default=200)
+    p.add_argument("--wplus-steps", type=int, default=100)
+    p.add_argument("--tune-steps", type=int, default=100, help="pivotal tuning steps (0: none)")
+    p.add_argument("--aligned", help="also write the aligned crop (.png)")
 
     p = sub.add_parser("mesh", help="extract a face's head as a mesh with UVs, baked texture and part labels")
     _common(p)
@@ -209,6 +222,27 @@ def _cmd_style(args) -> dict:
     styled = engine.style(face, donor, args.mix)
     styled.save(args.out)
     return {"outputs": {"face": str(args.out)}, "mix": args.mix}
+
+
+def _cmd_invert(args) -> dict:
+    from .engine import Engine
+    from .image_io import read_image, write_png
+
+    if Path(args.out).suffix != ".nfe":
+        raise NFEError(f"{args.out}: the face is written as a .nfe face file")
+    photo = read_image(args.photo)
+    engine = Engine.load(args.model, args.device)
+    face, info = engine.invert(photo, args.yaw, args.pitch, w_steps=args.w_steps, wplus_steps=args.wplus_steps, tune_steps=args.tune_steps,
+                               progress=lambda s, n, stage, l: print(f"invert {stage} {s}/{n} " + " ".join(f"{k} {v:.4f}" for k, v in l.items()),
+                                                                     file=sys.stderr) if s % 20 == 0 or s == n else None)
+    face.save(args.out)
+    outputs = {"face": str(args.out)}
+    if face.tuning:
+        outputs["tuning"] = str(Path(args.out).with_name(Path(args.out).name + ".tuning.safetensors"))
+    if args.aligned:
+        write_png(args.aligned, info["aligned"])
+        outputs["aligned"] = str(args.aligned)
+    return {"outputs": outputs, "yaw": info["yaw"], "pitch": info["pitch"], "estimated_pose": info["estimated_pose"], "losses": info["losses"]}
 
 
 def _cmd_mesh(args) -> dict:
@@ -416,7 +450,7 @@ def _cmd_bench(args) -> dict:
     return bench_render(args.preset or "tiny", repeats=args.repeats, device=args.device, reference=not args.no_reference)
 
 
-COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "edit": _cmd_edit, "style": _cmd_style, "mesh": _cmd_mesh, "worker": _cmd_worker, "convert": _cmd_convert, "synth": _cmd_synth,
+COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "edit": _cmd_edit, "style": _cmd_style, "mesh": _cmd_mesh, "invert": _cmd_invert, "worker": _cmd_worker, "convert": _cmd_convert, "synth": _cmd_synth,
             "segment": _cmd_segment, "train": _cmd_train, "eval": _cmd_eval, "weights": _cmd_weights,
             "bench": _cmd_bench}
 

@@ -66,7 +66,7 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
               progress: Callable[[int, int, dict], None] | None = None, cancel: Callable[[], bool] | None = None) -> Face:
     """A new Face whose Psi_geo mask at `camera` is `target` (H, W) uint8 labels; `roi` (H, W) bool optional."""
     cfg = cfg or EditConfig()
-    g = engine.generator
+    g = engine.generator_for(face)
     if not g.disentangled:
         raise NFEError(f"model {engine.model_id} has no geometry decoder, so its faces cannot be edited by masks")
     if target.dtype != np.uint8 or target.max(initial=0) >= NUM_LABELS:
@@ -119,4 +119,4 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
     op = {"op": "edit", "camera": camera.label().round(6).tolist(), "steps": cfg.steps, "roi_pixels": int(roi_t.sum()),
           "labels": changed}
     return Face((ws0 + delta).detach().cpu(), face.appearance, face.model_id, face.seed, face.truncation,
-                [*face.history, op])
+                [*face.history, op], face.tuning)

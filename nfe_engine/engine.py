@@ -7,6 +7,7 @@ rendering a new view, or the same geometry with another face's appearance, never
 from __future__ import annotations
 
 import collections
+import copy
 import hashlib
 import os
 from pathlib import Path
@@ -66,6 +67,7 @@ class Engine:
         self._planes: collections.OrderedDict[bytes, tuple[torch.Tensor, AppearanceStats]] = collections.OrderedDict()
         self.synthesis_runs = 0  # how often the synthesis network ran (the cache keeps this low)
         self._lpips = None
+        self._tuned: dict[str, TriPlaneGenerator] = {}
 
     # ----------------------------------------------------------------------------------------------
     @classmethod
@@ -114,14 +116,35 @@ class Engine:
         with torch.no_grad():
             return self.generator.mapping(z.to(self.device, torch.float32), c, truncation, truncation_cutoff)
 
-    def _synthesise(self, ws: torch.Tensor) -> tuple[torch.Tensor, AppearanceStats]:
+    def generator_for(self, face: Face | None) -> TriPlaneGenerator:
+        """The generator that renders `face`: the model's, or a copy with the face's pivotal tuning added."""
+        if face is None or not face.tuning:
+            return self.generator
+        key = hashlib.sha1(b"".join(face.tuning[k].detach().cpu().numpy().tobytes() for k in sorted(face.tuning))).hexdigest()
+        if key not in self._tuned:
+            tuned = copy.deepcopy(self.generator)
+            state = tuned.state_dict()
+            unknown = set(face.tuning) - set(state)
+            if unknown:
+                raise NFEError(f"the face's generator tuning names weights this model lacks ({', '.join(sorted(unknown)[:3])}); "
+                               f"use the model it was made with ({face.model_id})")
+            with torch.no_grad():
+                for name, delta in face.tuning.items():
+                    state[name].add_(delta.to(state[name]))
+            self._tuned[key] = tuned
+            while len(self._tuned) > 2:
+                self._tuned.pop(next(iter(self._tuned)))
+        return self._tuned[key]
+
+    def _synthesise(self, ws: torch.Tensor, generator: TriPlaneGenerator | None = None) -> tuple[torch.Tensor, AppearanceStats]:
         """Normalised planes and own F_app of a W+ latent, from the cache when it holds them."""
-        key = hashlib.sha1(ws.detach().cpu().numpy().tobytes()).digest()
+        g = generator or self.generator
+        key = hashlib.sha1(ws.detach().cpu().numpy().tobytes() + str(id(g)).encode()).digest()
         if key in self._planes:
             self._planes.move_to_end(key)
             return self._planes[key]
         with torch.no_grad():
-            entry = self.generator.normalised_planes(ws.to(self.device, torch.float32))
+            entry = g.normalised_planes(ws.to(self.device, torch.float32))
         self.synthesis_runs += 1
         self._planes[key] = entry
         while len(self._planes) > _PLANE_CACHE_SIZE:
@@ -142,7 +165,7 @@ class Engine:
 
     def planes(self, face: Face, appearance: Face | AppearanceStats | None = None) -> torch.Tensor:
         """The face's tri-planes (1, 3, 32, R, R), de-normalised with its own (or the given) appearance."""
-        return denormalise(self._synthesise(face.ws)[0], self._stats(face, appearance))
+        return denormalise(self._synthesise(face.ws, self.generator_for(face))[0], self._stats(face, appearance))
 
     def _stats(self, face: Face, appearance: Face | AppearanceStats | None) -> AppearanceStats:
         if appearance is None:
@@ -178,8 +201,8 @@ class Engine:
         size = size or self.cfg.image_resolution
         if not 8 <= size <= 4096:
             raise NFEError(f"size must be between 8 and 4096 pixels, got {size}")
-        g = self.generator
-        normalised, _ = self._synthesise(face.ws)
+        g = self.generator_for(face)
+        normalised, _ = self._synthesise(face.ws, g)
         field = g.field(normalised, self._stats(face, appearance))
         cam2world = torch.from_numpy(camera.cam2world).to(self.device)[None]
         intrinsics = torch.from_numpy(camera.intrinsics).to(self.device)[None]
@@ -218,7 +241,8 @@ class Engine:
         from the face's own (0) to the donor's (1). The W+ latent, hence the geometry, is kept exactly."""
         stats = geometry.appearance.lerp(appearance.appearance, float(mix))
         op = {"op": "style", "appearance_seed": appearance.seed, "mix": float(mix)}
-        return Face(geometry.ws.clone(), stats, geometry.model_id, geometry.seed, geometry.truncation, [*geometry.history, op])
+        return Face(geometry.ws.clone(), stats, geometry.model_id, geometry.seed, geometry.truncation, [*geometry.history, op],
+                    geometry.tuning)
 
     def mesh(self, face: Face, resolution: int = 256, texture_size: int = 2048, progress=None, **options):
         """The face's head as a `mesh.extract.HeadMesh` (vertices, faces, normals, UVs, baked texture,
@@ -226,6 +250,14 @@ class Engine:
         from .mesh.extract import MeshConfig, build_mesh
 
         return build_mesh(self, face, MeshConfig(resolution=resolution, texture_size=texture_size, **options), progress)
+
+    def invert(self, image: np.ndarray, yaw: float | None = None, pitch: float | None = None, progress=None, cancel=None,
+               **options) -> tuple[Face, dict]:
+        """A photo (H, W, 3) float in [0, 1] as a face (see `inversion.py`): landmarks, FFHQ alignment, pose
+        (or the given yaw / pitch), W then W+ optimisation, pivotal tuning. Returns (face, info)."""
+        from .inversion import InversionConfig, invert
+
+        return invert(self, image, yaw, pitch, InversionConfig(**options), progress, cancel)
 
     def edit(self, face: Face, camera: Camera, target: np.ndarray, roi: np.ndarray | None = None, steps: int = 100,
              progress=None, cancel=None, **options) -> Face:

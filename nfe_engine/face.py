@@ -32,6 +32,9 @@ class Face:
     seed: int | None = None
     truncation: float | None = None
     history: list[dict] = field(default_factory=list)
+    # pivotal tuning of a photo inversion: weight offsets of the generator for this face (name -> tensor),
+    # stored beside the face file as <face>.tuning.safetensors and referenced from its metadata
+    tuning: dict[str, torch.Tensor] | None = None
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the face file atomically (bit-exact tensors)."""
@@ -49,6 +52,11 @@ class Face:
             "truncation": json.dumps(self.truncation),
             "history": json.dumps(self.history),
         }
+        if self.tuning:
+            sidecar = path.with_name(path.name + ".tuning.safetensors")
+            with atomic_path(sidecar) as tmp:
+                save_file({k: v.detach().cpu().contiguous() for k, v in self.tuning.items()}, str(tmp), metadata={"format": "nfe-tuning"})
+            meta["tuning"] = sidecar.name
         with atomic_path(path) as tmp:
             save_file(tensors, str(tmp), metadata=meta)
 
@@ -70,6 +78,13 @@ class Face:
         missing = {"ws", "appearance_mean", "appearance_std"} - set(tensors)
         if missing:
             raise NFEError(f"face file {path} lacks {', '.join(sorted(missing))}")
+        tuning = None
+        if meta.get("tuning"):
+            sidecar = path.with_name(meta["tuning"])
+            if not sidecar.is_file():
+                raise NFEError(f"face file {path} refers to its generator tuning {sidecar.name}, which is missing; "
+                               "keep the two files together")
+            tuning = load_file(str(sidecar))
         return cls(
             ws=tensors["ws"],
             appearance=AppearanceStats(tensors["appearance_mean"], tensors["appearance_std"]),
@@ -77,4 +92,5 @@ class Face:
             seed=json.loads(meta.get("seed", "null")),
             truncation=json.loads(meta.get("truncation", "null")),
             history=json.loads(meta.get("history", "[]")),
+            tuning=tuning,
         )

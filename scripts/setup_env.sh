@@ -15,6 +15,8 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install --quiet -e '.[test]'
     # Anny (head shapes of the synthetic world) without warp-lang (~400 MB, GPU skinning) and requests
     .venv/bin/python -m pip install --quiet --no-deps anny==0.6.2
+    # MediaPipe FaceMesh (photo inversion) without jax/jaxlib and sounddevice; pyproject lists what it uses
+    .venv/bin/python -m pip install --quiet --no-deps mediapipe==0.10.21
     # Blender as a Python module, for the add-on's headless tests and the demo (numpy < 2 like the engine)
     .venv/bin/python -m pip install --quiet bpy==4.5.15
     touch "$stamp"

@@ -101,7 +101,7 @@ def _colours(engine, face, field_, points: np.ndarray, normals: np.ndarray, cfg:
 
 def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> HeadMesh:
     cfg = cfg or MeshConfig()
-    g = engine.generator
+    g = engine.generator_for(face)
     if not g.disentangled:
         raise NFEError(f"model {engine.model_id} has no geometry decoder; meshes need one (for labels)")
     if cfg.bake not in ("views", "decoder"):
@@ -112,7 +112,7 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         raise NFEError(f"texture size must be between 64 and 8192, got {cfg.texture_size}")
     report = progress or (lambda stage: None)
     t0 = time.perf_counter()
-    normalised, _ = engine._synthesise(face.ws)
+    normalised, _ = engine._synthesise(face.ws, g)
     field_ = g.field(normalised, face.appearance.to(engine.device))
     box = g.cfg.rendering.box_warp
 
