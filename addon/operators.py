@@ -191,6 +191,34 @@ class NFE_OT_style_transfer(engine.JobOperator, bpy.types.Operator):
         _new_face(context, self._name, result, self._op)
 
 
+class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
+    """Turn a photo with one face into a new face (alignment, pose estimate, optimisation, tuning)"""
+
+    bl_idname = "nfe.invert_photo"
+    bl_label = "Invert Photo"
+    filepath: StringProperty(name="Photo", subtype="FILE_PATH")
+    steps: IntProperty(name="Steps", default=0, description="optimisation steps per stage (0: the engine's defaults)")
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def request(self, context):
+        photo = bpy.path.abspath(self.filepath)
+        if not os.path.isfile(photo):
+            raise EngineError(f"choose a photo file (got {photo or 'nothing'})")
+        self._name = _unique(context, os.path.splitext(os.path.basename(photo))[0])
+        out = storage.face_path(self._name)
+        params = {"photo": photo, "out": out, "aligned": out[:-4] + "_thumb.png"}
+        if self.steps:
+            params.update(w_steps=self.steps, wplus_steps=max(1, self.steps // 2), tune_steps=max(1, self.steps // 2))
+        return "invert", params
+
+    def finish(self, context, result):
+        item = _new_face(context, self._name, {**result, "thumbnail": result.get("aligned")}, {"op": "invert"})
+        item.seed = -1
+
+
 class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
     """Import the face as a textured mesh with part vertex groups (re-import replaces it in place)"""
 
@@ -307,5 +335,6 @@ class NFE_OT_install_engine(bpy.types.Operator):
         return status
 
 
-CLASSES = (NFE_OT_generate, NFE_OT_preview, NFE_OT_paint_mask, NFE_OT_apply_edit, NFE_OT_style_transfer, NFE_OT_import_mesh,
+CLASSES = (NFE_OT_generate, NFE_OT_preview, NFE_OT_paint_mask, NFE_OT_apply_edit, NFE_OT_style_transfer, NFE_OT_invert_photo,
+           NFE_OT_import_mesh,
            NFE_OT_cancel, NFE_OT_restart_engine, NFE_OT_install_engine)

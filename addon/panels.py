@@ -57,6 +57,8 @@ class NFE_PT_face(bpy.types.Panel):
         col.prop(s, "mix")
         col.operator("nfe.style_transfer", icon="SHADING_TEXTURE")
 
+        layout.operator("nfe.invert_photo", icon="IMAGE_DATA")
+
         col = layout.column(align=True)
         col.label(text="Mesh")
         row = col.row(align=True)

@@ -11,7 +11,8 @@ model stays loaded between requests (`load` changes it).
 
 Ops: ping, load {model, device}, generate {seed, truncation, out, thumbnail?, thumbnail_size?},
 render {face, camera, size?, outputs?, appearance?, out_dir}, edit {face, mask, camera, steps?, roi?, out},
-style {face, appearance, mix?, out}, mesh {face, out, resolution?, texture_size?}, shutdown.
+style {face, appearance, mix?, out}, invert {photo, out, yaw?, pitch?, w_steps?, wplus_steps?, tune_steps?, aligned?},
+mesh {face, out, resolution?, texture_size?}, shutdown.
 A camera is {"yaw", "pitch"} in degrees or {"cam2world": 16 floats (OpenCV, row-major), "intrinsics": 9}.
 """
 
@@ -152,6 +153,22 @@ class Worker:
         styled = e.style(self._face(p["face"]), self._face(p["appearance"]), float(p.get("mix", 1.0)))
         styled.save(p["out"])
         return {"face": p["out"]}
+
+    def op_invert(self, job, p):
+        from .image_io import read_image, write_png
+
+        e = self._engine()
+        photo = read_image(p["photo"])
+        steps = {k: int(p[k]) for k in ("w_steps", "wplus_steps", "tune_steps") if k in p}
+        face, info = e.invert(photo, p.get("yaw"), p.get("pitch"), **steps,
+                              progress=lambda s, n, stage, losses: self.progress(job, s / n, f"invert: {stage} {s}/{n}"),
+                              cancel=lambda: job in self.cancelled)
+        face.save(p["out"])
+        result = {"face": p["out"], "yaw": info["yaw"], "pitch": info["pitch"]}
+        if p.get("aligned"):
+            write_png(p["aligned"], info["aligned"])
+            result["aligned"] = p["aligned"]
+        return result
 
     def op_mesh(self, job, p):
         from .mesh.export import export

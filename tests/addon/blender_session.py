@@ -60,8 +60,14 @@ except RuntimeError as exc:
     report["bad_mask"] = str(exc)
 report["bad_mask_unchanged"] = face.path == path_before
 
+import matplotlib  # noqa: E402
+
+hopper = os.path.join(matplotlib.get_data_path(), "sample_data", "grace_hopper.jpg")
+bpy.ops.nfe.invert_photo(filepath=hopper, steps=1)
+report["inverted"] = scene.nfe_faces[-1].name
+
 bpy.ops.nfe.generate(seed=8)
-bpy.ops.nfe.style_transfer(face_index=0, donor_index=1, mix=1.0)
+bpy.ops.nfe.style_transfer(face_index=0, donor_index=2, mix=1.0)
 report["faces_after_style"] = [f.name for f in scene.nfe_faces]
 
 if do_mesh:

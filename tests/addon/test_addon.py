@@ -43,12 +43,13 @@ def test_labels_travel_from_the_engine(addon_zip):
 
 def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     r = _session(addon_zip, tmp_path, "init:tiny")
-    assert r["operators"] == ["apply_edit", "cancel", "generate", "import_mesh", "install_engine", "paint_mask", "preview",
-                              "restart_engine", "style_transfer"]
+    assert r["operators"] == ["apply_edit", "cancel", "generate", "import_mesh", "install_engine", "invert_photo", "paint_mask",
+                              "preview", "restart_engine", "style_transfer"]
+    assert r["inverted"] == "grace_hopper"
     assert r["faces"] == ["Face 7"] and r["preview"]
     assert r["edited"] and r["history"] == ["generate", "edit"]
     assert "not label colours" in r["bad_mask"] and r["bad_mask_unchanged"]
-    assert r["faces_after_style"] == ["Face 7", "Face 8", "Face 7 x Face 8"]
-    assert r["after_kill"] == 4  # the killed worker came back for the next operation
-    assert all(exists and beside for _, exists, beside in r["reopened"]) and len(r["reopened"]) == 4
+    assert r["faces_after_style"] == ["Face 7", "grace_hopper", "Face 8", "Face 7 x Face 8"]
+    assert r["after_kill"] == 5  # the killed worker came back for the next operation
+    assert all(exists and beside for _, exists, beside in r["reopened"]) and len(r["reopened"]) == 5
     assert r["preview_after_reopen"]
