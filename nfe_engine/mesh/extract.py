@@ -62,30 +62,34 @@ def _query(field_, points: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarr
     return np.concatenate(colours), np.concatenate(labels)
 
 
-def calibrate_level(engine, face, field_, resolution: int = 64) -> float:
-    """The raw density at the depth the renderer reports, median over covered pixels of three views.
+def calibrate_level(engine, face, field_, resolution: int = 64, samples: int = 96) -> float:
+    """The surface level that gives the mesh the silhouette of the renders: along rays at the edge of
+    the rendered silhouette (opacity between 0.35 and 0.65, three views) the densest sample is what the
+    level must equal there; the median over those rays.
 
     EG3D's FFHQ model meshes well at level 10; a smaller model's density has another scale, and the
     surface a user expects is the one the renders show, so the level is read off the renders."""
     from ..camera import Camera
+    from ..rendering.rays import pixel_rays
 
-    values = []
+    rcfg = engine.cfg.rendering
+    t = torch.linspace(rcfg.ray_start, rcfg.ray_end, samples)
+    maxima = []
     for yaw in (-30.0, 0.0, 30.0):
         cam = Camera.orbit(yaw, 0.0)
-        out = engine.render(face, cam, resolution, ("depth", "opacity"), jitter=False, neural_resolution=resolution)
-        covered = out["opacity"] > 0.5
-        if not covered.any():
+        out = engine.render(face, cam, resolution, ("opacity",), jitter=False, neural_resolution=resolution)
+        edge = torch.from_numpy(((out["opacity"] > 0.35) & (out["opacity"] < 0.65)).reshape(-1))
+        if not edge.any():
             continue
-        from ..rendering.rays import pixel_rays
-
         origins, dirs = pixel_rays(torch.from_numpy(cam.cam2world)[None], torch.from_numpy(cam.intrinsics)[None], resolution)
-        depth = torch.from_numpy(out["depth"]).reshape(1, -1, 1)
-        pts = (origins + dirs * depth)[0][torch.from_numpy(covered.reshape(-1))]
+        o, d = origins[0][edge], dirs[0][edge]
+        pts = (o[:, None] + d[:, None] * t[None, :, None]).reshape(-1, 3)
         with torch.no_grad():
-            values.append(field_(pts[None].to(engine.device))[0][0, :, 0].float().cpu().numpy())
-    if not values:
-        raise NFEError("the face renders no opaque pixel from the front or the sides: there is no surface to mesh")
-    return float(np.median(np.concatenate(values)))
+            sigma = field_(pts[None].to(engine.device))[0][0, :, 0].float().cpu().reshape(-1, samples)
+        maxima.append(sigma.amax(1).numpy())
+    if not maxima:
+        raise NFEError("the face renders no silhouette from the front or the sides: there is no surface to mesh")
+    return float(np.median(np.concatenate(maxima)))
 
 
 def _colours(engine, face, field_, points: np.ndarray, normals: np.ndarray, cfg: MeshConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -77,6 +77,38 @@ if do_mesh:
                       "height_m": obj.dimensions.z, "material": obj.active_material.name if obj.active_material else None}
     bpy.ops.nfe.import_mesh(face_index=0, resolution=64, texture_size=256)
     report["mesh_objects_after_reimport"] = sum(1 for o in bpy.data.objects if o.type == "MESH")
+    # the engine's silhouette and Blender's render of the imported mesh from the same cameras
+    import math  # noqa: E402
+
+    import numpy as np  # noqa: E402
+    from importlib import import_module  # noqa: E402
+
+    ops_mod = import_module(pkg + ".operators")
+    eng_mod = import_module(pkg + ".engine")
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.render.film_transparent = True
+    scene.render.resolution_x = scene.render.resolution_y = 96
+    ious = []
+    for yaw, pitch in ((0.0, 0.0), (30.0, 10.0), (-35.0, -5.0)):
+        r = 2.7 * 0.45
+        y, p = math.radians(yaw), math.radians(pitch)
+        cam.location = (r * math.sin(y) * math.cos(p), -r * math.cos(y) * math.cos(p), r * math.sin(p))
+        direction = -np.array(cam.location)
+        cam.rotation_euler = (math.pi / 2 + math.atan2(direction[2], math.hypot(direction[0], direction[1])), 0.0,
+                              math.atan2(-direction[0], direction[1]))
+        bpy.context.view_layer.update()
+        face = scene.nfe_faces[0]
+        out_dir = os.path.join(work, f"sil_{yaw:g}")
+        res = eng_mod.client().call("render", face=face.path, camera=ops_mod._camera(bpy.context, face), size=96,
+                                    outputs=["opacity"], out_dir=out_dir)
+        eng_img = bpy.data.images.load(res["outputs"]["opacity"])
+        eng_alpha = np.array(eng_img.pixels[:]).reshape(96, 96, 4)[..., 0] > 0.5
+        scene.render.filepath = os.path.join(work, f"blender_{yaw:g}.png")
+        bpy.ops.render.render(write_still=True)
+        bl_img = bpy.data.images.load(scene.render.filepath)
+        bl_alpha = np.array(bl_img.pixels[:]).reshape(96, 96, 4)[..., 3] > 0.5
+        ious.append(float((eng_alpha & bl_alpha).sum() / max((eng_alpha | bl_alpha).sum(), 1)))
+    report["silhouette_iou"] = ious
 
 # a killed worker is restarted at the next operation
 from importlib import import_module  # noqa: E402
