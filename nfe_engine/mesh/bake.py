@@ -79,13 +79,14 @@ def dilate_labels(labels: np.ndarray, covered: np.ndarray, pixels: int = 8) -> n
 BAKE_VIEWS = tuple((float(y), 0.0) for y in range(-90, 91, 30)) + tuple((float(y), p) for p in (-30.0, 30.0) for y in (-60, 0, 60)) + ((0.0, 60.0),)
 
 
-def project_views(engine, face, points: np.ndarray, normals: np.ndarray, size: int, views=BAKE_VIEWS, tolerance: float = 0.02,
-                  sharpness: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+def project_views(engine, face, points: np.ndarray, normals: np.ndarray, size: int, mesh_vertices: np.ndarray, mesh_faces: np.ndarray,
+                  views=BAKE_VIEWS, tolerance: float = 0.01, sharpness: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
     """Colour of surface points from super-resolved renders: each view's pixel where the point projects,
-    if the point is visible there (its distance to the camera within `tolerance` of the rendered depth),
-    weighted by cos(angle between normal and view ray)^sharpness. -> colours (K, 3), weight sums (K,)."""
+    if the point is visible there (its distance to the camera within `tolerance` of the mesh's own depth
+    in that view, rasterised at 4x the render size), weighted by cos(angle between normal and view
+    ray)^sharpness. -> colours (K, 3), weight sums (K,)."""
     from ..camera import Camera
-    from ..raster import project
+    from ..raster import project, rasterize
 
     p = torch.from_numpy(np.ascontiguousarray(points, np.float32))
     n = torch.from_numpy(np.ascontiguousarray(normals, np.float32))
@@ -93,12 +94,16 @@ def project_views(engine, face, points: np.ndarray, normals: np.ndarray, size: i
     wsum = torch.zeros(len(p))
     for yaw, pitch in views:
         cam = Camera.orbit(yaw, pitch)
-        out = engine.render(face, cam, size, ("rgb", "depth"), jitter=False)
+        out = engine.render(face, cam, size, ("rgb",), jitter=False)
         c2w = torch.from_numpy(cam.cam2world).float()
         xy, z = project(p, c2w, torch.from_numpy(cam.intrinsics).float(), size)
         grid = (xy / size * 2 - 1)[None, None]  # pixel centres at +0.5: align_corners=False
         rgb = F.grid_sample(torch.from_numpy(out["rgb"]).permute(2, 0, 1)[None].float(), grid, align_corners=False)[0, :, 0].T
-        depth = F.grid_sample(torch.from_numpy(out["depth"])[None, None].float(), grid, align_corners=False)[0, 0, 0]
+        frag = rasterize(torch.from_numpy(mesh_vertices).float(), torch.from_numpy(mesh_faces).long(), c2w,
+                         torch.from_numpy(cam.intrinsics).float(), 4 * size)
+        zbuf = torch.where(frag.triangle >= 0, frag.depth, torch.full_like(frag.depth, 1e9))
+        zbuf = -F.max_pool2d(-zbuf[None, None], 3, stride=1, padding=1)[0, 0]  # nearest surface around the pixel
+        depth = F.grid_sample(zbuf[None, None], grid, mode="nearest", align_corners=False)[0, 0, 0]
         to_cam = c2w[:3, 3] - p
         dist = to_cam.norm(dim=-1)
         inside = (xy >= 0).all(-1) & (xy < size).all(-1) & (z > 0)

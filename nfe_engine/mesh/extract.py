@@ -92,12 +92,13 @@ def calibrate_level(engine, face, field_, resolution: int = 64, samples: int = 9
     return float(np.median(np.concatenate(maxima)))
 
 
-def _colours(engine, face, field_, points: np.ndarray, normals: np.ndarray, cfg: MeshConfig) -> tuple[np.ndarray, np.ndarray]:
+def _colours(engine, face, field_, points: np.ndarray, normals: np.ndarray, cfg: MeshConfig, mesh) -> tuple[np.ndarray, np.ndarray]:
     """Colour (K, 3) and label (K,) at surface points: the decoders', with colour from the renders
     where views see the point (blended by the view weight), when cfg.bake == "views"."""
     colours, labels = _query(field_, points, cfg.chunk)
     if cfg.bake == "views":
-        viewed, weight = bake.project_views(engine, face, points, normals, cfg.bake_render_size or engine.cfg.image_resolution)
+        viewed, weight = bake.project_views(engine, face, points, normals, cfg.bake_render_size or engine.cfg.image_resolution,
+                                            np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int64))
         t = np.clip(weight / 0.25, 0, 1)[:, None]
         colours = t * viewed + (1 - t) * colours
     return colours.astype(np.float32), labels
@@ -150,7 +151,7 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         points = np.einsum("kj,kjd->kd", bary, v[f[fids]])
         texel_normals = np.einsum("kj,kjd->kd", bary, normals[f[fids]])
         texel_normals /= np.linalg.norm(texel_normals, axis=1, keepdims=True).clip(1e-9)
-        colours, labels = _colours(engine, face, field_, points, texel_normals, cfg)
+        colours, labels = _colours(engine, face, field_, points, texel_normals, cfg, mesh)
         size = cfg.texture_size
         texture = np.zeros((size, size, 3), np.float32)
         label_texture = np.zeros((size, size), np.uint8)
@@ -164,7 +165,7 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
     else:
         t_uv = t_surface
         coverage = 0.0
-    vertex_colours, vertex_labels = _colours(engine, face, field_, np.asarray(mesh.vertices), normals, cfg)
+    vertex_colours, vertex_labels = _colours(engine, face, field_, np.asarray(mesh.vertices), normals, cfg, mesh)
     t_end = time.perf_counter()
     stats = {**counts, "level": level, "faces": int(len(mesh.faces)), "vertices": int(len(mesh.vertices)), "watertight": watertight,
              "uv_coverage": coverage, "seconds": {"grid": round(t_grid - t0, 2), "surface": round(t_surface - t_grid, 2),

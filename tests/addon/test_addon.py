@@ -53,3 +53,20 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert r["after_kill"] == 5  # the killed worker came back for the next operation
     assert all(exists and beside for _, exists, beside in r["reopened"]) and len(r["reopened"]) == 5
     assert r["preview_after_reopen"]
+
+
+def test_import_mesh_with_the_default_model(addon_zip, tmp_path):
+    from nfe_engine.engine import EMBEDDED_MODEL
+
+    if not EMBEDDED_MODEL.is_file():
+        pytest.skip("no embedded default model in this build")
+    r = _session(addon_zip, tmp_path, "default", "--mesh")
+    mesh = r["mesh"]
+    assert mesh["name"] == "Face 7" and mesh["material"] and {"skin", "hair"} <= set(mesh["groups"])
+    assert 0.15 < mesh["height_m"] < 0.4  # real-world scale (head, neck and collar: 0.34 m measured)
+    assert r["mesh_objects_after_reimport"] == 1  # re-import replaced it in place
+    # the engine's silhouette and Blender's render of the imported mesh, same cameras (three poses)
+    assert min(r["silhouette_iou"]) > SILHOUETTE_IOU_FLOOR
+
+
+SILHOUETTE_IOU_FLOOR = 0.95  # measured 0.972-0.983 with the default model

@@ -1,0 +1,56 @@
+"""The embedded default model: it loads with no download, renders labels, and keeps the quality it
+shipped with (floors below the figures in docs/model-card.md, on a few held-out heads)."""
+
+import numpy as np
+import pytest
+import torch
+
+from nfe_engine.camera import Camera
+from nfe_engine.checkpoint import load_model
+from nfe_engine.engine import EMBEDDED_MODEL, Engine
+from nfe_engine.evaluation import EMBEDDED_BASE
+from nfe_engine.labels import label_index
+from nfe_engine.synthetic.world import SyntheticWorld
+
+pytestmark = pytest.mark.skipif(not EMBEDDED_MODEL.is_file(), reason="no embedded default model in this build")
+
+
+@pytest.fixture(scope="module")
+def engine():
+    return Engine.load("default")
+
+
+def test_default_model_is_small_and_disentangled(engine):
+    assert engine.generator.disentangled
+    total = sum(p.stat().st_size for p in EMBEDDED_MODEL.parent.glob("*.safetensors"))
+    assert total < 25 * 2**20
+
+
+def test_masks_and_reconstruction_keep_their_quality(engine):
+    world = SyntheticWorld()
+    base, _ = load_model(EMBEDDED_BASE)
+    ious, psnrs = {k: [] for k in ("background", "skin", "hair")}, []
+    for seed, (yaw, pitch) in zip((900_003, 900_011, 900_020, 900_032), ((0, 0), (25, 5), (-30, -5), (10, 10))):
+        cam = Camera.orbit(yaw, pitch)
+        face = engine.generate(seed=seed, truncation=1.0)
+        out = engine.render(face, cam, 128, ("rgb", "labels"), jitter=False)
+        truth = world.render([world.params(seed=seed)], [cam], 128)["labels"][0]
+        for name in ious:
+            i = label_index(name)
+            a, b = out["labels"] == i, truth == i
+            ious[name].append((a & b).sum() / max((a | b).sum(), 1))
+        with torch.no_grad():
+            ref = base(face.ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"].clamp(-1, 1)
+        ref = ref[0].permute(1, 2, 0).numpy() * 0.5 + 0.5
+        psnrs.append(-10 * np.log10(np.mean((out["rgb"] - ref) ** 2)))
+    assert np.mean(ious["background"]) > 0.7 and np.mean(ious["skin"]) > 0.3 and np.mean(ious["hair"]) > 0.15
+    assert np.mean(psnrs) > 24  # G~ reproduces the frozen G (27.8 dB over the full held-out set)
+
+
+def test_style_transfer_keeps_the_default_models_geometry(engine):
+    a, b = engine.generate(seed=900_003), engine.generate(seed=900_011)
+    cam = Camera.orbit(20, 0)
+    own = engine.render(a, cam, 64, ("labels", "depth"), jitter=False)
+    styled = engine.render(engine.style(a, b), cam, 64, ("labels", "depth", "rgb"), jitter=False)
+    np.testing.assert_array_equal(own["labels"], styled["labels"])
+    np.testing.assert_array_equal(own["depth"], styled["depth"])
