@@ -115,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("what", choices=("parser", "base", "nfe"))
     p.add_argument("--preset", default="tiny", help="base: generator preset (tiny, ffhq512, ...)")
     p.add_argument("--base", help="nfe: the frozen base generator (.safetensors or EG3D .pkl)")
+    p.add_argument("--init", help="base/nfe: start from this model file's weights (e.g. nfe_engine/models/default_base.safetensors)")
     p.add_argument("--views", type=int, default=4000, help="parser: synthetic training views")
     p.add_argument("--heads", type=int, default=None, help="base/nfe: synthetic training heads")
     p.add_argument("--held-out", type=int, default=200, help="parser: held-out views it is measured on")
@@ -362,7 +363,7 @@ def _cmd_train(args) -> dict:
 
         from .training.base import BaseTrainConfig, train_base
 
-        cfg = BaseTrainConfig(preset=args.preset, seed=args.seed)
+        cfg = BaseTrainConfig(preset=args.preset, seed=args.seed, init=args.init)
         cfg = replace(cfg, **{k: v for k, v in (("heads", args.heads), ("steps", args.steps), ("batch", args.batch)) if v is not None})
         return train_base(cfg, args.out, args.cache or "out/base_data", args.device, args.max_minutes, not args.no_resume, log)
     if args.what == "nfe":
@@ -372,7 +373,7 @@ def _cmd_train(args) -> dict:
 
         if not args.base:
             raise NFEError("nfe train nfe needs --base: the frozen base generator (.safetensors or EG3D .pkl)")
-        cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation))
+        cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation), init=args.init)
         cfg = replace(cfg, **{k: v for k, v in (("steps", args.steps), ("batch", args.batch)) if v is not None})
         return train_nfe(cfg, args.base, args.out, args.device, args.max_minutes, not args.no_resume, log)
     return _train_parser(args, log)

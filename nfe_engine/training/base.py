@@ -52,6 +52,7 @@ class BaseTrainConfig:
     weights: dict = field(default_factory=lambda: {"l1_raw": 1.0, "l1": 1.0, "lpips": 1.0, "depth": 5.0, "opacity": 1.0})
     seed: int = 0
     checkpoint_every: int = 100
+    init: str | None = None  # start from this model file's weights (e.g. the shipped base) instead of random ones
 
 
 def _targets(data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int) -> dict[str, torch.Tensor]:
@@ -118,6 +119,12 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     data = render_view_set(vs, data_dir, log=log if rank == 0 else None)
     torch.manual_seed(cfg.seed)
     G = TriPlaneGenerator(dataclasses.replace(preset(cfg.preset), disentangled=False)).to(dev).train()  # EG3D's structure
+    if cfg.init:
+        from ..checkpoint import check_state_dict, load_model
+
+        start, _ = load_model(cfg.init)
+        check_state_dict(G, start.state_dict(), cfg.init)
+        G.load_state_dict(start.state_dict())
     lpips = LPIPS.pretrained().to(dev) if cfg.weights.get("lpips", 0) > 0 else None
     model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
     ckpt = out_dir / "checkpoint.pt"

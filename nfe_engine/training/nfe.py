@@ -61,6 +61,7 @@ class NFETrainConfig:
     ablations: tuple[str, ...] = ()
     seed: int = 0
     checkpoint_every: int = 50
+    init: str | None = None  # start G~ from this NeRFFaceEditing model file (e.g. the shipped default) instead of a copy of G
 
 
 def disentangled_copy(G: TriPlaneGenerator) -> TriPlaneGenerator:
@@ -157,7 +158,13 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     G = load_base(base).to(dev).eval().requires_grad_(False)
-    Gt = disentangled_copy(G).to(dev).train()
+    Gt = disentangled_copy(G)
+    if cfg.init:
+        start, _ = load_model(cfg.init)
+        if not start.disentangled:
+            raise NFEError(f"--init {cfg.init} is not a NeRFFaceEditing model (it has no geometry decoder)")
+        Gt.load_state_dict(start.state_dict())
+    Gt = Gt.to(dev).train()
     Gt.backbone.mapping.requires_grad_(False)
     lpips = LPIPS.pretrained().to(dev)
     parser = load_parser()

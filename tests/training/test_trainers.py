@@ -96,6 +96,21 @@ def test_nfe_training_makes_a_model_with_labels(tmp_path):
         train_nfe(cfg, tmp_path / "run" / "nfe.safetensors", tmp_path / "run3")
 
 
+def test_training_continues_from_shipped_weights(tmp_path, tiny_views):
+    first = train_base(BaseTrainConfig(heads=2, views=2, batch=2, steps=1), tmp_path / "a", tiny_views, log=lambda m: None)
+    G1, _ = load_model(first["model"])
+    cfg = BaseTrainConfig(heads=2, views=2, batch=2, steps=1, lr=0.0, init=first["model"])
+    G2, _ = load_model(train_base(cfg, tmp_path / "b", tiny_views, log=lambda m: None)["model"])
+    assert torch.equal(G1.backbone.synthesis.b4.const, G2.backbone.synthesis.b4.const)  # lr 0: the init weights, kept
+    nfe_run = train_nfe(NFETrainConfig(steps=1, lr=0.0), first["model"], tmp_path / "n", log=lambda m: None)
+    again = train_nfe(NFETrainConfig(steps=1, lr=0.0, init=nfe_run["model"]), first["model"], tmp_path / "n2", log=lambda m: None)
+    a, _ = load_model(nfe_run["model"])
+    b, _ = load_model(again["model"])
+    assert torch.equal(a.decoder.geo_net[0].weight, b.decoder.geo_net[0].weight)
+    with pytest.raises(NFEError, match="not a NeRFFaceEditing model"):
+        train_nfe(NFETrainConfig(steps=1, init=first["model"]), first["model"], tmp_path / "n3", log=lambda m: None)
+
+
 def test_disentangled_copy_starts_from_the_base():
     torch.manual_seed(0)
     G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False)).eval()
