@@ -3,12 +3,11 @@ material and per-part vertex groups, and the paint palette of the 15 labels."""
 
 from __future__ import annotations
 
-import os
-
 import bpy
 import numpy as np
+from mathutils import Matrix
 
-from .cameras import METRES_PER_UNIT
+from .cameras import METRES_PER_UNIT, engine_to_blender_points
 from .labels import LABEL_NAMES, PALETTE
 
 
@@ -58,8 +57,8 @@ def import_head(glb_path: str, labels_path: str, name: str, replace: bpy.types.O
     for o in empties:
         bpy.data.objects.remove(o)
     mesh = obj.data
-    mesh.transform(np_matrix_scale(METRES_PER_UNIT) @ obj.matrix_world)
-    obj.matrix_world = np_identity()
+    mesh.transform(Matrix.Scale(METRES_PER_UNIT, 4) @ obj.matrix_world)
+    obj.matrix_world = Matrix.Identity(4)
     for poly in mesh.polygons:
         poly.use_smooth = True
     _vertex_groups(obj, labels_path)
@@ -77,26 +76,12 @@ def import_head(glb_path: str, labels_path: str, name: str, replace: bpy.types.O
     return obj
 
 
-def np_matrix_scale(s: float):
-    from mathutils import Matrix
-
-    return Matrix.Scale(s, 4)
-
-
-def np_identity():
-    from mathutils import Matrix
-
-    return Matrix.Identity(4)
-
-
 def _vertex_groups(obj, labels_path: str) -> None:
     from mathutils.kdtree import KDTree
 
     data = np.load(labels_path)
-    verts = data["vertices"].astype(np.float64)
     labels = data["labels"].astype(np.int64)
-    # engine coordinates -> Blender metres, glTF's axis map
-    pts = np.stack([verts[:, 0], -verts[:, 2], verts[:, 1]], axis=1) * METRES_PER_UNIT
+    pts = engine_to_blender_points(data["vertices"])
     tree = KDTree(len(pts))
     for i, p in enumerate(pts):
         tree.insert(p, i)
@@ -111,9 +96,3 @@ def _vertex_groups(obj, labels_path: str) -> None:
     for group, members in groups.values():
         group.add(members, 1.0, "REPLACE")
 
-
-def remove_file_quietly(path: str) -> None:
-    try:
-        os.remove(path)
-    except OSError:
-        pass

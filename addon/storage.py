@@ -45,7 +45,5 @@ def adopt_unsaved_faces(scene, blend_path: str) -> None:
             dest = os.path.join(target, os.path.basename(item.path))
             shutil.copy2(item.path, dest)
             item.path = dest
-        for attr in ("thumbnail",):
-            image = getattr(item, attr)
-            if image is not None and not image.packed_file:
-                image.pack()  # thumbnails travel inside the .blend
+        if item.thumbnail is not None and not item.thumbnail.packed_file:
+            item.thumbnail.pack()  # thumbnails travel inside the .blend

@@ -164,14 +164,7 @@ def _load_faces(engine, *paths):
     """Face files (None stays None), checked against the engine's latent shape."""
     from .face import Face
 
-    faces = []
-    for path in paths:
-        f = Face.load(path) if path else None
-        if f is not None and tuple(f.ws.shape[1:]) != (engine.cfg.num_ws, engine.cfg.mapping.w_dim):
-            raise NFEError(f"{path}: face latent has shape {tuple(f.ws.shape)}, but model {engine.model_id} expects "
-                           f"(1, {engine.cfg.num_ws}, {engine.cfg.mapping.w_dim}); use the model it was made with ({f.model_id})")
-        faces.append(f)
-    return faces
+    return [engine.check_face(Face.load(path), path) if path else None for path in paths]
 
 
 def _camera(args):
@@ -191,17 +184,14 @@ def _cmd_edit(args) -> dict:
     import numpy as np
 
     from .engine import Engine
-    from .image_io import read_image, read_label_mask
+    from .image_io import read_label_mask, read_roi_mask
 
     if Path(args.out).suffix != ".nfe":
         raise NFEError(f"{args.out}: the edited face is written as a .nfe face file")
     engine = Engine.load(args.model, args.device)
     (face,) = _load_faces(engine, args.face)
     target = read_label_mask(args.mask)
-    roi = None
-    if args.roi:
-        pixels = read_image(args.roi)
-        roi = (pixels if pixels.ndim == 2 else pixels[..., :3].max(axis=-1)) > 0.5
+    roi = read_roi_mask(args.roi) if args.roi else None
     edited = engine.edit(face, _camera(args), target, roi, steps=args.steps,
                          progress=lambda s, n, losses: print(f"edit {s}/{n} " + " ".join(f"{k} {v:.4f}" for k, v in losses.items()),
                                                              file=sys.stderr) if s % 10 == 0 or s == n else None)

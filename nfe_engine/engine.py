@@ -116,11 +116,18 @@ class Engine:
         with torch.no_grad():
             return self.generator.mapping(z.to(self.device, torch.float32), c, truncation, truncation_cutoff)
 
+    def check_face(self, face: Face, what: str = "face") -> Face:
+        """`face` if its latent fits this model, else an error naming the model it was made with."""
+        if tuple(face.ws.shape[1:]) != (self.cfg.num_ws, self.cfg.mapping.w_dim):
+            raise NFEError(f"{what}: face latent has shape {tuple(face.ws.shape)}, but model {self.model_id} expects "
+                           f"(1, {self.cfg.num_ws}, {self.cfg.mapping.w_dim}); use the model it was made with ({face.model_id})")
+        return face
+
     def generator_for(self, face: Face | None) -> TriPlaneGenerator:
         """The generator that renders `face`: the model's, or a copy with the face's pivotal tuning added."""
         if face is None or not face.tuning:
             return self.generator
-        key = hashlib.sha1(b"".join(face.tuning[k].detach().cpu().numpy().tobytes() for k in sorted(face.tuning))).hexdigest()
+        key = face.tuning_digest()
         if key not in self._tuned:
             tuned = copy.deepcopy(self.generator)
             state = tuned.state_dict()

@@ -7,6 +7,7 @@ operations). Written atomically. With the same model it renders the same face ag
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -35,6 +36,17 @@ class Face:
     # pivotal tuning of a photo inversion: weight offsets of the generator for this face (name -> tensor),
     # stored beside the face file as <face>.tuning.safetensors and referenced from its metadata
     tuning: dict[str, torch.Tensor] | None = None
+    _tuning_digest: str | None = field(default=None, init=False, repr=False, compare=False)
+
+    def tuning_digest(self) -> str:
+        """SHA-1 of the tuning tensors (computed once: the engine keys its tuned generators by it)."""
+        if self._tuning_digest is None:
+            h = hashlib.sha1()
+            for name in sorted(self.tuning or {}):
+                h.update(name.encode())
+                h.update(self.tuning[name].detach().cpu().numpy().tobytes())
+            self._tuning_digest = h.hexdigest()
+        return self._tuning_digest
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the face file atomically (bit-exact tensors)."""

@@ -147,6 +147,14 @@ def labels_from_colours(image: np.ndarray, tolerance: float = 24.0, what: str = 
     return nearest[inverse.reshape(-1)].reshape(image.shape[:2]).astype(np.uint8)
 
 
+def read_roi_mask(path: str | os.PathLike) -> np.ndarray:
+    """A region-of-interest image (white = may change) -> (H, W) bool; any bit depth, grey or colour."""
+    pixels = read_image(path)
+    if np.issubdtype(pixels.dtype, np.integer):
+        pixels = pixels.astype(np.float32) / np.iinfo(pixels.dtype).max
+    return (pixels if pixels.ndim == 2 else pixels[..., :3].max(axis=-1)) > 0.5
+
+
 def read_label_mask(path: str | os.PathLike, tolerance: float = 24.0) -> np.ndarray:
     """A palette-coloured mask file -> (H, W) uint8 labels (see `labels_from_colours`)."""
     return labels_from_colours(read_image(path), tolerance, what=str(path))

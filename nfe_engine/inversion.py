@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from .camera import Camera
+from .disentangle import AppearanceStats
 from .editing import Cancelled
 from .errors import NFEError
 from .face import Face
@@ -187,8 +188,6 @@ def invert(engine, image: np.ndarray, yaw: float | None = None, pitch: float | N
         tuning = {k: (new[k] - base[k]).detach().cpu() for k in new if new[k].dtype.is_floating_point and not torch.equal(new[k], base[k])}
     with torch.no_grad():
         normalised, stats = (tuned if tuning else G).normalised_planes(ws)
-    from .disentangle import AppearanceStats
-
     op = {"op": "invert", "yaw": round(yaw, 2), "pitch": round(pitch, 2), "estimated": [round(est_yaw, 2), round(est_pitch, 2)],
           "steps": [cfg.w_steps, cfg.wplus_steps, cfg.tune_steps]}
     face = Face(ws.cpu(), AppearanceStats(stats.mean.cpu(), stats.std.cpu()), engine.model_id, None, None, [op], tuning)

@@ -41,7 +41,6 @@ class Worker:
         self.out = out
         self.lock = threading.Lock()
         self.cancelled: set[str] = set()
-        self.current: str | None = None
 
     # -- events -------------------------------------------------------------------------------------
     def emit(self, event: dict) -> None:
@@ -65,11 +64,7 @@ class Worker:
     def _face(self, path: str):
         from .face import Face
 
-        face = Face.load(path)
-        e = self._engine()
-        if tuple(face.ws.shape[1:]) != (e.cfg.num_ws, e.cfg.mapping.w_dim):
-            raise NFEError(f"{path} was made with another model ({face.model_id}); load that model first")
-        return face
+        return self._engine().check_face(Face.load(path), path)
 
     @staticmethod
     def _camera(spec: dict) -> Camera:
@@ -132,15 +127,12 @@ class Worker:
         return {"outputs": written}
 
     def op_edit(self, job, p):
-        from .image_io import read_image, read_label_mask
+        from .image_io import read_label_mask, read_roi_mask
 
         e = self._engine()
         face = self._face(p["face"])
         target = read_label_mask(p["mask"])
-        roi = None
-        if p.get("roi"):
-            pixels = read_image(p["roi"])
-            roi = (pixels if pixels.ndim == 2 else pixels[..., :3].max(axis=-1)) > 0.5
+        roi = read_roi_mask(p["roi"]) if p.get("roi") else None
         steps = int(p.get("steps", 100))
         edited = e.edit(face, self._camera(p["camera"]), target, roi, steps=steps,
                         progress=lambda s, n, losses: self.progress(job, s / n, f"edit step {s}/{n}"),
@@ -198,7 +190,6 @@ class Worker:
             self.cancelled.discard(job)
             self.emit({"id": job, "event": "error", "message": f"{op}: cancelled before it started", "cancelled": True})
             return True
-        self.current = job
         try:
             result = fn(job, request.get("params") or {})
             self.emit({"id": job, "event": "result", "result": result})
@@ -212,7 +203,6 @@ class Worker:
             self.emit({"id": job, "event": "error", "message": f"{op} failed: {type(exc).__name__}: {exc}",
                        "traceback": traceback.format_exc(limit=5)})
         finally:
-            self.current = None
             self.cancelled.discard(job)
         return True
 

@@ -151,7 +151,11 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         points = np.einsum("kj,kjd->kd", bary, v[f[fids]])
         texel_normals = np.einsum("kj,kjd->kd", bary, normals[f[fids]])
         texel_normals /= np.linalg.norm(texel_normals, axis=1, keepdims=True).clip(1e-9)
-        colours, labels = _colours(engine, face, field_, points, texel_normals, cfg, mesh)
+        # texels and vertices in one pass: the bake views are rendered and rasterised once
+        colours, labels = _colours(engine, face, field_, np.concatenate([points, np.asarray(mesh.vertices)]),
+                                   np.concatenate([texel_normals, normals]), cfg, mesh)
+        vertex_colours, vertex_labels = colours[len(points):], labels[len(points):]
+        colours, labels = colours[: len(points)], labels[: len(points)]
         size = cfg.texture_size
         texture = np.zeros((size, size, 3), np.float32)
         label_texture = np.zeros((size, size), np.uint8)
@@ -165,7 +169,7 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
     else:
         t_uv = t_surface
         coverage = 0.0
-    vertex_colours, vertex_labels = _colours(engine, face, field_, np.asarray(mesh.vertices), normals, cfg, mesh)
+        vertex_colours, vertex_labels = _colours(engine, face, field_, np.asarray(mesh.vertices), normals, cfg, mesh)
     t_end = time.perf_counter()
     stats = {**counts, "level": level, "faces": int(len(mesh.faces)), "vertices": int(len(mesh.vertices)), "watertight": watertight,
              "uv_coverage": coverage, "seconds": {"grid": round(t_grid - t0, 2), "surface": round(t_surface - t_grid, 2),

@@ -39,8 +39,8 @@ def dense_grid(density: DensityFn, resolution: int, box: float = 1.0, chunk: int
     """Every voxel evaluated (the reference; what the public code does). -> (R, R, R) indexed [x, y, z]."""
     axis = torch.from_numpy(grid_points(resolution, box))
     out = np.empty((resolution,) * 3, np.float32)
+    yy, zz = torch.meshgrid(axis, axis, indexing="ij")
     for i in range(resolution):  # one x slice at a time bounds memory
-        yy, zz = torch.meshgrid(axis, axis, indexing="ij")
         pts = torch.stack([torch.full_like(yy, float(axis[i])), yy, zz], dim=-1).reshape(-1, 3)
         out[i] = _evaluate(density, pts, chunk).reshape(resolution, resolution).numpy()
     return out

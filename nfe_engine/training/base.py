@@ -144,7 +144,7 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
         skipped += not optimiser_step(loss, opt)
         step += 1
         progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
-        if rank == 0 and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
+        if rank == 0 and step % cfg.checkpoint_every == 0:
             save_checkpoint(ckpt, step, {"G": G}, {"G": opt}, rng, {"config": asdict(cfg)})
     if rank == 0:
         finish_run(out_dir, step, {"G": G}, {"G": opt}, rng, asdict(cfg), "base.safetensors", G,
