@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wplus-steps", type=int, default=100)
     p.add_argument("--tune-steps", type=int, default=100, help="pivotal tuning steps (0: none)")
     p.add_argument("--aligned", help="also write the aligned crop (.png)")
+    p.add_argument("--framed", action="store_true",
+                   help="the photo is already a square crop framed as the model frames heads (a render, an FFHQ crop): "
+                        "no detection or alignment; the pose is --yaw/--pitch (default frontal)")
 
     p = sub.add_parser("mesh", help="extract a face's head as a mesh with UVs, baked texture and part labels")
     _common(p)
@@ -222,7 +225,7 @@ def _cmd_invert(args) -> dict:
     photo = read_image(args.photo)
     engine = Engine.load(args.model, args.device)
     face, info = engine.invert(photo, args.yaw, args.pitch, w_steps=args.w_steps, wplus_steps=args.wplus_steps, tune_steps=args.tune_steps,
-                               progress=lambda s, n, stage, l: print(f"invert {stage} {s}/{n} " + " ".join(f"{k} {v:.4f}" for k, v in l.items()),
+                               framed=args.framed, progress=lambda s, n, stage, l: print(f"invert {stage} {s}/{n} " + " ".join(f"{k} {v:.4f}" for k, v in l.items()),
                                                                      file=sys.stderr) if s % 20 == 0 or s == n else None)
     face.save(args.out)
     outputs = {"face": str(args.out)}

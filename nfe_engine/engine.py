@@ -259,12 +259,13 @@ class Engine:
         return build_mesh(self, face, MeshConfig(resolution=resolution, texture_size=texture_size, **options), progress)
 
     def invert(self, image: np.ndarray, yaw: float | None = None, pitch: float | None = None, progress=None, cancel=None,
-               **options) -> tuple[Face, dict]:
+               framed: bool = False, **options) -> tuple[Face, dict]:
         """A photo (H, W, 3) float in [0, 1] as a face (see `inversion.py`): landmarks, FFHQ alignment, pose
-        (or the given yaw / pitch), W then W+ optimisation, pivotal tuning. Returns (face, info)."""
+        (or the given yaw / pitch), W then W+ optimisation, pivotal tuning; `framed` skips detection and
+        alignment for an image already cropped as the model frames heads. Returns (face, info)."""
         from .inversion import InversionConfig, invert
 
-        return invert(self, image, yaw, pitch, InversionConfig(**options), progress, cancel)
+        return invert(self, image, yaw, pitch, InversionConfig(**options), progress, cancel, framed)
 
     def edit(self, face: Face, camera: Camera, target: np.ndarray, roi: np.ndarray | None = None, steps: int = 100,
              progress=None, cancel=None, **options) -> Face:

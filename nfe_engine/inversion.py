@@ -128,16 +128,26 @@ def estimate_pose(landmarks: np.ndarray) -> tuple[float, float]:
 
 
 def invert(engine, image: np.ndarray, yaw: float | None = None, pitch: float | None = None, cfg: InversionConfig | None = None,
-           progress: Callable[[int, int, str, dict], None] | None = None, cancel: Callable[[], bool] | None = None) -> tuple[Face, dict]:
-    """image (H, W, 3) float in [0, 1] -> (Face with its tuning, info: pose, crop quad, aligned image, losses)."""
+           progress: Callable[[int, int, str, dict], None] | None = None, cancel: Callable[[], bool] | None = None,
+           framed: bool = False) -> tuple[Face, dict]:
+    """image (H, W, 3) float in [0, 1] -> (Face with its tuning, info: pose, crop quad, aligned image, losses).
+    `framed`: the image is already cropped as the model's cameras frame a head (an FFHQ-style crop, or a
+    render); detection and alignment are skipped and the pose is the given one (default frontal)."""
     cfg = cfg or InversionConfig()
     image = as_rgb_float(image)
-    landmarks = find_landmarks(image)
-    quad = ffhq_quad(landmarks)
-    est_yaw, est_pitch = estimate_pose(landmarks)
+    size = engine.cfg.image_resolution
+    if framed:
+        h, w = image.shape[:2]
+        if h != w:
+            raise NFEError(f"a framed photo must be square (the model's crop), got {w}x{h}")
+        quad = np.array([[0, 0], [0, h], [w, h], [w, 0]], dtype=np.float64)
+        est_yaw, est_pitch = 0.0, 0.0
+    else:
+        landmarks = find_landmarks(image)
+        quad = ffhq_quad(landmarks)
+        est_yaw, est_pitch = estimate_pose(landmarks)
     yaw = est_yaw if yaw is None else float(yaw)
     pitch = est_pitch if pitch is None else float(pitch)
-    size = engine.cfg.image_resolution
     aligned = align(image, quad, size)
     camera = Camera.orbit(yaw, pitch)
     dev = engine.device
@@ -188,8 +198,9 @@ def invert(engine, image: np.ndarray, yaw: float | None = None, pitch: float | N
         tuning = {k: (new[k] - base[k]).detach().cpu() for k in new if new[k].dtype.is_floating_point and not torch.equal(new[k], base[k])}
     with torch.no_grad():
         normalised, stats = (tuned if tuning else G).normalised_planes(ws)
-    op = {"op": "invert", "yaw": round(yaw, 2), "pitch": round(pitch, 2), "estimated": [round(est_yaw, 2), round(est_pitch, 2)],
+    op = {"op": "invert", "yaw": round(yaw, 2), "pitch": round(pitch, 2), "framed": framed,
+          "estimated": None if framed else [round(est_yaw, 2), round(est_pitch, 2)],
           "steps": [cfg.w_steps, cfg.wplus_steps, cfg.tune_steps]}
     face = Face(ws.cpu(), AppearanceStats(stats.mean.cpu(), stats.std.cpu()), engine.model_id, None, None, [op], tuning)
-    return face, {"yaw": yaw, "pitch": pitch, "estimated_pose": (est_yaw, est_pitch), "quad": quad.tolist(), "aligned": aligned,
+    return face, {"yaw": yaw, "pitch": pitch, "estimated_pose": None if framed else (est_yaw, est_pitch), "quad": quad.tolist(), "aligned": aligned,
                   "losses": losses}

@@ -11,7 +11,7 @@ model stays loaded between requests (`load` changes it).
 
 Ops: ping, load {model, device}, generate {seed, truncation, out, thumbnail?, thumbnail_size?},
 render {face, camera, size?, outputs?, appearance?, out_dir}, edit {face, mask, camera, steps?, roi?, out},
-style {face, appearance, mix?, out}, invert {photo, out, yaw?, pitch?, w_steps?, wplus_steps?, tune_steps?, aligned?},
+style {face, appearance, mix?, out}, invert {photo, out, yaw?, pitch?, w_steps?, wplus_steps?, tune_steps?, aligned?, framed?},
 mesh {face, out, resolution?, texture_size?}, shutdown.
 A camera is {"yaw", "pitch"} in degrees or {"cam2world": 16 floats (OpenCV, row-major), "intrinsics": 9}.
 """
@@ -152,7 +152,7 @@ class Worker:
         e = self._engine()
         photo = read_image(p["photo"])
         steps = {k: int(p[k]) for k in ("w_steps", "wplus_steps", "tune_steps") if k in p}
-        face, info = e.invert(photo, p.get("yaw"), p.get("pitch"), **steps,
+        face, info = e.invert(photo, p.get("yaw"), p.get("pitch"), **steps, framed=bool(p.get("framed", False)),
                               progress=lambda s, n, stage, losses: self.progress(job, s / n, f"invert: {stage} {s}/{n}"),
                               cancel=lambda: job in self.cancelled)
         face.save(p["out"])

@@ -1,29 +1,91 @@
-"""One measured edit with the default model (docs/editing.md): held-out head 900003, frontal camera, the
-hair brought 12 rows lower over the forehead; 100 steps. Prints the time, the target-label IoU at the
-edited view and the PSNR outside the painted band.
-Run: .venv/bin/python scripts/edit_report.py
+"""The editing, inversion and photo figures of docs/editing.md, measured with a model against the oracle
+(`nfe_engine/edit_eval.py` says what each number is).
+
+Writes docs/edit_eval.json, docs/img/edits.png (per edit: source, its mask, the painted target, the
+edited mask, the edited face from the edit camera and 30 deg to each side) and docs/img/inversion.png
+(the astronaut and Grace Hopper photos: aligned crop, inverted face at the estimated pose and 30 deg
+to each side).
+Run: .venv/bin/python scripts/edit_report.py [--model default] [--quick]
 """
-import time, numpy as np
-from nfe_engine.engine import Engine
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+from skimage.data import astronaut
+
 from nfe_engine.camera import Camera
-from nfe_engine.labels import label_index
-e=Engine.load('default')
-f=e.generate(seed=900003, truncation=1.0)
-cam=Camera.orbit(0,0)
-before=e.render(f,cam,128,("labels","rgb"),jitter=False)
-tgt=before["labels"].copy()
-hair=label_index("hair"); skin=label_index("skin")
-# hair lower on the forehead: the top rows of skin become hair
-rows=np.where((tgt==skin).any(1))[0]
-top=rows.min()
-band=(np.arange(128)[:,None]>=top)&(np.arange(128)[:,None]<top+12)&(tgt==skin)
-tgt[band]=hair
-t=time.time()
-g=e.edit(f,cam,tgt,steps=100)
-dt=time.time()-t
-after=e.render(g,cam,128,("labels","rgb"),jitter=False)
-a=after["labels"]==hair; b=tgt==hair
-roi=g.history[-1]["roi_pixels"]
-out=~band
-psnr=-10*np.log10(((after["rgb"]-before["rgb"])**2)[out].mean())
-print(f"100-step edit {dt:.1f} s; hair IoU at the edited view {(a&b).sum()/(a|b).sum():.3f} (before {((before['labels']==hair)&b).sum()/((before['labels']==hair)|b).sum():.3f}); pixels matching target {(after['labels']==tgt).mean():.3f}; PSNR outside the band {psnr:.1f} dB; roi {roi}")
+from nfe_engine.edit_eval import evaluate_edits, evaluate_inversion
+from nfe_engine.engine import Engine
+from nfe_engine.image_io import colourise_labels, read_image, write_png
+
+ROOT = Path(__file__).resolve().parent.parent
+GAP = 4
+
+
+def _row(cells: list[np.ndarray]) -> np.ndarray:
+    size = cells[0].shape[0]
+    out = []
+    for c in cells:
+        out += [c.astype(np.float32), np.ones((size, GAP, 3), np.float32)]
+    return np.concatenate(out[:-1], axis=1)
+
+
+def _stack(rows: list[np.ndarray]) -> np.ndarray:
+    out = []
+    for r in rows:
+        out += [r, np.ones((GAP, r.shape[1], 3), np.float32)]
+    return np.concatenate(out[:-1], axis=0)
+
+
+def _mask(labels: np.ndarray) -> np.ndarray:
+    return colourise_labels(labels).astype(np.float32) / 255
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", default="default")
+    ap.add_argument("--quick", action="store_true", help="few steps: checks the script, not the figures")
+    ap.add_argument("--out", default=str(ROOT / "docs"))
+    args = ap.parse_args()
+    out = Path(args.out)
+    (out / "img").mkdir(parents=True, exist_ok=True)
+    engine = Engine.load(args.model)
+    edit_steps = 5 if args.quick else 100
+    inv = {"w_steps": 10, "wplus_steps": 5, "tune_steps": 5} if args.quick else {}
+    report = {"model": args.model, "command": "python scripts/edit_report.py" + (" --quick" if args.quick else "")}
+
+    edits, cases = evaluate_edits(engine, steps=edit_steps, log=print)
+    report["edits"] = edits
+    source_rgb = [engine.render(engine.generate(seed=c.seed, truncation=1.0), Camera.orbit(edits["yaw"], 0.0), edits["size"],
+                                ("rgb",), jitter=False)["rgb"] for c in cases]
+    write_png(out / "img" / "edits.png", _stack([_row([src, _mask(c.source_mask), _mask(c.target), _mask(c.result_mask), *c.views])
+                                                 for src, c in zip(source_rgb, cases)]))
+
+    report["inversion_synthetic"] = evaluate_inversion(engine, seeds=(900_150, 900_151), log=print, **inv)
+
+    photos = {"astronaut": astronaut(),
+              "grace_hopper": read_image(Path(matplotlib.get_data_path()) / "sample_data" / "grace_hopper.jpg")}
+    rows, report["photos"] = [], {}
+    for name, photo in photos.items():
+        t0 = time.time()
+        face, info = engine.invert(photo, **inv)
+        seconds = time.time() - t0
+        views = [engine.render(face, Camera.orbit(info["yaw"] + d, info["pitch"]), None, ("rgb",), jitter=False)["rgb"]
+                 for d in (0.0, -30.0, 30.0)]
+        crop = info["aligned"]
+        psnr = float(-10 * np.log10(np.mean((views[0] - crop) ** 2)))
+        report["photos"][name] = {"seconds": round(seconds, 1), "yaw": round(info["yaw"], 1), "pitch": round(info["pitch"], 1),
+                                  "psnr_input_view": round(psnr, 2), "losses": info["losses"]}
+        print(name, report["photos"][name])
+        rows.append(_row([crop, *views]))
+    write_png(out / "img" / "inversion.png", _stack(rows))
+    (out / "edit_eval.json").write_text(json.dumps(report, indent=1) + "\n")
+    print(json.dumps({"edits": edits["mean"], "inversion": report["inversion_synthetic"]["mean"]}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -5,6 +5,7 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 import pytest
+import torch
 
 from nfe_engine.camera import Camera
 from nfe_engine.errors import NFEError
@@ -71,3 +72,19 @@ def test_astronaut_inverts_with_explicit_pose(tiny_engine):
 
     face, info = tiny_engine.invert(astronaut(), yaw=10.0, pitch=0.0, w_steps=1, wplus_steps=0, tune_steps=0)
     assert face.tuning is None and info["yaw"] == 10.0
+
+
+def test_framed_image_skips_detection_and_keeps_the_crop(tiny_engine):
+    """A render (no face a detector could find in noise) inverts when framed: the crop is the whole image,
+    the pose the given one, and a non-square image is refused with its size."""
+    rng = np.random.default_rng(0)
+    image = rng.random((96, 96, 3)).astype(np.float32)
+    face, info = tiny_engine.invert(image, yaw=20.0, w_steps=2, wplus_steps=0, tune_steps=0, framed=True)
+    assert info["yaw"] == 20.0 and info["pitch"] == 0.0 and info["estimated_pose"] is None
+    assert face.history[-1]["framed"] is True
+    size = tiny_engine.cfg.image_resolution
+    expected = torch.nn.functional.interpolate(torch.from_numpy(image).permute(2, 0, 1)[None], size=(size, size), mode="bilinear",
+                                               align_corners=False)
+    assert np.allclose(info["aligned"], expected[0].permute(1, 2, 0).numpy(), atol=1e-4)  # the whole image, resized
+    with pytest.raises(NFEError, match="square"):
+        tiny_engine.invert(image[:80], framed=True, w_steps=1, wplus_steps=0, tune_steps=0)

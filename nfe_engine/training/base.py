@@ -16,7 +16,6 @@ Adam; w_avg tracked as EG3D does (for truncation).
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -32,7 +31,7 @@ from ..generator import TriPlaneGenerator
 from ..losses.lpips import LPIPS
 from ..synthetic.world import world_latent
 from .base_data import ViewSet, render_view_set
-from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, optimiser_step, save_checkpoint, start_run
+from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run
 
 TRAIN_SET = ViewSet(first_seed=1_000_000, heads=2000, views=4, size=128, yaw_range=40.0)
 EVAL_SET = ViewSet(first_seed=900_000, heads=50, views=2, size=128, yaw_range=35.0)
@@ -53,6 +52,10 @@ class BaseTrainConfig:
     seed: int = 0
     checkpoint_every: int = 100
     init: str | None = None  # start from this model file's weights (e.g. the shipped base) instead of random ones
+    # The mapping's FC layers carry EG3D's lr_multiplier 0.01 (made for a GAN that sees 25 M images);
+    # a regression of a few thousand heads then never moves it, and what z says beyond pose (backdrop,
+    # colours, shapes) is not learned. This factor on its learning rate undoes that (100 = as the rest).
+    mapping_lr_scale: float = 100.0
 
 
 def _targets(data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int) -> dict[str, torch.Tensor]:
@@ -126,7 +129,8 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
         check_state_dict(G, start.state_dict(), cfg.init)
         G.load_state_dict(start.state_dict())
     lpips = LPIPS.pretrained().to(dev) if cfg.weights.get("lpips", 0) > 0 else None
-    model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
+    model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log,
+                                                lr_scale={"backbone.mapping.": cfg.mapping_lr_scale})
     ckpt = out_dir / "checkpoint.pt"
     deadline = Deadline(max_minutes)
     skipped = 0  # steps with a non-finite loss or gradient
@@ -134,9 +138,7 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     t0 = time.time()
     raw_size = G.cfg.rendering.neural_rendering_resolution
     while step < cfg.steps and not deadline.expired():
-        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
-        for group in opt.param_groups:
-            group["lr"] = lr
+        set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         idx = rng.integers(0, n_views, cfg.batch)
         t = {k: v.to(dev) for k, v in _targets(data, idx, raw_size).items()}
         cond = _conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)

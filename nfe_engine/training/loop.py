@@ -8,6 +8,7 @@ containers, so they load with `torch.load(weights_only=True)`.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -97,14 +98,36 @@ def optimiser_step(loss: torch.Tensor, opt: torch.optim.Optimizer) -> bool:
     return True
 
 
+def param_groups(net: nn.Module, lr_scale: dict[str, float] | None = None) -> list[dict]:
+    """The trainable parameters as optimiser groups; a parameter whose name starts with a key of
+    `lr_scale` gets that learning-rate factor (kept in the group as "lr_scale", see `set_cosine_lr`)."""
+    lr_scale = lr_scale or {}
+    groups: dict[float, list] = {}
+    for name, p in net.named_parameters():
+        if p.requires_grad:
+            scale = next((v for k, v in lr_scale.items() if name.startswith(k)), 1.0)
+            groups.setdefault(scale, []).append(p)
+    return [{"params": ps, "lr_scale": scale} for scale, ps in sorted(groups.items())]
+
+
+def set_cosine_lr(opt: torch.optim.Optimizer, lr: float, step: int, total_steps: int) -> float:
+    """Cosine decay from `lr` to 0 over `total_steps`, times each group's "lr_scale"; returns the base rate."""
+    now = lr * 0.5 * (1 + math.cos(math.pi * step / total_steps))
+    for group in opt.param_groups:
+        group["lr"] = now * group.get("lr_scale", 1.0)
+    return now
+
+
 def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, betas: tuple[float, float], seed: int, rank: int,
-              world: int, resume: bool, total_steps: int, log) -> tuple[nn.Module, torch.optim.Optimizer, np.random.Generator, int, Progress]:
-    """Optimiser over the trainable parameters, per-rank RNG, resume from out_dir/checkpoint.pt, progress.
+              world: int, resume: bool, total_steps: int, log,
+              lr_scale: dict[str, float] | None = None) -> tuple[nn.Module, torch.optim.Optimizer, np.random.Generator, int, Progress]:
+    """Optimiser over the trainable parameters (per-name lr factors, `param_groups`), per-rank RNG,
+    resume from out_dir/checkpoint.pt, progress.
     Returns (the loss module, DDP-wrapped under torchrun; optimiser; rng; step; progress)."""
     model = LossModule(net, loss_fn)
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
-    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=lr, betas=tuple(betas))
+    opt = torch.optim.Adam(param_groups(net, lr_scale), lr=lr, betas=tuple(betas))
     rng = np.random.default_rng([seed, rank])
     step = 0
     if resume and (out_dir / "checkpoint.pt").exists():

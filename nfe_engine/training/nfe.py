@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -41,7 +40,7 @@ from ..generator import TriPlaneGenerator
 from ..losses.histogram import part_histogram_loss
 from ..losses.lpips import LPIPS
 from ..parsing import FaceParser
-from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, optimiser_step, save_checkpoint, start_run
+from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run
 from .parser import load_parser
 
 ABLATIONS = ("no-sim", "whole-image-hist", "parser-masks")
@@ -177,8 +176,7 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
     t0 = time.time()
     z_dim = G.cfg.mapping.z_dim
     while step < cfg.steps and not deadline.expired():
-        for group in opt.param_groups:
-            group["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
+        set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         z = torch.from_numpy(rng.standard_normal((cfg.batch, z_dim))).float().to(dev)
         cams = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
         cond = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)

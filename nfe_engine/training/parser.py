@@ -10,7 +10,6 @@ Adam, lr 2e-3 with cosine decay. The result is a safetensors file with its confi
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -26,6 +25,7 @@ from ..errors import CheckpointError, NFEError
 from ..image_io import atomic_path
 from ..labels import LABEL_NAMES, NUM_LABELS
 from ..parsing import IMAGENET_MEAN, IMAGENET_STD, BiSeNet, FaceParser
+from .loop import set_cosine_lr
 
 PARSER_FORMAT = "nfe-parser"
 EMBEDDED_PARSER = Path(__file__).resolve().parent.parent / "models" / "parser.safetensors"
@@ -112,9 +112,7 @@ def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, ou
     record = {"config": asdict(cfg), "images": int(len(rgb)), "log": []}
     step = 0
     for step in range(1, cfg.steps + 1):
-        lr = cfg.lr * 0.5 * (1 + math.cos(math.pi * step / cfg.steps))
-        for group in opt.param_groups:
-            group["lr"] = lr
+        lr = set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         x, y = _batch(rgb, labels, rng.integers(0, len(rgb), cfg.batch), rng, cfg.size)
         main, aux16, aux32 = net(x, aux=True)
         loss = F.cross_entropy(main, y, weight=weights) + cfg.aux_weight * (F.cross_entropy(aux16, y, weight=weights) + F.cross_entropy(aux32, y, weight=weights))

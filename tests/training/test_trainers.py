@@ -14,7 +14,7 @@ from nfe_engine.errors import NFEError
 from nfe_engine.generator import TriPlaneGenerator
 from nfe_engine.training.base import BaseTrainConfig, evaluate_base, train_base
 from nfe_engine.training.base_data import ViewSet, render_view_set
-from nfe_engine.training.loop import Progress, load_checkpoint, loss_curve_png, save_checkpoint
+from nfe_engine.training.loop import Progress, load_checkpoint, loss_curve_png, param_groups, save_checkpoint, set_cosine_lr
 from nfe_engine.training.nfe import NFETrainConfig, disentangled_copy, train_nfe
 
 
@@ -38,6 +38,21 @@ def test_checkpoint_round_trip_restores_rng_and_optimiser(tmp_path):
     np.testing.assert_array_equal(rng2.random(3), expected)
     assert torch.equal(torch.rand(2), torch_expected)  # torch RNG restored to the saved state
     torch.load(tmp_path / "c.pt", weights_only=True)  # loadable without executing code
+
+
+def test_mapping_learns_at_the_scaled_rate():
+    """The base trainer's mapping group gets lr x scale (EG3D's lr_multiplier 0.01 undone), the cosine
+    schedule applies to every group, and each trainable parameter is in exactly one group."""
+    G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False))
+    G.superresolution.requires_grad_(False)
+    groups = param_groups(G, {"backbone.mapping.": 100.0})
+    opt = torch.optim.Adam(groups, lr=1.0)
+    by_scale = {g["lr_scale"]: {id(p) for p in g["params"]} for g in opt.param_groups}
+    assert by_scale[100.0] == {id(p) for p in G.backbone.mapping.parameters()}
+    trainable = {id(p) for p in G.parameters() if p.requires_grad}
+    assert set().union(*by_scale.values()) == trainable and sum(map(len, by_scale.values())) == len(trainable)
+    assert set_cosine_lr(opt, 2e-3, 50, 100) == pytest.approx(1e-3)
+    assert {g["lr_scale"]: g["lr"] for g in opt.param_groups} == pytest.approx({1.0: 1e-3, 100.0: 0.1})
 
 
 def test_progress_log_and_curve(tmp_path):

@@ -1,0 +1,142 @@
+"""Editing and inversion measured against the synthetic oracle (the figures of docs/editing.md).
+
+Edits. For a held-out head s and an oracle edit (hair longer, glasses, nose, mouth, brows), the world
+renders the head before and after the edit at the edit camera; the pixels whose true label changes
+are painted onto the model's own mask of the face (so the target is the model's mask with the
+oracle's change, as a user paints it), and `Engine.edit` runs with that target. Measured:
+- IoU of the edit's label between the edited face's mask and the target at the edit camera;
+- IoU of that label between the edited face's mask and the oracle's edited head at cameras 30 deg to
+  either side (multi-view consistency), beside the same IoU of the unedited face vs the unedited head
+  (what the model's masks reach at all at those views);
+- PSNR of the edited face's image vs the unedited one outside the region of interest (the changed
+  pixels grown as the edit grows them).
+
+Inversion. A held-out head rendered by the world at a known camera is inverted with `framed=True`
+and that camera (the optimisation alone, no landmark error); PSNR of the inverted face's render vs the
+world at the input camera and at cameras 30 deg to either side.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .camera import Camera
+from .editing import EditConfig, _dilate
+from .engine import Engine
+from .labels import label_index
+from .synthetic.world import SyntheticWorld
+
+# edit name -> the label whose region the edit changes
+EDIT_LABELS = {"hair_longer": "hair", "add_glasses": "glasses", "bigger_nose": "nose", "open_mouth": "mouth", "raise_brows": "brow"}
+FIRST_SEED = 900_100  # held out: the model trains on 1,000,000+, `nfe eval` uses 900,000..900,049
+
+
+@dataclass
+class EditCase:
+    seed: int
+    edit: str
+    label: str
+    source_mask: np.ndarray  # (S, S) the model's mask at the edit camera before the edit
+    target: np.ndarray  # (S, S) that mask with the oracle's change painted in
+    result_mask: np.ndarray  # (S, S) after the edit
+    views: list[np.ndarray]  # rgb (S, S, 3) of the edited face at the edit camera and 30 deg to each side
+    figures: dict
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = (a | b).sum()
+    return float((a & b).sum() / union) if union else 1.0
+
+
+def _psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray | None = None) -> float:
+    err = (a.astype(np.float64) - b) ** 2
+    if where is not None:
+        err = err[where]
+    return float(-10 * np.log10(max(err.mean(), 1e-12)))
+
+
+def _find_head(world: SyntheticWorld, edit: str, camera: Camera, size: int, start: int, min_pixels: int):
+    """The first seed from `start` whose true mask at `camera` changes by at least `min_pixels` under `edit`."""
+    for seed in range(start, start + 200):
+        before, after = world.params(seed), world.params(seed, edits=(edit,))
+        out = world.render([before, after], [camera, camera], size)
+        changed = out["labels"][0] != out["labels"][1]
+        if changed.sum() >= min_pixels:
+            return seed, out["labels"][0], out["labels"][1]
+    raise RuntimeError(f"no head from seed {start} changes under {edit}")
+
+
+def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int = 1, yaw: float = 15.0, away: float = 30.0,
+                   steps: int = 100, size: int = 128, min_pixels: int = 40, log=None) -> tuple[dict, list[EditCase]]:
+    """Returns (summary figures, the cases with their masks and views for the figure)."""
+    world = SyntheticWorld()
+    cam = Camera.orbit(yaw, 0.0)
+    others = [Camera.orbit(yaw - away, 0.0), Camera.orbit(yaw + away, 0.0)]
+    dilate = EditConfig().dilate
+    cases = []
+    for edit in edits:
+        label = label_index(EDIT_LABELS[edit])
+        seed = FIRST_SEED
+        for _ in range(heads_per_edit):
+            seed, true_before, true_after = _find_head(world, edit, cam, size, seed, min_pixels)
+            face = engine.generate(seed=seed, truncation=1.0)
+            before = engine.render(face, cam, size, ("rgb", "labels"), jitter=False)
+            changed = true_before != true_after
+            target = before["labels"].copy()
+            target[changed] = true_after[changed]
+            t0 = time.time()
+            edited = engine.edit(face, cam, target, steps=steps)
+            seconds = time.time() - t0
+            after = engine.render(edited, cam, size, ("rgb", "labels"), jitter=False)
+            roi = _dilate(torch.from_numpy(target != before["labels"]), dilate).numpy()
+            heads = [world.params(seed), world.params(seed, edits=(edit,))]
+            truth = world.render([heads[0], heads[1]] * 2, [others[0], others[0], others[1], others[1]], size)["labels"]
+            away_iou, away_base = [], []
+            views = [after["rgb"]]
+            for k, c in enumerate(others):
+                e_out = engine.render(edited, c, size, ("rgb", "labels"), jitter=False)
+                s_out = engine.render(face, c, size, ("labels",), jitter=False)
+                away_iou.append(_iou(e_out["labels"] == label, truth[2 * k + 1] == label))
+                away_base.append(_iou(s_out["labels"] == label, truth[2 * k] == label))
+                views.append(e_out["rgb"])
+            figures = {
+                "seed": seed, "edit": edit, "label": EDIT_LABELS[edit], "changed_pixels": int(changed.sum()),
+                "iou_edited_view": _iou(after["labels"] == label, target == label),
+                "iou_edited_view_before": _iou(before["labels"] == label, target == label),
+                "iou_30deg": float(np.mean(away_iou)), "iou_30deg_unedited_model_vs_world": float(np.mean(away_base)),
+                "psnr_outside_roi": _psnr(after["rgb"], before["rgb"], ~roi), "seconds": round(seconds, 1),
+            }
+            if log:
+                log(" ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in figures.items()))
+            cases.append(EditCase(seed, edit, EDIT_LABELS[edit], before["labels"], target, after["labels"], views, figures))
+            seed += 1
+    keys = ("iou_edited_view", "iou_edited_view_before", "iou_30deg", "iou_30deg_unedited_model_vs_world", "psnr_outside_roi", "seconds")
+    summary = {k: float(np.mean([c.figures[k] for c in cases])) for k in keys}
+    return {"mean": summary, "cases": [c.figures for c in cases], "steps": steps, "yaw": yaw, "away": away, "size": size}, cases
+
+
+def evaluate_inversion(engine: Engine, seeds=(900_150, 900_151, 900_152), yaw: float = 0.0, away: float = 30.0, size: int = 128,
+                       log=None, **options) -> dict:
+    """PSNR of inverted held-out renders at the input camera and `away` deg to each side; options as
+    `inversion.InversionConfig` (step counts)."""
+    world = SyntheticWorld()
+    cams = [Camera.orbit(yaw, 0.0), Camera.orbit(yaw - away, 0.0), Camera.orbit(yaw + away, 0.0)]
+    rows = []
+    for seed in seeds:
+        p = world.params(seed)
+        truth = world.render([p] * 3, cams, size)["rgb"]
+        t0 = time.time()
+        face, _ = engine.invert(truth[0], yaw, 0.0, framed=True, **options)
+        seconds = time.time() - t0
+        renders = [engine.render(face, c, size, ("rgb",), jitter=False)["rgb"] for c in cams]
+        row = {"seed": seed, "psnr_input_view": _psnr(renders[0], truth[0]),
+               "psnr_30deg": float(np.mean([_psnr(renders[i], truth[i]) for i in (1, 2)])), "seconds": round(seconds, 1)}
+        if log:
+            log(" ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
+        rows.append(row)
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in ("psnr_input_view", "psnr_30deg", "seconds")}
+    return {"mean": mean, "heads": rows, "yaw": yaw, "away": away, "size": size, "options": options}

@@ -1,0 +1,30 @@
+"""The oracle edit and inversion measurements (edit_eval.py) on the untrained tiny model: the protocol,
+not the figures."""
+
+import numpy as np
+
+from nfe_engine.camera import Camera
+from nfe_engine.edit_eval import EDIT_LABELS, evaluate_edits, evaluate_inversion
+from nfe_engine.synthetic.world import SyntheticWorld
+
+
+def test_edit_target_is_the_models_mask_with_the_oracles_change(tiny_engine):
+    summary, cases = evaluate_edits(tiny_engine, edits=("add_glasses",), steps=1, size=64, min_pixels=10)
+    (case,) = cases
+    world = SyntheticWorld()
+    cam = Camera.orbit(summary["yaw"], 0.0)
+    truth = world.render([world.params(case.seed), world.params(case.seed, edits=("add_glasses",))], [cam, cam], 64)["labels"]
+    changed = truth[0] != truth[1]
+    assert changed.sum() >= 10 and case.figures["changed_pixels"] == changed.sum()
+    assert np.array_equal(case.target[changed], truth[1][changed])
+    assert np.array_equal(case.target[~changed], case.source_mask[~changed])
+    assert len(case.views) == 3 and case.views[0].shape == (64, 64, 3)
+    for key in ("iou_edited_view", "iou_30deg", "iou_30deg_unedited_model_vs_world"):
+        assert 0.0 <= summary["mean"][key] <= 1.0
+    assert summary["cases"][0]["label"] == EDIT_LABELS["add_glasses"] == "glasses"
+
+
+def test_inversion_measures_input_and_side_views(tiny_engine):
+    result = evaluate_inversion(tiny_engine, seeds=(900_150,), size=64, w_steps=1, wplus_steps=0, tune_steps=0)
+    row = result["heads"][0]
+    assert 5 < row["psnr_input_view"] < 60 and 5 < row["psnr_30deg"] < 60
