@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tomllib
 
 import bpy
 from bpy.props import EnumProperty, StringProperty
@@ -59,12 +60,18 @@ def prefs() -> NFE_Preferences:
 
 
 def install_commands(source: str, venv: str) -> list[list[str]]:
-    """The steps Install engine runs: a virtual environment, torch (the pinned CPU wheel spec), the engine."""
+    """The steps Install engine runs: a virtual environment, torch (the pinned CPU wheel spec), the engine,
+    the packages the project installs without their declared dependencies (its pyproject's
+    [tool.nfe] no_deps, as scripts/setup_env.sh does), the LPIPS weights."""
+    with open(os.path.join(source, "pyproject.toml"), "rb") as f:
+        no_deps = tomllib.load(f).get("tool", {}).get("nfe", {}).get("no_deps", [])
     python = venv_python(venv)
     base = shutil.which("python3.11") or shutil.which("python3") or sys.executable
-    return [[base, "-m", "venv", venv], [python, "-m", "pip", "install", "--upgrade", "pip"],
-            [python, "-m", "pip", "install", "torch==2.13.0"], [python, "-m", "pip", "install", source],
-            [python, "-m", "nfe_engine", "weights", "fetch"]]
+    steps = [[base, "-m", "venv", venv], [python, "-m", "pip", "install", "--upgrade", "pip"],
+             [python, "-m", "pip", "install", "torch==2.13.0"], [python, "-m", "pip", "install", source]]
+    if no_deps:
+        steps.append([python, "-m", "pip", "install", "--no-deps", *no_deps])
+    return [*steps, [python, "-m", "nfe_engine", "weights", "fetch"]]
 
 
 def run_install_step(cmd: list[str]) -> subprocess.Popen:

@@ -13,10 +13,10 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install --quiet --upgrade pip
     .venv/bin/python -m pip install --quiet torch==2.13.0
     .venv/bin/python -m pip install --quiet -e '.[test]'
-    # Anny (head shapes of the synthetic world) without warp-lang (~400 MB, GPU skinning) and requests
-    .venv/bin/python -m pip install --quiet --no-deps anny==0.6.2
-    # MediaPipe FaceMesh (photo inversion) without jax/jaxlib and sounddevice; pyproject lists what it uses
-    .venv/bin/python -m pip install --quiet --no-deps mediapipe==0.10.21
+    # anny and mediapipe without the heavy dependencies they declare and do not need: pyproject's [tool.nfe]
+    # shellcheck disable=SC2046
+    .venv/bin/python -m pip install --quiet --no-deps $(.venv/bin/python -c \
+        "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['tool']['nfe']['no_deps']))")
     # Blender as a Python module, for the add-on's headless tests and the demo (numpy < 2 like the engine)
     .venv/bin/python -m pip install --quiet bpy==4.5.15
     touch "$stamp"

@@ -70,3 +70,18 @@ def test_import_mesh_with_the_default_model(addon_zip, tmp_path):
 
 
 SILHOUETTE_IOU_FLOOR = 0.95  # measured 0.972-0.983 with the default model
+
+
+def test_install_engine_makes_a_working_engine(addon_zip, tmp_path):
+    """Install engine, pressed from a script: a virtual environment in the extension's user folder with
+    the engine installed from this project (not run from it), anny and mediapipe importable, and the
+    add-on generating a face with it."""
+    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
+    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "addon" / "install_session.py"), str(addon_zip), str(ROOT)],
+                          capture_output=True, text=True, env=env, timeout=900, check=False)
+    line = next((x for x in proc.stdout.splitlines() if x.startswith("REPORT ")), None)
+    assert proc.returncode == 0 and line, proc.stdout[-3000:] + proc.stderr[-3000:]
+    r = json.loads(line[len("REPORT "):])
+    assert r["install"] == ["FINISHED"] and r["python_in_user_folder"]
+    assert r["imports"] and r["engine_outside_source"]
+    assert r["faces"] == ["Face 3"]
