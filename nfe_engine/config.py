@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from .errors import CheckpointError
 
 PLANE_CHANNELS = 32  # channels of each of the three planes; the decoders' input width
+# the labelled decoders (decoders.py): the paper's, and its two editing ablations
+DECODER_VARIANTS = ("disentangled", "shared", "label-branch")
 
 
 @dataclass(frozen=True)
@@ -86,7 +88,8 @@ class RenderingConfig:
 class GeneratorConfig:
     """The whole tri-plane generator.
 
-    `disentangled` adds the NeRFFaceEditing geometry and appearance decoders beside EG3D's decoder.
+    `disentangled` adds the NeRFFaceEditing geometry and appearance decoders beside EG3D's decoder;
+    `decoder_variant` picks which labelled decoder (DECODER_VARIANTS; the paper's by default).
     """
 
     name: str = "ffhq512"
@@ -97,6 +100,11 @@ class GeneratorConfig:
     decoder_hidden: int = 64
     decoder_lr_multiplier: float = 1.0
     disentangled: bool = True
+    decoder_variant: str = "disentangled"
+
+    def __post_init__(self):
+        if self.decoder_variant not in DECODER_VARIANTS:
+            raise CheckpointError(f"unknown decoder variant {self.decoder_variant!r}; accepted: {', '.join(DECODER_VARIANTS)}")
 
     @property
     def num_ws(self) -> int:
@@ -127,6 +135,7 @@ class GeneratorConfig:
                 decoder_hidden=raw["decoder_hidden"],
                 decoder_lr_multiplier=raw["decoder_lr_multiplier"],
                 disentangled=raw["disentangled"],
+                decoder_variant=raw.get("decoder_variant", "disentangled"),  # files from before the ablations
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(f"model config is not valid: {exc}") from exc

@@ -218,9 +218,13 @@ def flatten_state(record: PersistentRecord | ModuleRecord, prefix: str = "") -> 
 def _config_for(record: PersistentRecord, state: dict[str, torch.Tensor]) -> GeneratorConfig:
     """Pick the preset from the decoder layout, then take settings from the pickle as EG3D's code reads them:
     `rendering_kwargs` from the object (the training loop refreshes it there), SR clamp from `sr_num_fp16_res`."""
-    disentangled = "decoder.geo_net.0.weight" in state
-    cfg = preset("nfe_ffhq64" if disentangled else "ffhq512")
     kwargs = record.state.get("_init_kwargs") or {}
+    label_branch = "decoder.seg_net.0.weight" in state  # the authors' ablation models (disable_alignment)
+    disentangled = "decoder.geo_net.0.weight" in state or label_branch
+    cfg = preset("nfe_ffhq64" if disentangled else "ffhq512")
+    if disentangled:
+        variant = "label-branch" if label_branch else "shared" if kwargs.get("disable_disentangle") else "disentangled"
+        cfg = dataclasses.replace(cfg, decoder_variant=variant)
     rk = record.state.get("rendering_kwargs") or kwargs.get("rendering_kwargs") or {}
     neural_res = int(record.state.get("neural_rendering_resolution") or cfg.rendering.neural_rendering_resolution)
     fields = (("depth_resolution", "depth_resolution"), ("depth_resolution_importance", "depth_resolution_importance"),

@@ -13,7 +13,7 @@ from torch import nn
 
 from .config import PLANE_CHANNELS, GeneratorConfig
 from .labels import NUM_LABELS
-from .decoders import DisentangledDecoder, OSGDecoder
+from .decoders import LabelledDecoder, make_decoder
 from .disentangle import AppearanceStats, denormalise, normalise
 from .networks.backbone import Backbone
 from .networks.superresolution import Superresolution
@@ -39,7 +39,7 @@ class TriPlaneField:
         self.stats = stats
         self.box_warp = box_warp
         self.reference = reference
-        self.disentangled = isinstance(decoder, DisentangledDecoder)
+        self.disentangled = isinstance(decoder, LabelledDecoder)  # has semantic labels
         if self.disentangled:
             if reference:
                 self.normalised, self.planes = normalised, denormalise(normalised, stats)
@@ -67,8 +67,10 @@ class TriPlaneField:
             norm, coverage = f[..., :PLANE_CHANNELS], f[..., PLANE_CHANNELS:]
             geo_in = norm.mean(1)
             app_in = (norm * self.stats.std[:, :, None] + self.stats.mean[:, :, None] * coverage).mean(1)
-        sigma, logits = self.decoder.geometry(geo_in)
-        return sigma, torch.cat([self.decoder.appearance(app_in), logits], dim=-1)
+        if not self.decoder.normalised_geometry:
+            geo_in = app_in
+        sigma, colour, logits = self.decoder.decode(geo_in, app_in)
+        return sigma, torch.cat([colour, logits], dim=-1)
 
 
 class TriPlaneGenerator(nn.Module):
@@ -77,8 +79,7 @@ class TriPlaneGenerator(nn.Module):
         self.cfg = cfg
         self.backbone = Backbone(cfg.mapping, cfg.synthesis)
         self.superresolution = Superresolution(cfg.superresolution, cfg.mapping.w_dim)
-        decoder_cls = DisentangledDecoder if cfg.disentangled else OSGDecoder
-        self.decoder = decoder_cls(cfg.decoder_hidden, cfg.decoder_lr_multiplier)
+        self.decoder = make_decoder(cfg.decoder_variant if cfg.disentangled else None, cfg.decoder_hidden, cfg.decoder_lr_multiplier)
         # EG3D keeps the std of its training labels (used only by its generator pose conditioning).
         self.register_buffer("dataset_label_std", torch.ones(cfg.mapping.c_dim))
 

@@ -1,10 +1,15 @@
 """NeRFFaceEditing disentanglement: appearance never reaches geometry."""
 
+import dataclasses
+
+import pytest
 import torch
 
 from nfe_engine.camera import Camera
+from nfe_engine.config import preset
 from nfe_engine.decoders import DisentangledDecoder, OSGDecoder
 from nfe_engine.disentangle import AppearanceStats, denormalise, normalise
+from nfe_engine.generator import TriPlaneGenerator
 
 
 def test_denormalising_with_own_statistics_gives_planes_back():
@@ -72,3 +77,37 @@ def test_appearance_interpolation_endpoints():
     a = AppearanceStats(torch.zeros(1, 3, 32), torch.ones(1, 3, 32))
     b = AppearanceStats(torch.ones(1, 3, 32), torch.full((1, 3, 32), 3.0))
     assert torch.equal(a.lerp(b, 0.0).mean, a.mean) and torch.equal(a.lerp(b, 1.0).std, b.std)
+
+
+@pytest.mark.parametrize("variant", ["shared", "label-branch"])
+def test_editing_ablation_decoders_let_appearance_reach_geometry(variant, tmp_path):
+    """The two editing ablations: their geometry (density, labels) moves with another face's
+    statistics, which the paper's decoder forbids; both fast and reference sampling agree; the variant
+    and its parameter names survive a save and load."""
+    from nfe_engine.checkpoint import load_model, save_model
+
+    torch.manual_seed(0)
+    g = TriPlaneGenerator(dataclasses.replace(preset("tiny"), decoder_variant=variant)).eval()
+    keys = {k.split(".")[1] for k in g.state_dict() if k.startswith("decoder.")}
+    assert keys == ({"geo_net", "app_net"} if variant == "shared" else {"net", "seg_net"})
+    c = torch.from_numpy(Camera.frontal().label())[None]
+    with torch.no_grad():
+        ws_a, ws_b = g.mapping(torch.randn(1, 128), c), g.mapping(torch.randn(1, 128), c)
+        _, stats_b = g.normalised_planes(ws_b)
+        own, swapped = _render(g, ws_a), _render(g, ws_a, stats_from=stats_b)
+        normalised, stats = g.normalised_planes(ws_a)
+        pts = torch.rand(1, 200, 3) - 0.5
+        fast, ref = g.field(normalised, stats)(pts), g.field(normalised, stats, reference=True)(pts)
+    assert not torch.allclose(own["depth"], swapped["depth"]) and not torch.allclose(own["logits"], swapped["logits"])
+    for a, b in zip(fast, ref):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    save_model(tmp_path / "m.safetensors", g)
+    again, _ = load_model(tmp_path / "m.safetensors")
+    assert again.cfg.decoder_variant == variant
+
+
+def test_unknown_decoder_variant_is_refused():
+    from nfe_engine.errors import CheckpointError
+
+    with pytest.raises(CheckpointError, match="label-branch"):
+        dataclasses.replace(preset("tiny"), decoder_variant="nonsense")

@@ -12,11 +12,13 @@ B = 3), M_ij: the masks of label i that Psi_geo renders for I^_j; w_i the offici
 L1 and LPIPS apply to the neural render and, as the supplement's high-resolution term, to the
 super-resolved image. Adam, beta = (0, 0.99), lr 0.002. The mapping network stays G's.
 
-Ablations (`--ablation`, the paper's baselines for the style-transfer comparison):
+Ablations (`--ablation`, the paper's baselines). Style transfer:
   no-sim           L_Sim off;
   whole-image-hist one histogram of the whole image instead of part-based ones;
-  parser-masks     L_Sim masks from Theta on the rendered images instead of Psi_geo's masks.
-(Style mixing needs no training: `nfe eval` measures it on the base generator.)
+  parser-masks     L_Sim masks from Theta on the rendered images instead of Psi_geo's masks
+(style mixing needs no training: `nfe eval` measures it on the base generator). Editing:
+  shared-decoder   Psi_geo on the de-normalised planes too: no disentanglement (decoder_variant "shared");
+  label-branch     EG3D's decoder for density and colour plus a separate label MLP ("label-branch").
 """
 
 from __future__ import annotations
@@ -43,7 +45,8 @@ from ..parsing import FaceParser
 from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run
 from .parser import load_parser
 
-ABLATIONS = ("no-sim", "whole-image-hist", "parser-masks")
+ABLATIONS = ("no-sim", "whole-image-hist", "parser-masks", "shared-decoder", "label-branch")
+DECODER_ABLATIONS = {"shared-decoder": "shared", "label-branch": "label-branch"}  # ablation -> decoder_variant
 
 
 @dataclass
@@ -63,11 +66,12 @@ class NFETrainConfig:
     init: str | None = None  # start G~ from this NeRFFaceEditing model file (e.g. the shipped default) instead of a copy of G
 
 
-def disentangled_copy(G: TriPlaneGenerator) -> TriPlaneGenerator:
-    """G~: G's structure with NeRFFaceEditing's decoders; synthesis, SR and mapping copied from G."""
+def disentangled_copy(G: TriPlaneGenerator, variant: str = "disentangled") -> TriPlaneGenerator:
+    """G~: G's structure with NeRFFaceEditing's decoders (or an ablation's, `variant` as
+    GeneratorConfig.decoder_variant); synthesis, SR and mapping copied from G."""
     if G.disentangled:
         return copy.deepcopy(G)
-    cfg = dataclasses.replace(G.cfg, disentangled=True, name=f"{G.cfg.name}_nfe")
+    cfg = dataclasses.replace(G.cfg, disentangled=True, decoder_variant=variant, name=f"{G.cfg.name}_nfe")
     Gt = TriPlaneGenerator(cfg)
     Gt.backbone.load_state_dict(G.backbone.state_dict())
     Gt.superresolution.load_state_dict(G.superresolution.state_dict())
@@ -156,12 +160,17 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
+    variants = [DECODER_ABLATIONS[a] for a in cfg.ablations if a in DECODER_ABLATIONS]
+    if len(variants) > 1:
+        raise NFEError(f"--ablation {' and '.join(a for a in cfg.ablations if a in DECODER_ABLATIONS)}: pick one decoder ablation")
     G = load_base(base).to(dev).eval().requires_grad_(False)
-    Gt = disentangled_copy(G)
+    Gt = disentangled_copy(G, variants[0] if variants else "disentangled")
     if cfg.init:
         start, _ = load_model(cfg.init)
         if not start.disentangled:
             raise NFEError(f"--init {cfg.init} is not a NeRFFaceEditing model (it has no geometry decoder)")
+        if start.cfg.decoder_variant != Gt.cfg.decoder_variant:
+            raise NFEError(f"--init {cfg.init} has the {start.cfg.decoder_variant!r} decoder; this run trains {Gt.cfg.decoder_variant!r}")
         Gt.load_state_dict(start.state_dict())
     Gt = Gt.to(dev).train()
     Gt.backbone.mapping.requires_grad_(False)

@@ -111,6 +111,22 @@ def test_nfe_training_makes_a_model_with_labels(tmp_path):
         train_nfe(cfg, tmp_path / "run" / "nfe.safetensors", tmp_path / "run3")
 
 
+def test_nfe_training_with_an_editing_ablation_decoder(tmp_path):
+    """--ablation label-branch trains EG3D's decoder (copied from the base) plus a label MLP; a model of
+    the other kind is refused as --init, and two decoder ablations at once are refused."""
+    torch.manual_seed(0)
+    G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False))
+    save_model(tmp_path / "base.safetensors", G)
+    run = train_nfe(NFETrainConfig(steps=1, lr=0.0, ablations=("label-branch",)), tmp_path / "base.safetensors", tmp_path / "lb",
+                    log=lambda m: None)
+    Gt, _ = load_model(run["model"])
+    assert Gt.cfg.decoder_variant == "label-branch" and torch.equal(Gt.decoder.net[2].weight, G.decoder.net[2].weight)
+    with pytest.raises(NFEError, match="'label-branch' decoder"):
+        train_nfe(NFETrainConfig(steps=1, init=run["model"]), tmp_path / "base.safetensors", tmp_path / "x", log=lambda m: None)
+    with pytest.raises(NFEError, match="pick one"):
+        train_nfe(NFETrainConfig(steps=1, ablations=("label-branch", "shared-decoder")), tmp_path / "base.safetensors", tmp_path / "y")
+
+
 def test_training_continues_from_shipped_weights(tmp_path, tiny_views):
     first = train_base(BaseTrainConfig(heads=2, views=2, batch=2, steps=1), tmp_path / "a", tiny_views, log=lambda m: None)
     G1, _ = load_model(first["model"])
