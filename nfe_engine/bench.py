@@ -142,6 +142,64 @@ def bench_mesh(model: str = "default", resolution: int = 256, texture_size: int 
                                            "evaluated": counts, "chamfer_box_fraction": chamfer, "level": level}}
 
 
+def bench_edit(model: str = "default", steps: int = 100, seed: int = 900_003, size: int | None = None) -> dict:
+    """One mask-guided edit of `steps` steps at the model's resolution: the hair of a held-out head
+    brought 12 rows lower over the forehead at the frontal camera (the edit docs/editing.md times)."""
+    import numpy as np
+
+    from .labels import label_index
+
+    engine = Engine.load(model)
+    face = engine.generate(seed=seed, truncation=1.0)
+    cam = Camera.orbit(0.0, 0.0)
+    size = size or engine.cfg.image_resolution
+    target = engine.render(face, cam, size, ("labels",), jitter=False)["labels"].copy()
+    skin, hair = label_index("skin"), label_index("hair")
+    rows = np.where((target == skin).any(1))[0]
+    if rows.size == 0:
+        raise RuntimeError(f"face {seed} shows no skin at the frontal camera; pick another --seed")
+    band = (np.arange(size)[:, None] >= rows.min()) & (np.arange(size)[:, None] < rows.min() + 12 * size // 128) & (target == skin)
+    target[band] = hair
+    engine.lpips()  # loaded once, as the worker keeps it
+    t0 = time.perf_counter()
+    engine.edit(face, cam, target, steps=steps)
+    seconds = time.perf_counter() - t0
+    return {"model": engine.model_id, "steps": steps, "size": size, "seconds": round(seconds, 2),
+            "per_step_s": round(seconds / steps, 3), "painted_pixels": int(band.sum()), "peak_rss_mb": _peak_rss_mb()}
+
+
+def bench_invert(model: str = "default", photo: str = "astronaut") -> dict:
+    """Inversion of a photo with the default steps (W 200, W+ 100, pivotal tuning 100): landmarks,
+    alignment and pose included. `photo`: "astronaut" (scikit-image's), "grace_hopper" (matplotlib's) or a path."""
+    from .image_io import read_image
+
+    if photo == "astronaut":
+        from skimage.data import astronaut
+
+        image = astronaut()
+    elif photo == "grace_hopper":
+        import matplotlib
+
+        image = read_image(f"{matplotlib.get_data_path()}/sample_data/grace_hopper.jpg")
+    else:
+        image = read_image(photo)
+    engine = Engine.load(model)
+    engine.lpips()
+    stages: dict[str, float] = {}
+    t0 = time.perf_counter()
+    last = [t0]
+
+    def progress(step, total, stage, losses):
+        now = time.perf_counter()
+        stages[stage] = round(stages.get(stage, 0.0) + now - last[0], 2)
+        last[0] = now
+
+    face, info = engine.invert(image, progress=progress)
+    seconds = time.perf_counter() - t0
+    return {"model": engine.model_id, "photo": photo, "seconds": round(seconds, 1), "stages_s": stages,
+            "yaw": round(info["yaw"], 1), "pitch": round(info["pitch"], 1), "peak_rss_mb": _peak_rss_mb()}
+
+
 def _chamfer(a, b, sample: int = 20000) -> float:
     """Symmetric mean nearest-neighbour distance between two point sets (subsampled), in box units."""
     import numpy as np

@@ -145,7 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks")
     _common(p)
-    p.add_argument("what", choices=("render", "synth", "mesh"))
+    p.add_argument("what", choices=("render", "synth", "mesh", "edit", "invert"))
+    p.add_argument("--steps", type=int, default=100, help="edit: optimisation steps")
+    p.add_argument("--photo", default="astronaut", help="invert: astronaut, grace_hopper or an image path")
     p.add_argument("--batch", type=int, default=8, help="synth: heads per batch")
     p.add_argument("--size", type=int, default=128, help="synth: image size")
     p.add_argument("--preset", default=None, help="render: preset timed (default tiny); mesh: preset whose density grid is timed (default ffhq512)")
@@ -433,6 +435,14 @@ def _cmd_bench(args) -> dict:
         from .bench import bench_mesh
 
         return bench_mesh(args.model, grid_preset=args.preset or "ffhq512", seed=args.seed)
+    if args.what == "edit":
+        from .bench import bench_edit
+
+        return bench_edit(args.model, steps=args.steps)
+    if args.what == "invert":
+        from .bench import bench_invert
+
+        return bench_invert(args.model, photo=args.photo)
     if args.what == "synth":
         from .bench import bench_synth
 

@@ -68,3 +68,11 @@ def test_convert_writes_a_loadable_model(tmp_path, capsys):
     result = json.loads(capsys.readouterr().out)
     engine = Engine.load(result["outputs"]["model"])
     assert engine.cfg.name == "nfe_ffhq64" and engine.cfg.rendering.neural_rendering_resolution == 64
+
+
+def test_bench_edit_times_a_real_edit(capsys):
+    """`nfe bench edit` paints the hair band on the default model's face and runs the edit's steps."""
+    assert main(["bench", "edit", "--steps", "2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["steps"] == 2 and result["painted_pixels"] > 50 and result["seconds"] > 0
+    assert result["model"].startswith("tiny_nfe:")
