@@ -1,13 +1,23 @@
 #!/usr/bin/env bash
-# Ships a trained pair as the embedded default model, then measures it and draws its picture:
+# Ships a trained pair as the embedded default model, then measures it and redraws every figure the
+# docs show of it (model card, meshes, style map, edits, inversion), two jobs per core:
 #   scripts/ship_default_model.sh out/train_base/base.safetensors out/train_nfe/nfe.safetensors
-# (the training commands that make them are in docs/model-card.md).
+# (the training commands that make them are in docs/model-card.md and scripts/train_default_model.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 base=${1:-out/train_base/base.safetensors}
 nfe=${2:-out/train_nfe/nfe.safetensors}
 cp "$base" nfe_engine/models/default_base.safetensors
 cp "$nfe" nfe_engine/models/default.safetensors
-.venv/bin/nfe eval --model default --json --out docs/model_eval.json > /dev/null
-.venv/bin/python scripts/make_default_model_figure.py
+mkdir -p out/ship
+export OMP_NUM_THREADS=1
+(.venv/bin/nfe eval --model default --json --out docs/model_eval.json > /dev/null && .venv/bin/python scripts/make_default_model_figure.py) \
+    > out/ship/eval.log 2>&1 &
+(.venv/bin/python scripts/mesh_report.py --json docs/mesh_report.json && .venv/bin/python scripts/make_style_grid.py) > out/ship/mesh.log 2>&1 &
+.venv/bin/python scripts/edit_report.py > out/ship/edits.log 2>&1 &
+status=0
+for job in $(jobs -p); do wait "$job" || status=1; done
+# the edit's speed with the machine to itself (the issue's figure), after the parallel jobs
+OMP_NUM_THREADS=2 .venv/bin/nfe bench edit --json > out/ship/bench_edit.json 2> out/ship/bench_edit.log || status=1
 du -h nfe_engine/models/*.safetensors
+exit $status

@@ -58,14 +58,16 @@ class BaseTrainConfig:
     mapping_lr_scale: float = 100.0
 
 
-def _targets(data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int) -> dict[str, torch.Tensor]:
+def _targets(data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int, white_back: bool = False) -> dict[str, torch.Tensor]:
+    """The batch's supervision. The raw target is the world's render premultiplied by its coverage onto
+    what the field shows where rays hit nothing: black, or white for a `white_back` field."""
     views = data["rgb"].shape[1]
     h, v = idx // views, idx % views
     rgb = torch.from_numpy(data["rgb"][h, v]).permute(0, 3, 1, 2).float() / 255  # (B, 3, S, S) in [0, 1]
     opacity = torch.from_numpy(data["opacity"][h, v]).float()[:, None] / 255
     depth = torch.from_numpy(data["depth"][h, v].astype(np.float32))[:, None]
     factor = rgb.shape[-1] // raw_size
-    premult = F.avg_pool2d(rgb * opacity, factor)  # what a field with no backdrop shows, at the neural size
+    premult = F.avg_pool2d(rgb * opacity + (1 - opacity if white_back else 0), factor)  # at the neural size
     return {
         "rgb": rgb * 2 - 1,
         "raw": premult * 2 - 1,
@@ -140,7 +142,7 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     while step < cfg.steps and not deadline.expired():
         set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         idx = rng.integers(0, n_views, cfg.batch)
-        t = {k: v.to(dev) for k, v in _targets(data, idx, raw_size).items()}
+        t = {k: v.to(dev) for k, v in _targets(data, idx, raw_size, G.cfg.rendering.white_back).items()}
         cond = _conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
         loss, terms = model(t, lpips, cfg, cond)
         skipped += not optimiser_step(loss, opt)
@@ -165,7 +167,7 @@ def evaluate_base(G: TriPlaneGenerator, data: dict[str, np.ndarray], batch: int 
     mse, mse_raw, depth_err, covered = [], [], 0.0, 0.0
     for start in range(0, heads * views, batch):
         idx = np.arange(start, min(start + batch, heads * views))
-        t = _targets(data, idx, raw_size)
+        t = _targets(data, idx, raw_size, G.cfg.rendering.white_back)
         ws = G.mapping(t["z"], frontal.expand(len(idx), -1))
         out = G(ws, t["camera"], jitter=False)
         image = out["image"]
