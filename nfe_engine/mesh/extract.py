@@ -28,6 +28,7 @@ class MeshConfig:
     coarse: int = 64
     trim: float = grid.EG3D_TRIM
     keep_fraction: float = 0.01  # components smaller than this fraction of the largest (by area) are dropped
+    max_gap: float = 0.05  # ... and those farther than this from it (world units; glasses sit ~0.03 in front)
     max_faces: int | None = None  # decimate the final mesh to this budget (default: keep all)
     uv_faces: int = 20000  # the unwrapped (and textured) mesh is decimated to this
     texture_size: int = 2048
@@ -132,7 +133,9 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
     t_grid = time.perf_counter()
     report("surface")
     verts, faces = surface.marching_cubes(values, level, box)
-    mesh = surface.clean(verts, faces, cfg.keep_fraction)
+    voxel = box / (cfg.resolution - 1)
+    border = (box / 2 - round(cfg.trim * cfg.resolution) * voxel, 1.5 * voxel)  # where the trim cuts
+    mesh = surface.clean(verts, faces, cfg.keep_fraction, cfg.max_gap, border if cfg.trim else None)
     if cfg.max_faces:
         mesh = surface.decimate(mesh, cfg.max_faces)
     t_surface = time.perf_counter()

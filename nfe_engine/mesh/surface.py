@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 import trimesh
 
 from ..errors import NFEError
@@ -19,20 +20,40 @@ def marching_cubes(grid: np.ndarray, level: float, box: float = 1.0) -> tuple[np
     return verts.astype(np.float32), faces.astype(np.int64)
 
 
-def clean(verts: np.ndarray, faces: np.ndarray, keep_fraction: float = 0.01) -> trimesh.Trimesh:
-    """Merge duplicate vertices, drop degenerate faces and every component smaller (in area) than
-    `keep_fraction` of the largest: the head stays with separate parts such as glasses; floaters go.
-    keep_fraction=1 keeps the largest component only."""
+def clean(verts: np.ndarray, faces: np.ndarray, keep_fraction: float = 0.01, max_gap: float = 0.05,
+          border: tuple[float, float] | None = None) -> trimesh.Trimesh:
+    """Merge duplicate vertices, drop degenerate faces and the floaters: the largest component stays,
+    and beside it the separate parts near it (glasses, earrings), which are components of at least
+    `keep_fraction` of its area, within `max_gap` (world units) of it, and not mostly the trim's cut:
+    with `border` = (half extent b of the trimmed box, tolerance), a piece with more than a fifth of
+    its area on the planes |x|, |y| or |z| = b is density the trim cut through (fog over the head),
+    not a part. keep_fraction=1 keeps the largest component only."""
     mesh = trimesh.Trimesh(verts, faces, process=True)
     mesh.update_faces(mesh.nondegenerate_faces())
-    parts = mesh.split(only_watertight=False)
+    parts = sorted(mesh.split(only_watertight=False), key=lambda p: -p.area)
     if len(parts) > 1:
-        areas = np.array([p.area for p in parts])
-        parts = [p for p, a in zip(parts, areas) if a >= keep_fraction * areas.max()]
-        mesh = trimesh.util.concatenate(parts)
+        main = parts[0]
+        mesh = trimesh.util.concatenate([main] + [p for p in parts[1:] if p.area >= keep_fraction * main.area
+                                                  and not _mostly_cut(p, border) and _gap(p, main) <= max_gap])
     mesh.remove_unreferenced_vertices()
     _orient_outward(mesh)
     return mesh
+
+
+def _mostly_cut(part: trimesh.Trimesh, border: tuple[float, float] | None) -> bool:
+    if border is None:
+        return False
+    half, tol = border
+    tri = np.abs(part.triangles)  # (F, 3 corners, 3 axes)
+    on_plane = (tri >= half - tol).all(axis=1).any(axis=1)
+    return float(part.area_faces[on_plane].sum()) > 0.2 * part.area
+
+
+def _gap(part: trimesh.Trimesh, main: trimesh.Trimesh, chunk: int = 256) -> float:
+    """Smallest vertex-to-vertex distance between two meshes (world units)."""
+    a = torch.from_numpy(np.asarray(part.vertices, np.float32))
+    b = torch.from_numpy(np.asarray(main.vertices, np.float32))
+    return float(min(torch.cdist(a[i : i + chunk], b).min() for i in range(0, len(a), chunk)))
 
 
 def _orient_outward(mesh: trimesh.Trimesh) -> None:

@@ -52,6 +52,32 @@ def test_clean_keeps_parts_drops_floaters_and_faces_out():
     assert len(small.faces) <= 500
 
 
+def test_clean_drops_pieces_far_away_or_cut_by_the_trim():
+    """A sizeable piece far from the head goes (gap above max_gap), and so does one made mostly of
+    the trim's cut (fog above the head sliced by the box border), however close; the 'glasses' slab
+    0.03 in front of the sphere stays."""
+    v, f = _sphere_mesh()
+    far = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    far.apply_translation((0.0, 0.0, -0.42))  # 0.12 behind the sphere
+    cut = trimesh.creation.box(extents=(0.2, 0.04, 0.2))
+    cut.apply_translation((0.0, 0.40, 0.0))  # its top face on the plane y = 0.42, 0.13 above the sphere's top
+    near_cut = trimesh.creation.box(extents=(0.2, 0.02, 0.2))
+    near_cut.apply_translation((0.0, 0.27, 0.0))  # touching distance, but half its area on y = 0.28
+    pieces = [(v, f), (far.vertices, far.faces), (cut.vertices, cut.faces)]
+    verts, faces, offset = [], [], 0
+    for pv, pf in pieces:
+        verts.append(np.asarray(pv, np.float32))
+        faces.append(np.asarray(pf) + offset)
+        offset += len(pv)
+    kept = surface.clean(np.concatenate(verts), np.concatenate(faces), border=(0.42, 0.005))
+    assert len(kept.split(only_watertight=False)) == 2 and kept.vertices[:, 1].max() < 0.3  # sphere and slab
+    top = surface.clean(np.concatenate([v, near_cut.vertices]).astype(np.float32),
+                        np.concatenate([f, near_cut.faces + len(v)]), border=(0.28, 0.005))
+    assert top.vertices[:, 1].max() < 0.26
+    assert len(surface.clean(np.concatenate([v, near_cut.vertices]).astype(np.float32),
+                             np.concatenate([f, near_cut.faces + len(v)])).split(only_watertight=False)) == 3  # no border: kept
+
+
 def test_unwrap_bake_and_dilate():
     v, f = _sphere_mesh(40)
     mesh = surface.decimate(surface.clean(v, f, keep_fraction=1.0), 1500)
