@@ -11,6 +11,8 @@ import tomllib
 import bpy
 from bpy.props import EnumProperty, StringProperty
 
+from .client import EngineError
+
 
 def venv_python(folder: str) -> str:
     return os.path.join(folder, "Scripts", "python.exe") if sys.platform == "win32" else os.path.join(folder, "bin", "python")
@@ -63,8 +65,12 @@ def install_commands(source: str, venv: str) -> list[list[str]]:
     """The steps Install engine runs: a virtual environment, torch (the pinned CPU wheel spec), the engine,
     the packages the project installs without their declared dependencies (its pyproject's
     [tool.nfe] no_deps, as scripts/setup_env.sh does), the LPIPS weights."""
-    with open(os.path.join(source, "pyproject.toml"), "rb") as f:
-        no_deps = tomllib.load(f).get("tool", {}).get("nfe", {}).get("no_deps", [])
+    path = os.path.join(source, "pyproject.toml")
+    try:
+        with open(path, "rb") as f:
+            no_deps = tomllib.load(f).get("tool", {}).get("nfe", {}).get("no_deps", [])
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise EngineError(f"cannot read the engine source's {path}: {exc}") from None
     python = venv_python(venv)
     base = shutil.which("python3.11") or shutil.which("python3") or sys.executable
     steps = [[base, "-m", "venv", venv], [python, "-m", "pip", "install", "--upgrade", "pip"],

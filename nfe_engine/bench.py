@@ -162,7 +162,7 @@ def bench_edit(model: str = "default", steps: int = 100, seed: int = 900_003, si
     target[band] = hair
     engine.lpips()  # loaded once, as the worker keeps it
     t0 = time.perf_counter()
-    engine.edit(face, cam, target, steps=steps)
+    engine.edit(face, cam, target, steps=steps, size=size)
     seconds = time.perf_counter() - t0
     return {"model": engine.model_id, "steps": steps, "size": size, "seconds": round(seconds, 2),
             "per_step_s": round(seconds / steps, 3), "painted_pixels": int(band.sum()), "peak_rss_mb": _peak_rss_mb()}
@@ -170,7 +170,7 @@ def bench_edit(model: str = "default", steps: int = 100, seed: int = 900_003, si
 
 def bench_invert(model: str = "default", photo: str = "astronaut") -> dict:
     """Inversion of a photo with the default steps (W 200, W+ 100, pivotal tuning 100): landmarks,
-    alignment and pose included. `photo`: "astronaut" (scikit-image's), "grace_hopper" (matplotlib's) or a path."""
+    alignment and pose included (in the total, and in the first stage's time). `photo`: "astronaut" (scikit-image's), "grace_hopper" (matplotlib's) or a path."""
     from .image_io import read_image
 
     if photo == "astronaut":

@@ -124,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--held-out", type=int, default=200, help="parser: held-out views it is measured on")
     p.add_argument("--size", type=int, default=256, help="parser: image size")
     p.add_argument("--steps", type=int, default=None, help="optimisation steps (default per stage)")
+    p.add_argument("--until", type=int, default=None, help="base: stop at this step; the learning-rate schedule still spans --steps")
+    p.add_argument("--mapping-lr-scale", type=float, default=None,
+                   help="base: factor on the mapping's learning rate (default 100: undoes EG3D's lr_multiplier 0.01)")
     p.add_argument("--batch", type=int, default=None, help="images per step (default per stage)")
     p.add_argument("--ablation", action="append", default=[], metavar="NAME",
                    help="nfe: an ablation baseline of the paper (repeatable; see docs/model-card.md)")
@@ -359,7 +362,8 @@ def _cmd_train(args) -> dict:
         from .training.base import BaseTrainConfig, train_base
 
         cfg = BaseTrainConfig(preset=args.preset, seed=args.seed, init=args.init)
-        cfg = replace(cfg, **{k: v for k, v in (("heads", args.heads), ("steps", args.steps), ("batch", args.batch)) if v is not None})
+        cfg = replace(cfg, **{k: v for k, v in (("heads", args.heads), ("steps", args.steps), ("batch", args.batch), ("until", args.until),
+                                                ("mapping_lr_scale", args.mapping_lr_scale)) if v is not None})
         return train_base(cfg, args.out, args.cache or "out/base_data", args.device, args.max_minutes, not args.no_resume, log)
     if args.what == "nfe":
         from dataclasses import replace

@@ -56,6 +56,8 @@ def _psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray | None = None) -> floa
     err = (a.astype(np.float64) - b) ** 2
     if where is not None:
         err = err[where]
+    if err.size == 0:
+        return float("nan")
     return float(-10 * np.log10(max(err.mean(), 1e-12)))
 
 
@@ -80,19 +82,22 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
     cases = []
     for edit in edits:
         label = label_index(EDIT_LABELS[edit])
-        seed = FIRST_SEED
-        for _ in range(heads_per_edit):
+        seed, found = FIRST_SEED, 0
+        while found < heads_per_edit:
             seed, true_before, true_after = _find_head(world, edit, cam, size, seed, min_pixels)
             face = engine.generate(seed=seed, truncation=1.0)
             before = engine.render(face, cam, size, ("rgb", "labels"), jitter=False)
             changed = true_before != true_after
             target = before["labels"].copy()
             target[changed] = true_after[changed]
+            if np.array_equal(target, before["labels"]):  # the model's mask shows the change already
+                seed += 1
+                continue
+            roi = _dilate(torch.from_numpy(target != before["labels"]), dilate).numpy()
             t0 = time.time()
-            edited = engine.edit(face, cam, target, steps=steps)
+            edited = engine.edit(face, cam, target, roi=roi, steps=steps, size=size)
             seconds = time.time() - t0
             after = engine.render(edited, cam, size, ("rgb", "labels"), jitter=False)
-            roi = _dilate(torch.from_numpy(target != before["labels"]), dilate).numpy()
             heads = [world.params(seed), world.params(seed, edits=(edit,))]
             truth = world.render([heads[0], heads[1]] * 2, [others[0], others[0], others[1], others[1]], size)["labels"]
             away_iou, away_base = [], []
@@ -113,13 +118,13 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
             if log:
                 log(" ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in figures.items()))
             cases.append(EditCase(seed, edit, EDIT_LABELS[edit], before["labels"], target, after["labels"], views, figures))
-            seed += 1
+            seed, found = seed + 1, found + 1
     keys = ("iou_edited_view", "iou_edited_view_before", "iou_30deg", "iou_30deg_unedited_model_vs_world", "psnr_outside_roi", "seconds")
     summary = {k: float(np.mean([c.figures[k] for c in cases])) for k in keys}
     return {"mean": summary, "cases": [c.figures for c in cases], "steps": steps, "yaw": yaw, "away": away, "size": size}, cases
 
 
-def evaluate_inversion(engine: Engine, seeds=(900_150, 900_151, 900_152), yaw: float = 0.0, away: float = 30.0, size: int = 128,
+def evaluate_inversion(engine: Engine, seeds=(900_150, 900_151), yaw: float = 0.0, away: float = 30.0, size: int = 128,
                        log=None, **options) -> dict:
     """PSNR of inverted held-out renders at the input camera and `away` deg to each side; options as
     `inversion.InversionConfig` (step counts)."""

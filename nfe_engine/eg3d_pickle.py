@@ -223,7 +223,8 @@ def _config_for(record: PersistentRecord, state: dict[str, torch.Tensor]) -> Gen
     disentangled = "decoder.geo_net.0.weight" in state or label_branch
     cfg = preset("nfe_ffhq64" if disentangled else "ffhq512")
     if disentangled:
-        variant = "label-branch" if label_branch else "shared" if kwargs.get("disable_disentangle") else "disentangled"
+        shared = kwargs.get("disable_disentangle", record.state.get("disable_disentangle"))
+        variant = "label-branch" if label_branch else "shared" if shared else "disentangled"
         cfg = dataclasses.replace(cfg, decoder_variant=variant)
     rk = record.state.get("rendering_kwargs") or kwargs.get("rendering_kwargs") or {}
     neural_res = int(record.state.get("neural_rendering_resolution") or cfg.rendering.neural_rendering_resolution)

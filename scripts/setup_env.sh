@@ -14,9 +14,9 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install --quiet torch==2.13.0
     .venv/bin/python -m pip install --quiet -e '.[test]'
     # anny and mediapipe without the heavy dependencies they declare and do not need: pyproject's [tool.nfe]
-    # shellcheck disable=SC2046
-    .venv/bin/python -m pip install --quiet --no-deps $(.venv/bin/python -c \
-        "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['tool']['nfe']['no_deps']))")
+    no_deps=$(.venv/bin/python -c "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['tool']['nfe']['no_deps']))")
+    # shellcheck disable=SC2086
+    [ -z "$no_deps" ] || .venv/bin/python -m pip install --quiet --no-deps $no_deps
     # Blender as a Python module, for the add-on's headless tests and the demo (numpy < 2 like the engine)
     .venv/bin/python -m pip install --quiet bpy==4.5.15
     touch "$stamp"

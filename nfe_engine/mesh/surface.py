@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import torch
 import trimesh
 
 from ..errors import NFEError
@@ -49,11 +48,11 @@ def _mostly_cut(part: trimesh.Trimesh, border: tuple[float, float] | None) -> bo
     return float(part.area_faces[on_plane].sum()) > 0.2 * part.area
 
 
-def _gap(part: trimesh.Trimesh, main: trimesh.Trimesh, chunk: int = 256) -> float:
+def _gap(part: trimesh.Trimesh, main: trimesh.Trimesh) -> float:
     """Smallest vertex-to-vertex distance between two meshes (world units)."""
-    a = torch.from_numpy(np.asarray(part.vertices, np.float32))
-    b = torch.from_numpy(np.asarray(main.vertices, np.float32))
-    return float(min(torch.cdist(a[i : i + chunk], b).min() for i in range(0, len(a), chunk)))
+    from scipy.spatial import cKDTree  # scipy comes with PyMCubes
+
+    return float(cKDTree(np.asarray(main.vertices)).query(np.asarray(part.vertices))[0].min())
 
 
 def _orient_outward(mesh: trimesh.Trimesh) -> None:

@@ -56,6 +56,7 @@ class BaseTrainConfig:
     # a regression of a few thousand heads then never moves it, and what z says beyond pose (backdrop,
     # colours, shapes) is not learned. This factor on its learning rate undoes that (100 = as the rest).
     mapping_lr_scale: float = 100.0
+    until: int | None = None  # stop at this step (the schedule still runs over `steps`); None: at `steps`
 
 
 def _targets(data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int, white_back: bool = False) -> dict[str, torch.Tensor]:
@@ -131,15 +132,15 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
         check_state_dict(G, start.state_dict(), cfg.init)
         G.load_state_dict(start.state_dict())
     lpips = LPIPS.pretrained().to(dev) if cfg.weights.get("lpips", 0) > 0 else None
-    model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log,
-                                                lr_scale={"backbone.mapping.": cfg.mapping_lr_scale})
+    model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, min(cfg.steps, cfg.until or cfg.steps), log,
+                                                lr_scale={"backbone.mapping.fc": cfg.mapping_lr_scale})
     ckpt = out_dir / "checkpoint.pt"
     deadline = Deadline(max_minutes)
     skipped = 0  # steps with a non-finite loss or gradient
     n_views = cfg.heads * cfg.views
     t0 = time.time()
     raw_size = G.cfg.rendering.neural_rendering_resolution
-    while step < cfg.steps and not deadline.expired():
+    while step < min(cfg.steps, cfg.until or cfg.steps) and not deadline.expired():
         set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         idx = rng.integers(0, n_views, cfg.batch)
         t = {k: v.to(dev) for k, v in _targets(data, idx, raw_size, G.cfg.rendering.white_back).items()}

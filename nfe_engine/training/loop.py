@@ -19,6 +19,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from ..errors import NFEError
 from ..image_io import atomic_path
 
 
@@ -128,10 +129,17 @@ def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, beta
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     opt = torch.optim.Adam(param_groups(net, lr_scale), lr=lr, betas=tuple(betas))
+    scales = [g["lr_scale"] for g in opt.param_groups]
     rng = np.random.default_rng([seed, rank])
     step = 0
     if resume and (out_dir / "checkpoint.pt").exists():
-        step, _ = load_checkpoint(out_dir / "checkpoint.pt", {name: net}, {name: opt}, rng)
+        try:
+            step, _ = load_checkpoint(out_dir / "checkpoint.pt", {name: net}, {name: opt}, rng)
+        except ValueError as exc:  # torch: the optimiser's parameter groups differ from the checkpoint's
+            raise NFEError(f"{out_dir / 'checkpoint.pt'} was written with other learning-rate groups ({exc}); "
+                           "start a new run (--no-resume, or another --out; --init takes its weights)") from None
+        for group, scale in zip(opt.param_groups, scales):  # this run's factors, not the checkpoint's
+            group["lr_scale"] = scale
         log(f"resumed at step {step}")
     return model, opt, rng, step, Progress(total_steps, out_dir / "log.jsonl", step, enabled=rank == 0)
 

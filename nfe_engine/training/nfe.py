@@ -142,7 +142,7 @@ def load_base(path: str | os.PathLike) -> TriPlaneGenerator:
     if path.suffix == ".pkl":
         from ..eg3d_pickle import import_generator
 
-        G = import_generator(path)
+        G, _ = import_generator(path)
     else:
         G, _ = load_model(path)
     if G.disentangled:

@@ -41,14 +41,15 @@ def test_checkpoint_round_trip_restores_rng_and_optimiser(tmp_path):
 
 
 def test_mapping_learns_at_the_scaled_rate():
-    """The base trainer's mapping group gets lr x scale (EG3D's lr_multiplier 0.01 undone), the cosine
+    """The base trainer's mapping FC layers get lr x scale (EG3D's lr_multiplier 0.01 undone), the cosine
     schedule applies to every group, and each trainable parameter is in exactly one group."""
     G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False))
     G.superresolution.requires_grad_(False)
-    groups = param_groups(G, {"backbone.mapping.": 100.0})
+    groups = param_groups(G, {"backbone.mapping.fc": 100.0})
     opt = torch.optim.Adam(groups, lr=1.0)
     by_scale = {g["lr_scale"]: {id(p) for p in g["params"]} for g in opt.param_groups}
-    assert by_scale[100.0] == {id(p) for p in G.backbone.mapping.parameters()}
+    mapping = G.backbone.mapping
+    assert by_scale[100.0] == {id(p) for p in mapping.parameters()} - {id(p) for p in mapping.embed.parameters()}  # embed: lr_mul 1
     trainable = {id(p) for p in G.parameters() if p.requires_grad}
     assert set().union(*by_scale.values()) == trainable and sum(map(len, by_scale.values())) == len(trainable)
     assert set_cosine_lr(opt, 2e-3, 50, 100) == pytest.approx(1e-3)
@@ -81,10 +82,13 @@ def test_base_training_runs_resumes_and_saves(tmp_path, tiny_views):
     cfg = BaseTrainConfig(heads=2, views=2, batch=2, steps=1, checkpoint_every=1)
     r1 = train_base(cfg, tmp_path, tiny_views, log=lambda m: None)
     assert r1["steps"] == 1
-    r2 = train_base(dataclasses.replace(cfg, steps=2), tmp_path, tiny_views, log=lambda m: None)
-    assert r2["steps"] == 2
+    r2 = train_base(dataclasses.replace(cfg, steps=4, until=2), tmp_path, tiny_views, log=lambda m: None)
+    assert r2["steps"] == 2  # --until: stopped at 2 of a 4-step schedule
     steps = [json.loads(x)["step"] for x in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert steps == [1, 2]
+    with pytest.raises(NFEError, match="other learning-rate groups"):  # one group (factor 1) in the checkpoint, two asked
+        train_base(dataclasses.replace(cfg, steps=3, mapping_lr_scale=1.0), tmp_path / "one", tiny_views, log=lambda m: None)
+        train_base(dataclasses.replace(cfg, steps=4), tmp_path / "one", tiny_views, log=lambda m: None)
     assert (tmp_path / "loss_curve.png").exists()
     G, meta = load_model(tmp_path / "base.safetensors")
     assert not G.disentangled
