@@ -19,8 +19,8 @@ $nfe train base --preset tiny --steps 3600 --until 1200 --batch 4 --init "$out/t
 $nfe train base --preset tiny --steps 1700 --batch 4 --init "$out/train_base2/base.safetensors" --max-minutes 40 \
     --cache "$out/base_data" --out "$out/train_base3"
 base="$out/train_base3/base.safetensors"
-OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --steps 1200 --max-minutes 50 --out "$out/train_nfe2" &
-OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --steps 1200 --max-minutes 50 --ablation no-sim --out "$out/train_nfe2_nosim" &
+OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --steps 800 --max-minutes 46 --out "$out/train_nfe2" &
+OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --steps 800 --max-minutes 46 --ablation no-sim --out "$out/train_nfe2_nosim" &
 wait
 scripts/ship_default_model.sh "$base" "$out/train_nfe2/nfe.safetensors"
 $nfe eval --model "$out/train_nfe2_nosim/nfe.safetensors" --base "$base" --json --out docs/model_eval_no_sim.json > /dev/null
