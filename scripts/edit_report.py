@@ -1,11 +1,12 @@
 """The editing, inversion and photo figures of docs/editing.md, measured with a model against the oracle
 (`nfe_engine/edit_eval.py` says what each number is).
 
-Writes docs/edit_eval.json, docs/img/edits.png (per edit: source, its mask, the painted target, the
-edited mask, the edited face from the edit camera and 30 deg to each side) and docs/img/inversion.png
-(the astronaut and Grace Hopper photos: aligned crop, inverted face at the estimated pose and 30 deg
-to each side).
-Run: .venv/bin/python scripts/edit_report.py [--model default] [--quick]
+Part "edits" writes docs/edit_eval.json (oracle edits, inversion of held-out renders) and
+docs/img/edits.png (per edit: source, its mask, the painted target, the edited mask, the edited face
+from the edit camera and 30 deg to each side); part "photos" writes docs/photo_inversion.json and
+docs/img/inversion.png (the astronaut and Grace Hopper photos: aligned crop, inverted face at the
+estimated pose and 30 deg to each side). The parts run as separate processes side by side.
+Run: .venv/bin/python scripts/edit_report.py [--part edits|photos|all] [--model default] [--quick]
 """
 
 import argparse
@@ -50,14 +51,21 @@ def main() -> None:
     ap.add_argument("--model", default="default")
     ap.add_argument("--quick", action="store_true", help="few steps: checks the script, not the figures")
     ap.add_argument("--out", default=str(ROOT / "docs"))
+    ap.add_argument("--part", choices=("edits", "photos", "all"), default="all")
     args = ap.parse_args()
     out = Path(args.out)
     (out / "img").mkdir(parents=True, exist_ok=True)
     engine = Engine.load(args.model)
     edit_steps = 5 if args.quick else 100
     inv = {"w_steps": 10, "wplus_steps": 5, "tune_steps": 5} if args.quick else {}
-    report = {"model": args.model, "command": "python scripts/edit_report.py" + (" --quick" if args.quick else "")}
+    command = f"python scripts/edit_report.py --part {args.part}" + (" --quick" if args.quick else "")
+    if args.part in ("edits", "all"):
+        _edits(engine, out, edit_steps, inv, {"model": args.model, "command": command})
+    if args.part in ("photos", "all"):
+        _photos(engine, out, inv, {"model": args.model, "command": command})
 
+
+def _edits(engine, out: Path, edit_steps: int, inv: dict, report: dict) -> None:
     edits, cases = evaluate_edits(engine, steps=edit_steps, log=print)
     report["edits"] = edits
     source_rgb = [engine.render(engine.generate(seed=c.seed, truncation=1.0), Camera.orbit(edits["yaw"], 0.0), edits["size"],
@@ -66,7 +74,11 @@ def main() -> None:
                                                  for src, c in zip(source_rgb, cases)]))
 
     report["inversion_synthetic"] = evaluate_inversion(engine, seeds=(900_150, 900_151), log=print, **inv)
+    (out / "edit_eval.json").write_text(json.dumps(report, indent=1) + "\n")
+    print(json.dumps({"edits": edits["mean"], "inversion": report["inversion_synthetic"]["mean"]}, indent=1))
 
+
+def _photos(engine, out: Path, inv: dict, report: dict) -> None:
     photos = {"astronaut": astronaut(),
               "grace_hopper": read_image(Path(matplotlib.get_data_path()) / "sample_data" / "grace_hopper.jpg")}
     rows, report["photos"] = [], {}
@@ -83,8 +95,7 @@ def main() -> None:
         print(name, report["photos"][name])
         rows.append(_row([crop, *views]))
     write_png(out / "img" / "inversion.png", _stack(rows))
-    (out / "edit_eval.json").write_text(json.dumps(report, indent=1) + "\n")
-    print(json.dumps({"edits": edits["mean"], "inversion": report["inversion_synthetic"]["mean"]}, indent=1))
+    (out / "photo_inversion.json").write_text(json.dumps(report, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -14,7 +14,8 @@ export OMP_NUM_THREADS=1
 (.venv/bin/nfe eval --model default --json --out docs/model_eval.json > /dev/null && .venv/bin/python scripts/make_default_model_figure.py) \
     > out/ship/eval.log 2>&1 &
 (.venv/bin/python scripts/mesh_report.py --json docs/mesh_report.json && .venv/bin/python scripts/make_style_grid.py) > out/ship/mesh.log 2>&1 &
-.venv/bin/python scripts/edit_report.py > out/ship/edits.log 2>&1 &
+.venv/bin/python scripts/edit_report.py --part edits > out/ship/edits.log 2>&1 &
+.venv/bin/python scripts/edit_report.py --part photos > out/ship/photos.log 2>&1 &
 (scripts/demo.sh && cp out/demo/demo.png docs/img/blender_demo.png) > out/ship/demo.log 2>&1 &
 status=0
 for job in $(jobs -p); do wait "$job" || status=1; done
