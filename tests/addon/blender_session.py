@@ -66,6 +66,22 @@ hopper = os.path.join(matplotlib.get_data_path(), "sample_data", "grace_hopper.j
 bpy.ops.nfe.invert_photo(filepath=hopper, steps=1)
 report["inverted"] = scene.nfe_faces[-1].name
 
+# a failed job (a photo without a face): the engine's message, the scene and the face folder as they were
+blank = os.path.join(work, "blank.png")
+img = bpy.data.images.new("blank", 64, 64)
+img.pixels[:] = [0.5] * (64 * 64 * 4)
+img.filepath_raw, img.file_format = blank, "PNG"
+img.save()
+bpy.data.images.remove(img)
+before = (len(scene.nfe_faces), len(bpy.data.images), len(bpy.data.objects), sorted(os.listdir(os.path.dirname(face.path))))
+try:
+    bpy.ops.nfe.invert_photo(filepath=blank, steps=1)
+    report["failed_job"] = "accepted"
+except RuntimeError as exc:
+    report["failed_job"] = str(exc)
+report["failed_job_unchanged"] = before == (len(scene.nfe_faces), len(bpy.data.images), len(bpy.data.objects),
+                                            sorted(os.listdir(os.path.dirname(face.path))))
+
 bpy.ops.nfe.generate(seed=8)
 bpy.ops.nfe.style_transfer(face_index=0, donor_index=2, mix=1.0)
 report["faces_after_style"] = [f.name for f in scene.nfe_faces]

@@ -46,6 +46,7 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert r["operators"] == ["apply_edit", "cancel", "generate", "import_mesh", "install_engine", "invert_photo", "paint_mask",
                               "preview", "restart_engine", "style_transfer"]
     assert r["inverted"] == "grace_hopper"
+    assert "no face" in r["failed_job"] and r["failed_job_unchanged"]  # a failed job changes nothing
     assert r["faces"] == ["Face 7"] and r["preview"]
     assert r["edited"] and r["history"] == ["generate", "edit"]
     assert "not label colours" in r["bad_mask"] and r["bad_mask_unchanged"]
