@@ -168,21 +168,26 @@ def bench_edit(model: str = "default", steps: int = 100, seed: int = 900_003, si
             "per_step_s": round(seconds / steps, 3), "painted_pixels": int(band.sum()), "peak_rss_mb": _peak_rss_mb()}
 
 
-def bench_invert(model: str = "default", photo: str = "astronaut") -> dict:
-    """Inversion of a photo with the default steps (W 200, W+ 100, pivotal tuning 100): landmarks,
-    alignment and pose included (in the total, and in the first stage's time). `photo`: "astronaut" (scikit-image's), "grace_hopper" (matplotlib's) or a path."""
+def sample_photo(name: str):
+    """A public-domain test photo (H, W, 3) uint8: "astronaut" (scikit-image's), "grace_hopper"
+    (matplotlib's), or any other name read as an image path."""
     from .image_io import read_image
 
-    if photo == "astronaut":
+    if name == "astronaut":
         from skimage.data import astronaut
 
-        image = astronaut()
-    elif photo == "grace_hopper":
+        return astronaut()
+    if name == "grace_hopper":
         import matplotlib
 
-        image = read_image(f"{matplotlib.get_data_path()}/sample_data/grace_hopper.jpg")
-    else:
-        image = read_image(photo)
+        return read_image(f"{matplotlib.get_data_path()}/sample_data/grace_hopper.jpg")
+    return read_image(name)
+
+
+def bench_invert(model: str = "default", photo: str = "astronaut") -> dict:
+    """Inversion of a photo (`sample_photo`) with the default steps (W 200, W+ 100, pivotal tuning 100):
+    landmarks, alignment and pose included (in the total, and in the first stage's time)."""
+    image = sample_photo(photo)
     engine = Engine.load(model)
     engine.lpips()
     stages: dict[str, float] = {}

@@ -25,8 +25,9 @@ import numpy as np
 import torch
 
 from .camera import Camera
-from .editing import EditConfig, _dilate
+from .editing import EditConfig, dilate_mask
 from .engine import Engine
+from .evaluation import image_psnr
 from .labels import label_index
 from .synthetic.world import SyntheticWorld
 
@@ -40,7 +41,8 @@ class EditCase:
     seed: int
     edit: str
     label: str
-    source_mask: np.ndarray  # (S, S) the model's mask at the edit camera before the edit
+    source_rgb: np.ndarray  # (S, S, 3) the face at the edit camera before the edit
+    source_mask: np.ndarray  # (S, S) its mask
     target: np.ndarray  # (S, S) that mask with the oracle's change painted in
     result_mask: np.ndarray  # (S, S) after the edit
     views: list[np.ndarray]  # rgb (S, S, 3) of the edited face at the edit camera and 30 deg to each side
@@ -52,23 +54,14 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / union) if union else 1.0
 
 
-def _psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray | None = None) -> float:
-    err = (a.astype(np.float64) - b) ** 2
-    if where is not None:
-        err = err[where]
-    if err.size == 0:
-        return float("nan")
-    return float(-10 * np.log10(max(err.mean(), 1e-12)))
-
-
 def _find_head(world: SyntheticWorld, edit: str, camera: Camera, size: int, start: int, min_pixels: int):
-    """The first seed from `start` whose true mask at `camera` changes by at least `min_pixels` under `edit`."""
+    """The first seed from `start` whose true mask at `camera` changes by at least `min_pixels` under `edit`:
+    (seed, [params before, after], [true labels before, after])."""
     for seed in range(start, start + 200):
-        before, after = world.params(seed), world.params(seed, edits=(edit,))
-        out = world.render([before, after], [camera, camera], size)
-        changed = out["labels"][0] != out["labels"][1]
-        if changed.sum() >= min_pixels:
-            return seed, out["labels"][0], out["labels"][1]
+        heads = [world.params(seed), world.params(seed, edits=(edit,))]
+        labels = world.render(heads, [camera, camera], size)["labels"]
+        if (labels[0] != labels[1]).sum() >= min_pixels:
+            return seed, heads, labels
     raise RuntimeError(f"no head from seed {start} changes under {edit}")
 
 
@@ -84,7 +77,7 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
         label = label_index(EDIT_LABELS[edit])
         seed, found = FIRST_SEED, 0
         while found < heads_per_edit:
-            seed, true_before, true_after = _find_head(world, edit, cam, size, seed, min_pixels)
+            seed, heads, (true_before, true_after) = _find_head(world, edit, cam, size, seed, min_pixels)
             face = engine.generate(seed=seed, truncation=1.0)
             before = engine.render(face, cam, size, ("rgb", "labels"), jitter=False)
             changed = true_before != true_after
@@ -93,13 +86,12 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
             if np.array_equal(target, before["labels"]):  # the model's mask shows the change already
                 seed += 1
                 continue
-            roi = _dilate(torch.from_numpy(target != before["labels"]), dilate).numpy()
+            roi = dilate_mask(torch.from_numpy(target != before["labels"]), dilate).numpy()
             t0 = time.time()
             edited = engine.edit(face, cam, target, roi=roi, steps=steps, size=size)
             seconds = time.time() - t0
             after = engine.render(edited, cam, size, ("rgb", "labels"), jitter=False)
-            heads = [world.params(seed), world.params(seed, edits=(edit,))]
-            truth = world.render([heads[0], heads[1]] * 2, [others[0], others[0], others[1], others[1]], size)["labels"]
+            truth = world.render(heads * 2, [others[0], others[0], others[1], others[1]], size)["labels"]
             away_iou, away_base = [], []
             views = [after["rgb"]]
             for k, c in enumerate(others):
@@ -113,11 +105,11 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
                 "iou_edited_view": _iou(after["labels"] == label, target == label),
                 "iou_edited_view_before": _iou(before["labels"] == label, target == label),
                 "iou_30deg": float(np.mean(away_iou)), "iou_30deg_unedited_model_vs_world": float(np.mean(away_base)),
-                "psnr_outside_roi": _psnr(after["rgb"], before["rgb"], ~roi), "seconds": round(seconds, 1),
+                "psnr_outside_roi": image_psnr(after["rgb"][~roi], before["rgb"][~roi]) if (~roi).any() else float("nan"), "seconds": round(seconds, 1),
             }
             if log:
                 log(" ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in figures.items()))
-            cases.append(EditCase(seed, edit, EDIT_LABELS[edit], before["labels"], target, after["labels"], views, figures))
+            cases.append(EditCase(seed, edit, EDIT_LABELS[edit], before["rgb"], before["labels"], target, after["labels"], views, figures))
             seed, found = seed + 1, found + 1
     keys = ("iou_edited_view", "iou_edited_view_before", "iou_30deg", "iou_30deg_unedited_model_vs_world", "psnr_outside_roi", "seconds")
     summary = {k: float(np.mean([c.figures[k] for c in cases])) for k in keys}
@@ -138,8 +130,8 @@ def evaluate_inversion(engine: Engine, seeds=(900_150, 900_151), yaw: float = 0.
         face, _ = engine.invert(truth[0], yaw, 0.0, framed=True, **options)
         seconds = time.time() - t0
         renders = [engine.render(face, c, size, ("rgb",), jitter=False)["rgb"] for c in cams]
-        row = {"seed": seed, "psnr_input_view": _psnr(renders[0], truth[0]),
-               "psnr_30deg": float(np.mean([_psnr(renders[i], truth[i]) for i in (1, 2)])), "seconds": round(seconds, 1)}
+        row = {"seed": seed, "psnr_input_view": image_psnr(renders[0], truth[0]),
+               "psnr_30deg": float(np.mean([image_psnr(renders[i], truth[i]) for i in (1, 2)])), "seconds": round(seconds, 1)}
         if log:
             log(" ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
         rows.append(row)

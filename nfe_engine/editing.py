@@ -44,7 +44,7 @@ class EditConfig:
     size: int | None = None  # image size the losses are taken at (default: the model's output)
 
 
-def _dilate(mask: torch.Tensor, pixels: int) -> torch.Tensor:
+def dilate_mask(mask: torch.Tensor, pixels: int) -> torch.Tensor:
     """mask (H, W) bool -> grown by `pixels` (square structuring element)."""
     if pixels <= 0:
         return mask
@@ -75,7 +75,7 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
     target = resize_labels(target, size)
     before = engine.render(face, camera, size, ("rgb", "labels"), jitter=False)
     if roi is None:
-        roi_t = _dilate(torch.from_numpy(target != before["labels"]), cfg.dilate)
+        roi_t = dilate_mask(torch.from_numpy(target != before["labels"]), cfg.dilate)
     else:
         roi_t = torch.from_numpy(resize_labels(roi.astype(np.uint8), size) > 0)
     if not roi_t.any():

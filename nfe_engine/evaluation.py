@@ -35,7 +35,7 @@ from .training.base_data import render_view_set
 EMBEDDED_BASE = Path(__file__).parent / "models" / "default_base.safetensors"
 
 
-def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+def image_psnr(a: np.ndarray, b: np.ndarray) -> float:
     """a, b in [0, 1] -> PSNR in dB."""
     return float(-10 * np.log10(max(np.mean((a.astype(np.float64) - b) ** 2), 1e-12)))
 
@@ -77,14 +77,14 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
             cam = Camera.from_label(data["cameras"][h, v])
             out = engine.render(faces[h], cam, size, outputs, jitter=False)
             truth = data["rgb"][h, v] / 255.0
-            own_psnr.append(_psnr(out["rgb"], truth))
+            own_psnr.append(image_psnr(out["rgb"], truth))
             conf += np.bincount(data["labels"][h, v].reshape(-1).astype(np.int64) * NUM_LABELS + out["labels"].reshape(-1),
                                 minlength=NUM_LABELS**2).reshape(NUM_LABELS, NUM_LABELS)
             if G is not None:
                 with torch.no_grad():
                     ref = G(faces[h].ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
                 ref = ref.clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5
-                rec_psnr.append(_psnr(out["rgb"], ref))
+                rec_psnr.append(image_psnr(out["rgb"], ref))
                 rec_lpips.append(float(lpips(_chw(out["rgb"]) * 2 - 1, _chw(ref) * 2 - 1)))
             if v:
                 continue
@@ -95,7 +95,7 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
             agree.append(float((mixed["labels"] == out["labels"]).mean()))
             depth_change.append(float(np.abs(mixed["depth"] - out["depth"])[covered].mean() / depth_range))
             oracle = world.render([SyntheticWorld.params(seed=int(data["seeds"][h]), appearance_of=int(data["seeds"][b]))], [cam], size)
-            st_psnr.append(_psnr(mixed["rgb"], oracle["rgb"][0]))
+            st_psnr.append(image_psnr(mixed["rgb"], oracle["rgb"][0]))
             for other, sink in ((donor, to_donor), (out, to_source)):
                 images = torch.cat([_chw(other["rgb"]), _chw(mixed["rgb"])])
                 labels = torch.from_numpy(np.stack([other["labels"], mixed["labels"]]).astype(np.int64))
@@ -107,7 +107,7 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
                 ws[:, mix_layer:] = faces[b].ws[:, mix_layer:]
                 with torch.no_grad():
                     img = G(ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
-                mix_psnr.append(_psnr(img.clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5, oracle["rgb"][0]))
+                mix_psnr.append(image_psnr(img.clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5, oracle["rgb"][0]))
     iou = _iou(conf)
     result = {
         "set": {"first_seed": EVAL_SET.first_seed, "heads": heads, "views": heads * views, "size": size, "yaw_range": EVAL_SET.yaw_range},

@@ -14,14 +14,14 @@ import json
 import time
 from pathlib import Path
 
-import matplotlib
 import numpy as np
-from skimage.data import astronaut
 
+from nfe_engine.bench import sample_photo
 from nfe_engine.camera import Camera
 from nfe_engine.edit_eval import evaluate_edits, evaluate_inversion
 from nfe_engine.engine import Engine
-from nfe_engine.image_io import colourise_labels, read_image, write_png
+from nfe_engine.evaluation import image_psnr
+from nfe_engine.image_io import colourise_labels, write_png
 
 ROOT = Path(__file__).resolve().parent.parent
 GAP = 4
@@ -68,10 +68,8 @@ def main() -> None:
 def _edits(engine, out: Path, edit_steps: int, inv: dict, report: dict) -> None:
     edits, cases = evaluate_edits(engine, steps=edit_steps, log=print)
     report["edits"] = edits
-    source_rgb = [engine.render(engine.generate(seed=c.seed, truncation=1.0), Camera.orbit(edits["yaw"], 0.0), edits["size"],
-                                ("rgb",), jitter=False)["rgb"] for c in cases]
-    write_png(out / "img" / "edits.png", _stack([_row([src, _mask(c.source_mask), _mask(c.target), _mask(c.result_mask), *c.views])
-                                                 for src, c in zip(source_rgb, cases)]))
+    write_png(out / "img" / "edits.png", _stack([_row([c.source_rgb, _mask(c.source_mask), _mask(c.target), _mask(c.result_mask), *c.views])
+                                                 for c in cases]))
 
     report["inversion_synthetic"] = evaluate_inversion(engine, seeds=(900_150, 900_151), log=print, **inv)
     (out / "edit_eval.json").write_text(json.dumps(report, indent=1) + "\n")
@@ -79,17 +77,16 @@ def _edits(engine, out: Path, edit_steps: int, inv: dict, report: dict) -> None:
 
 
 def _photos(engine, out: Path, inv: dict, report: dict) -> None:
-    photos = {"astronaut": astronaut(),
-              "grace_hopper": read_image(Path(matplotlib.get_data_path()) / "sample_data" / "grace_hopper.jpg")}
     rows, report["photos"] = [], {}
-    for name, photo in photos.items():
+    for name in ("astronaut", "grace_hopper"):
+        photo = sample_photo(name)
         t0 = time.time()
         face, info = engine.invert(photo, **inv)
         seconds = time.time() - t0
         views = [engine.render(face, Camera.orbit(info["yaw"] + d, info["pitch"]), None, ("rgb",), jitter=False)["rgb"]
                  for d in (0.0, -30.0, 30.0)]
         crop = info["aligned"]
-        psnr = float(-10 * np.log10(np.mean((views[0] - crop) ** 2)))
+        psnr = image_psnr(views[0], crop)
         report["photos"][name] = {"seconds": round(seconds, 1), "yaw": round(info["yaw"], 1), "pitch": round(info["pitch"], 1),
                                   "psnr_input_view": round(psnr, 2), "losses": info["losses"]}
         print(name, report["photos"][name])
