@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("what", choices=("parser", "base", "nfe"))
     p.add_argument("--preset", default="tiny", help="base: generator preset (tiny, ffhq512, ...)")
     p.add_argument("--base", help="nfe: the frozen base generator (.safetensors or EG3D .pkl)")
-    p.add_argument("--init", help="base/nfe: start from this model file's weights (e.g. nfe_engine/models/default_base.safetensors)")
+    p.add_argument("--init", help="start from this file's weights: base/nfe a model file (e.g. nfe_engine/models/default_base.safetensors), parser a parser file")
     p.add_argument("--views", type=int, default=4000, help="parser: synthetic training views")
     p.add_argument("--heads", type=int, default=None, help="base/nfe: synthetic training heads")
     p.add_argument("--held-out", type=int, default=200, help="parser: held-out views it is measured on")
@@ -408,7 +408,7 @@ def _train_parser(args, log) -> dict:
 
     rgb, labels = views(TRAIN_FIRST_SEED, args.views, "train")
     held_out = views(HELD_OUT_FIRST_SEED, args.held_out, "heldout")
-    cfg = ParserTrainConfig(size=args.size, seed=args.seed, **({"steps": args.steps} if args.steps else {}))
+    cfg = ParserTrainConfig(size=args.size, seed=args.seed, init=args.init, **({"steps": args.steps} if args.steps else {}))
     record = train_parser(rgb, labels, cfg, args.out, args.max_minutes, log=log, eval_data=held_out)
     return {"outputs": {"parser": str(args.out)}, "steps": record["steps_done"], "minutes": record["minutes"], "eval": record["eval"]}
 

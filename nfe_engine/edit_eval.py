@@ -66,8 +66,9 @@ def _find_head(world: SyntheticWorld, edit: str, camera: Camera, size: int, star
 
 
 def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int = 1, yaw: float = 15.0, away: float = 30.0,
-                   steps: int = 100, size: int = 128, min_pixels: int = 40, log=None) -> tuple[dict, list[EditCase]]:
-    """Returns (summary figures, the cases with their masks and views for the figure)."""
+                   steps: int = 100, size: int = 128, min_pixels: int = 40, log=None, **options) -> tuple[dict, list[EditCase]]:
+    """Returns (summary figures, the cases with their masks and views for the figure); options as
+    `editing.EditConfig` (loss weights)."""
     world = SyntheticWorld()
     cam = Camera.orbit(yaw, 0.0)
     others = [Camera.orbit(yaw - away, 0.0), Camera.orbit(yaw + away, 0.0)]
@@ -88,7 +89,7 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
                 continue
             roi = dilate_mask(torch.from_numpy(target != before["labels"]), dilate).numpy()
             t0 = time.time()
-            edited = engine.edit(face, cam, target, roi=roi, steps=steps, size=size)
+            edited = engine.edit(face, cam, target, roi=roi, steps=steps, size=size, **options)
             seconds = time.time() - t0
             after = engine.render(edited, cam, size, ("rgb", "labels"), jitter=False)
             truth = world.render(heads * 2, [others[0], others[0], others[1], others[1]], size)["labels"]
@@ -113,7 +114,7 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
             seed, found = seed + 1, found + 1
     keys = ("iou_edited_view", "iou_edited_view_before", "iou_30deg", "iou_30deg_unedited_model_vs_world", "psnr_outside_roi", "seconds")
     summary = {k: float(np.mean([c.figures[k] for c in cases])) for k in keys}
-    return {"mean": summary, "cases": [c.figures for c in cases], "steps": steps, "yaw": yaw, "away": away, "size": size}, cases
+    return {"mean": summary, "cases": [c.figures for c in cases], "steps": steps, "yaw": yaw, "away": away, "size": size, "options": options}, cases
 
 
 def evaluate_inversion(engine: Engine, seeds=(900_150, 900_151), yaw: float = 0.0, away: float = 30.0, size: int = 128,

@@ -2,14 +2,21 @@
 the semantic mask Psi_geo renders at one camera becomes the target mask, while the image outside the
 region of interest stays as it was.
 
-  L = ce * CE(rendered logits, target labels)                       (all pixels)
+  L = ce * CE(rendered logits, target labels)                       (mean over all pixels)
+    + ce_roi * CE(rendered logits, target labels)                   (mean over the ROI's pixels)
     + lpips * LPIPS(I ⊙ (1 - r), I0 ⊙ (1 - r)) + mse * MSE(I ⊙ (1 - r), I0 ⊙ (1 - r))
+
+The paper's loss is the first and last lines. With a mask decoder that is unsure of its own labels
+everywhere, the whole-image mean is lowered fastest by sharpening the logits the edit does not touch,
+and a small painted change (a lock of hair, a nose) barely moves (measured in docs/editing.md); the
+ROI term gives the painted pixels the weight of the whole image.
 
 I0 is the face's render before the edit, r the region of interest: the pixels whose label changes,
 dilated by `dilate` pixels, unless given. The appearance statistics F_app stay the face's own (frozen):
-the edit changes geometry only. As the official code: the offset starts at N(0, 0.01^2), shared by
-all layers of W+ (`per_layer=True` optimises one per layer), Adam lr 0.02, about 100 steps; progress
-callback and cancellation between steps.
+the edit changes geometry only. The offset is the paper's dw+ in W+, one per layer; the official code
+shares one offset by all layers (`per_layer=False`), which moves a lock of hair less (measured in
+docs/editing.md). As that code: the offset starts at N(0, 0.01^2), Adam lr 0.02, about 100 steps;
+progress callback and cancellation between steps.
 """
 
 from __future__ import annotations
@@ -36,8 +43,9 @@ class EditConfig:
     steps: int = 100
     lr: float = 0.02
     init_std: float = 0.01  # the offset starts at N(0, 0.01^2), as the official editing code
-    per_layer: bool = False  # False: one offset shared by every layer of W+ (the official code); True: one per layer
+    per_layer: bool = True  # one offset per layer of W+ (the paper's dw+); False: one shared by all (the official code)
     ce: float = 1.0
+    ce_roi: float = 1.0  # cross-entropy averaged over the ROI alone (0: the paper's loss)
     lpips: float = 1.0
     mse: float = 10.0
     dilate: int = 3  # pixels the label change is grown by to make the region of interest
@@ -83,6 +91,7 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
     dev = engine.device
     keep = (~roi_t).float().to(dev)[None, None]
     target_t = torch.from_numpy(target.astype(np.int64)).to(dev)[None]
+    roi_d = roi_t.to(dev)[None]
     image0 = torch.from_numpy(before["rgb"]).permute(2, 0, 1)[None].to(dev) * 2 - 1
     stats = face.appearance.to(dev)
     ws0 = face.ws.to(dev)
@@ -104,12 +113,14 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
         image = g.superresolve(out["feature_image"], ws)
         if image.shape[-1] != size:
             image = F.interpolate(image, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+        ce = F.cross_entropy(logits, target_t, reduction="none")  # (1, S, S)
         terms = {
-            "ce": F.cross_entropy(logits, target_t),
+            "ce": ce.mean(),
+            "ce_roi": ce[roi_d].mean(),
             "mse": ((image - image0) * keep).square().mean(),
             "lpips": lpips(image * keep, image0 * keep).mean(),
         }
-        loss = cfg.ce * terms["ce"] + cfg.mse * terms["mse"] + cfg.lpips * terms["lpips"]
+        loss = cfg.ce * terms["ce"] + cfg.ce_roi * terms["ce_roi"] + cfg.mse * terms["mse"] + cfg.lpips * terms["lpips"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

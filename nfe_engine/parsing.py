@@ -6,6 +6,9 @@ ResNet features (standing in for the spatial path, as that code does) with the c
 parameter names follow it, so the public `79999_iter.pth` (19 CelebAMask-HQ classes) loads with
 `torch.load(weights_only=True)` when a user supplies it; its logits are merged to our 15 labels.
 `width` scales every channel count for the small parser trained on the synthetic world.
+`detail` adds a light upsampling decoder (`DetailDecoder`, not in the public code) that refines the
+1/8-resolution logits with the ResNet's 1/4 and 1/2 features: glasses frames, earrings and
+necklaces are 1-3 px wide at 256^2, below what a 1/8 grid can place.
 """
 
 from __future__ import annotations
@@ -68,10 +71,12 @@ class Resnet18(nn.Module):
         self.layer4 = nn.Sequential(BasicBlock(c[2], c[3], 2), BasicBlock(c[3], c[3]))
 
     def forward(self, x):
-        x = self.maxpool(F.relu(self.bn1(self.conv1(x))))
-        feat8 = self.layer2(self.layer1(x))
+        """-> features at 1/2, 1/4, 1/8, 1/16, 1/32 of the input."""
+        feat2 = F.relu(self.bn1(self.conv1(x)))
+        feat4 = self.layer1(self.maxpool(feat2))
+        feat8 = self.layer2(feat4)
         feat16 = self.layer3(feat8)
-        return feat8, feat16, self.layer4(feat16)
+        return feat2, feat4, feat8, feat16, self.layer4(feat16)
 
 
 class AttentionRefinementModule(nn.Module):
@@ -99,13 +104,14 @@ class ContextPath(nn.Module):
         self.conv_avg = ConvBNReLU(_c(512, width), c128, ks=1, padding=0)
 
     def forward(self, x):
-        feat8, feat16, feat32 = self.resnet(x)
+        """-> ResNet features at 1/2, 1/4, 1/8 and the context at 1/8, 1/16."""
+        feat2, feat4, feat8, feat16, feat32 = self.resnet(x)
         avg = self.conv_avg(F.adaptive_avg_pool2d(feat32, 1))
         feat32_sum = self.arm32(feat32) + F.interpolate(avg, feat32.shape[2:], mode="nearest")
         feat32_up = self.conv_head32(F.interpolate(feat32_sum, feat16.shape[2:], mode="nearest"))
         feat16_sum = self.arm16(feat16) + feat32_up
         feat16_up = self.conv_head16(F.interpolate(feat16_sum, feat8.shape[2:], mode="nearest"))
-        return feat8, feat16_up, feat32_up
+        return feat2, feat4, feat8, feat16_up, feat32_up
 
 
 class FeatureFusionModule(nn.Module):
@@ -131,27 +137,51 @@ class BiSeNetOutput(nn.Module):
         return self.conv_out(self.conv(x))
 
 
-class BiSeNet(nn.Module):
-    """image (N, 3, H, W), ImageNet-normalised -> logits (N, n_classes, H, W) [, aux 1/8 and 1/16 heads]."""
+class DetailDecoder(nn.Module):
+    """Fused 1/8 features (N, c8, H/8, W/8) + ResNet features at 1/4 (N, c4) and 1/2 (N, c2) -> logits at 1/2.
+    Each stage upsamples, concatenates the skip and mixes with one 3x3 conv (a U-Net's decoder, kept small)."""
 
-    def __init__(self, n_classes: int = NUM_LABELS, width: float = 1.0):
+    def __init__(self, c8: int, c4: int, c2: int, n_classes: int):
         super().__init__()
-        self.n_classes, self.width = n_classes, width
+        self.up4 = ConvBNReLU(c8 + c4, c4)
+        self.up2 = ConvBNReLU(c4 + c2, c2)
+        self.conv_out = nn.Conv2d(c2, n_classes, 1)
+
+    def forward(self, fused8, feat4, feat2):
+        up = dict(mode="bilinear", align_corners=False)
+        x = self.up4(torch.cat([F.interpolate(fused8, feat4.shape[2:], **up), feat4], 1))
+        x = self.up2(torch.cat([F.interpolate(x, feat2.shape[2:], **up), feat2], 1))
+        return self.conv_out(x)
+
+
+class BiSeNet(nn.Module):
+    """image (N, 3, H, W), ImageNet-normalised -> logits (N, n_classes, H, W); with aux=True also the
+    auxiliary heads' logits (a list, same size) for deep supervision: the 1/8 and 1/16 context heads, and
+    with `detail` the 1/8 fused head whose output the detail decoder refines."""
+
+    def __init__(self, n_classes: int = NUM_LABELS, width: float = 1.0, detail: bool = False):
+        super().__init__()
+        self.n_classes, self.width, self.has_detail = n_classes, width, detail
         self.cp = ContextPath(width)
         c256 = _c(256, width)
         self.ffm = FeatureFusionModule(_c(128, width) + _c(128, width), c256)
         self.conv_out = BiSeNetOutput(c256, c256, n_classes)
         self.conv_out16 = BiSeNetOutput(_c(128, width), _c(64, width), n_classes)
         self.conv_out32 = BiSeNetOutput(_c(128, width), _c(64, width), n_classes)
+        if detail:
+            self.detail = DetailDecoder(c256, _c(64, width), _c(64, width), n_classes)
 
     def forward(self, x: torch.Tensor, aux: bool = False):
         h, w = x.shape[2:]
-        feat8, cp8, cp16 = self.cp(x)
+        feat2, feat4, feat8, cp8, cp16 = self.cp(x)
         up = dict(size=(h, w), mode="bilinear", align_corners=True)
-        out = F.interpolate(self.conv_out(self.ffm(feat8, cp8)), **up)
+        fused = self.ffm(feat8, cp8)
+        coarse = self.conv_out(fused)
+        out = F.interpolate(self.detail(fused, feat4, feat2) if self.has_detail else coarse, **up)
         if not aux:
             return out
-        return out, F.interpolate(self.conv_out16(cp8), **up), F.interpolate(self.conv_out32(cp16), **up)
+        heads = [self.conv_out16(cp8), self.conv_out32(cp16)] + ([coarse] if self.has_detail else [])
+        return out, [F.interpolate(head, **up) for head in heads]
 
 
 def celebamask_to_labels(logits19: torch.Tensor) -> torch.Tensor:

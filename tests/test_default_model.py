@@ -54,3 +54,28 @@ def test_style_transfer_keeps_the_default_models_geometry(engine):
     styled = engine.render(engine.style(a, b), cam, 64, ("labels", "depth", "rgb"), jitter=False)
     np.testing.assert_array_equal(own["labels"], styled["labels"])
     np.testing.assert_array_equal(own["depth"], styled["depth"])
+
+
+def test_mesh_level_sits_where_the_rays_become_opaque(engine):
+    from nfe_engine.mesh.extract import SURFACE_OPACITY, calibrate_level
+    from nfe_engine.rendering.ray_marcher import interval_weights
+    from nfe_engine.rendering.rays import pixel_rays
+
+    face = engine.generate(seed=900_003, truncation=1.0)
+    normalised, _ = engine._synthesise(face.ws)
+    field = engine.generator.field(normalised, face.appearance)
+    level = calibrate_level(engine, face, field)
+    # along the frontal rays through the face's centre, the accumulated opacity where the density first
+    # reaches the level is close to SURFACE_OPACITY (the level is a median over rays of three views)
+    cam = Camera.orbit(0, 0)
+    origins, dirs = pixel_rays(torch.from_numpy(cam.cam2world)[None], torch.from_numpy(cam.intrinsics)[None], 64)
+    centre = [r * 64 + c for r in range(28, 36) for c in range(28, 36)]
+    t = torch.linspace(engine.cfg.rendering.ray_start, engine.cfg.rendering.ray_end, 192)
+    pts = origins[0][centre][:, None] + dirs[0][centre][:, None] * t[None, :, None]
+    with torch.no_grad():
+        sigma = field(pts.reshape(1, -1, 3))[0][0, :, 0].reshape(len(centre), -1)
+    weights, _ = interval_weights(sigma[None, :, :, None], t.expand_as(sigma)[None, :, :, None])
+    acc = weights[0, :, :, 0].cumsum(1)
+    first = (sigma[:, :-1] >= level).float().argmax(1)
+    at_level = acc[torch.arange(len(first)), first]
+    assert 0.5 * SURFACE_OPACITY < float(at_level.median()) < 2 * SURFACE_OPACITY

@@ -76,3 +76,18 @@ def test_celebamask_classes_merge_into_ours():
     assert merged.argmax(1).item() == 2  # brow
     assert merged[0, 2].exp().item() == pytest.approx(1.0, abs=1e-6)
     assert len(CELEBAMASK_TO_LABEL) == 19
+
+
+def test_detail_decoder_predicts_at_full_size_and_keeps_the_public_keys():
+    torch.manual_seed(0)
+    plain, detailed = BiSeNet(15, 0.25), BiSeNet(15, 0.25, detail=True)
+    extra = set(detailed.state_dict()) - set(plain.state_dict())
+    assert extra and all(k.startswith("detail.") for k in extra)
+    assert set(plain.state_dict()) <= set(detailed.state_dict())
+    x = torch.randn(2, 3, 64, 64)
+    main, aux = detailed.train()(x, aux=True)
+    assert main.shape == (2, 15, 64, 64) and len(aux) == 3 and all(a.shape == main.shape for a in aux)
+    _, aux_plain = plain.train()(x, aux=True)
+    assert len(aux_plain) == 2
+    detailed.eval()
+    assert detailed(x).shape == (2, 15, 64, 64)

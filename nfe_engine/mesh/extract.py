@@ -63,34 +63,44 @@ def _query(field_, points: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarr
     return np.concatenate(colours), np.concatenate(labels)
 
 
-def calibrate_level(engine, face, field_, resolution: int = 64, samples: int = 96) -> float:
-    """The surface level that gives the mesh the silhouette of the renders: along rays at the edge of
-    the rendered silhouette (opacity between 0.35 and 0.65, three views) the densest sample is what the
-    level must equal there; the median over those rays.
+SURFACE_OPACITY = 0.3  # the accumulated opacity along a ray at which the mesh's surface sits
 
-    EG3D's FFHQ model meshes well at level 10; a smaller model's density has another scale, and the
-    surface a user expects is the one the renders show, so the level is read off the renders."""
+
+def calibrate_level(engine, face, field_, resolution: int = 64, samples: int = 192) -> float:
+    """The surface level: along rays well inside the rendered silhouette (opacity > 0.95, three views)
+    the raw density where the accumulated opacity first reaches SURFACE_OPACITY; the median over those rays.
+
+    EG3D's FFHQ model meshes well at level 10; a smaller model's density has another scale, so the
+    level is read off the face's own rays. A small model's density rises slowly (opacity 0.1 -> 0.9
+    over ~0.13 of the box), so where along that ramp the surface goes matters: measured against the
+    oracle's surface on held-out heads (docs/mesh.md), this level puts the mesh 2.0-2.5 % of the head's
+    height from the true surface; the silhouette-edge level used before (the densest sample on rays of
+    opacity 0.35-0.65) inflated the mesh by ~0.03 units all round (2.4-4.5 %)."""
     from ..camera import Camera
+    from ..rendering.ray_marcher import interval_weights
     from ..rendering.rays import pixel_rays
 
     rcfg = engine.cfg.rendering
     t = torch.linspace(rcfg.ray_start, rcfg.ray_end, samples)
-    maxima = []
+    levels = []
     for yaw in (-30.0, 0.0, 30.0):
         cam = Camera.orbit(yaw, 0.0)
         out = engine.render(face, cam, resolution, ("opacity",), jitter=False, neural_resolution=resolution)
-        edge = torch.from_numpy(((out["opacity"] > 0.35) & (out["opacity"] < 0.65)).reshape(-1))
-        if not edge.any():
+        inside = torch.from_numpy((out["opacity"] > 0.95).reshape(-1))
+        if not inside.any():
             continue
         origins, dirs = pixel_rays(torch.from_numpy(cam.cam2world)[None], torch.from_numpy(cam.intrinsics)[None], resolution)
-        o, d = origins[0][edge], dirs[0][edge]
+        o, d = origins[0][inside], dirs[0][inside]
         pts = (o[:, None] + d[:, None] * t[None, :, None]).reshape(-1, 3)
         with torch.no_grad():
             sigma = field_(pts[None].to(engine.device))[0][0, :, 0].float().cpu().reshape(-1, samples)
-        maxima.append(sigma.amax(1).numpy())
-    if not maxima:
-        raise NFEError("the face renders no silhouette from the front or the sides: there is no surface to mesh")
-    return float(np.median(np.concatenate(maxima)))
+        weights, _ = interval_weights(sigma[None, :, :, None], t.expand_as(sigma)[None, :, :, None])
+        reached = weights[0, :, :, 0].cumsum(1) >= SURFACE_OPACITY  # (R, S-1)
+        first = reached.float().argmax(1)
+        levels.append(sigma[torch.arange(len(first)), first][reached.any(1)].numpy())
+    if not levels or not sum(len(v) for v in levels):
+        raise NFEError("the face renders no opaque pixel from the front or the sides: there is no surface to mesh")
+    return float(np.median(np.concatenate(levels)))
 
 
 def _colours(engine, face, field_, points: np.ndarray, normals: np.ndarray, cfg: MeshConfig, mesh) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,7 @@
 """Training Theta (the small BiSeNet) on the synthetic world, and measuring it.
 
-Data: `synthetic.dataset` views (rendered once and cached as .npz). Loss: cross-entropy on the main
+Data: `synthetic.dataset` views (rendered once and cached as .npz). The net: BiSeNet at a quarter
+width with the detail decoder (`parsing.DetailDecoder`). Loss: cross-entropy on the main
 head plus 0.4 x each auxiliary head (BiSeNet's deep supervision), classes weighted by
 sqrt(median frequency / frequency) clipped to [1, 10] so thin parts (earrings, necklaces) count.
 Augmentation: horizontal flips (the labels have no left/right) and small scale/shift jitter.
@@ -40,11 +41,13 @@ class ParserTrainConfig:
     lr: float = 2e-3
     aux_weight: float = 0.4
     seed: int = 0
+    detail: bool = True  # the 1/4 + 1/2 resolution decoder (False: the public BiSeNet's 1/8 output)
+    init: str | None = None  # start from this parser file's weights (a detail decoder it lacks starts fresh)
 
 
 def save_parser(path: str | os.PathLike, net: BiSeNet, input_size: int, extra: dict | None = None) -> None:
     meta = {"format": PARSER_FORMAT, "n_classes": str(net.n_classes), "width": str(net.width), "input_size": str(input_size),
-            "extra": json.dumps(extra or {})}
+            "detail": str(int(net.has_detail)), "extra": json.dumps(extra or {})}
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
@@ -63,9 +66,19 @@ def load_parser(path: str | os.PathLike = EMBEDDED_PARSER) -> FaceParser:
         meta = f.metadata() or {}
     if meta.get("format") != PARSER_FORMAT:
         raise CheckpointError(f"{path} is not a face-parser file (format {meta.get('format')!r})")
-    net = BiSeNet(int(meta["n_classes"]), float(meta["width"]))
+    net = BiSeNet(int(meta["n_classes"]), float(meta["width"]), detail=meta.get("detail", "0") == "1")
     net.load_state_dict(load_file(str(path)), strict=True)
     return FaceParser(net, input_size=int(meta["input_size"]))
+
+
+def _init_from(net: BiSeNet, path: str | os.PathLike) -> None:
+    """Copy a parser file's weights into `net`; only the detail decoder may be missing from it."""
+    start = load_parser(path).net
+    if start.n_classes != net.n_classes or start.width != net.width:
+        raise NFEError(f"{path} is a parser of width {start.width} with {start.n_classes} classes; this run trains width {net.width}, {net.n_classes} classes")
+    missing, unexpected = net.load_state_dict(start.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("detail.") for k in missing):
+        raise NFEError(f"{path} does not fit this parser: missing {missing[:3]}, unexpected {unexpected[:3]}")
 
 
 def _batch(rgb: np.ndarray, labels: np.ndarray, idx: np.ndarray, rng: np.random.Generator, size: int):
@@ -105,7 +118,10 @@ def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, ou
     """rgb (N, H, W, 3) uint8, labels (N, H, W) -> trains, writes `out`, returns the training record."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    net = BiSeNet(NUM_LABELS, cfg.width).train()
+    net = BiSeNet(NUM_LABELS, cfg.width, detail=cfg.detail)
+    if cfg.init:
+        _init_from(net, cfg.init)
+    net.train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     weights = class_weights(labels)
     t0 = time.time()
@@ -114,17 +130,17 @@ def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, ou
     for step in range(1, cfg.steps + 1):
         lr = set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         x, y = _batch(rgb, labels, rng.integers(0, len(rgb), cfg.batch), rng, cfg.size)
-        main, aux16, aux32 = net(x, aux=True)
-        loss = F.cross_entropy(main, y, weight=weights) + cfg.aux_weight * (F.cross_entropy(aux16, y, weight=weights) + F.cross_entropy(aux32, y, weight=weights))
+        main, aux = net(x, aux=True)
+        loss = F.cross_entropy(main, y, weight=weights) + cfg.aux_weight * sum(F.cross_entropy(a, y, weight=weights) for a in aux)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         elapsed = time.time() - t0
         if step % 50 == 0 or step == 1:
             eta = elapsed / step * (cfg.steps - step)
-            entry = {"step": step, "loss": round(float(loss), 4), "lr": lr, "elapsed_s": round(elapsed, 1)}
+            entry = {"step": step, "loss": round(float(loss.detach()), 4), "lr": lr, "elapsed_s": round(elapsed, 1)}
             record["log"].append(entry)
-            log(f"parser step {step}/{cfg.steps} loss {float(loss):.4f} lr {lr:.2e} elapsed {elapsed / 60:.1f} min eta {eta / 60:.1f} min")
+            log(f"parser step {step}/{cfg.steps} loss {float(loss.detach()):.4f} lr {lr:.2e} elapsed {elapsed / 60:.1f} min eta {eta / 60:.1f} min")
         if max_minutes is not None and elapsed > max_minutes * 60:
             log(f"parser: stopping at step {step} after {max_minutes} minutes")
             break

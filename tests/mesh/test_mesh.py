@@ -140,7 +140,7 @@ def test_export_glb_obj_ply(tmp_path):
 
 def test_engine_mesh_on_tiny(tiny_engine):
     face = tiny_engine.generate(seed=1)
-    with pytest.raises(NFEError, match="no silhouette"):  # untrained weights: a transparent fog
+    with pytest.raises(NFEError, match="no opaque pixel"):  # untrained weights: a transparent fog
         tiny_engine.mesh(face, resolution=64, texture_size=128)
     normalised, _ = tiny_engine._synthesise(face.ws)
     field = tiny_engine.generator.field(normalised, face.appearance)

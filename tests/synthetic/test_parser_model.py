@@ -3,12 +3,14 @@
 import json
 
 import pytest
+import torch
 
 from nfe_engine.cli import main
+from nfe_engine.parsing import BiSeNet
 from nfe_engine.image_io import read_label_mask, write_png
 from nfe_engine.synthetic.dataset import HELD_OUT_FIRST_SEED, render_views, sample_views
 from nfe_engine.synthetic.world import SyntheticWorld
-from nfe_engine.training.parser import EMBEDDED_PARSER, evaluate_parser, load_parser
+from nfe_engine.training.parser import EMBEDDED_PARSER, evaluate_parser, load_parser, save_parser
 
 
 @pytest.fixture(scope="module")
@@ -44,4 +46,22 @@ def test_train_parser_command_renders_trains_and_reports(tmp_path, capsys):
     assert result["steps"] == 2 and 0.0 <= result["eval"]["miou"] <= 1.0
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 2  # rendered once, reused by a rerun
     parser = load_parser(out)
-    assert parser.net.width == 0.25 and parser.input_size == 64
+    assert parser.net.width == 0.25 and parser.input_size == 64 and parser.net.has_detail
+
+
+def test_parser_training_starts_from_a_parser_without_the_detail_decoder(tmp_path, capsys):
+    # a plain (public-layout) parser file: its weights are taken, the detail decoder starts fresh
+    plain = tmp_path / "plain.safetensors"
+    torch.manual_seed(1)
+    save_parser(plain, BiSeNet(15, 0.25), 64)
+    out = tmp_path / "parser.safetensors"
+    args = ["train", "parser", "--views", "8", "--held-out", "4", "--size", "64", "--steps", "2", "--init", str(plain),
+            "--cache", str(tmp_path / "cache"), "--out", str(out), "--json"]
+    assert main(args) == 0
+    capsys.readouterr()
+    start, trained = load_parser(plain).net.state_dict(), load_parser(out).net.state_dict()
+    key = "cp.resnet.layer4.1.conv2.weight"  # two Adam steps move each weight by about 2 lr = 4e-3 at most
+    assert (trained[key] - start[key]).abs().max() < 5e-3 and not torch.equal(trained[key], start[key])
+    save_parser(plain, BiSeNet(15, 0.5), 64)
+    assert main(args) == 2
+    assert "width 0.5" in capsys.readouterr().err
