@@ -4,6 +4,8 @@ A fixed held-out set: heads 900000..900049 of the world, two cameras each (yaw u
 N(0, 8 deg)), 128^2. Head s is the generator's seed s (same latent, truncation 1, frontal
 conditioning). Figures:
 - base: PSNR of G's super-resolved image vs the world's render, depth error on covered pixels / depth range;
+  the mIoU of the embedded parser Theta on G's images vs the world's labels (what L_Recon's CE teaches
+  Psi_geo: its ceiling);
 - reconstruction: PSNR and LPIPS of G~(w, F_app(w)) vs G(w) at the same camera (jitter off);
 - masks: per-label IoU and mIoU of G~'s rendered labels vs the world's true labels;
 - disentanglement: head a rendered with the appearance of head b = a + 1: label agreement with a's own
@@ -31,6 +33,7 @@ from .losses.histogram import part_histogram_loss
 from .losses.lpips import LPIPS
 from .training.base import EVAL_SET, evaluate_base
 from .training.base_data import render_view_set
+from .training.parser import load_parser
 
 EMBEDDED_BASE = Path(__file__).parent / "models" / "default_base.safetensors"
 
@@ -59,6 +62,7 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
         raise NFEError(f"{model} has no geometry decoder; nfe eval measures NeRFFaceEditing models (use --base for its base)")
     base = base or (EMBEDDED_BASE if str(model) == "default" else None)
     G: TriPlaneGenerator | None = load_model(base)[0].eval() if base else None
+    parser = load_parser() if G is not None else None
     data = render_view_set(EVAL_SET, cache, log=log)
     heads, views = data["rgb"].shape[:2]
     size = data["rgb"].shape[2]
@@ -67,6 +71,7 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
 
     world = SyntheticWorld()
     conf = np.zeros((NUM_LABELS, NUM_LABELS), np.int64)
+    conf_parser = np.zeros_like(conf)  # Theta on G's images vs the world's labels
     rec_psnr, rec_lpips, own_psnr = [], [], []
     agree, depth_change, st_psnr, mix_psnr, to_donor, to_source = [], [], [], [], [], []
     depth_range = engine.cfg.rendering.ray_end - engine.cfg.rendering.ray_start
@@ -84,6 +89,9 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
                 with torch.no_grad():
                     ref = G(faces[h].ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
                 ref = ref.clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5
+                truth_labels = data["labels"][h, v].reshape(-1).astype(np.int64)
+                parsed = parser.labels(_chw(ref))[0].numpy().reshape(-1)
+                conf_parser += np.bincount(truth_labels * NUM_LABELS + parsed, minlength=NUM_LABELS**2).reshape(NUM_LABELS, NUM_LABELS)
                 rec_psnr.append(image_psnr(out["rgb"], ref))
                 rec_lpips.append(float(lpips(_chw(out["rgb"]) * 2 - 1, _chw(ref) * 2 - 1)))
             if v:
@@ -124,6 +132,9 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
     if G is not None:
         result["reconstruction"] = {"psnr": float(np.mean(rec_psnr)), "lpips": float(np.mean(rec_lpips))}
         result["base"] = evaluate_base(G, data)
+        parser_iou = _iou(conf_parser)
+        result["base"]["parser_miou"] = float(np.mean(list(parser_iou.values())))
+        result["base"]["parser_iou"] = parser_iou
         result["disentanglement"]["style_mixing_psnr_vs_oracle"] = float(np.mean(mix_psnr))
         result["disentanglement"]["style_mixing_layer"] = mix_layer
     return result

@@ -5,8 +5,10 @@ Part "edits" writes docs/edit_eval.json (oracle edits, inversion of held-out ren
 docs/img/edits.png (per edit: source, its mask, the painted target, the edited mask, the edited face
 from the edit camera and 30 deg to each side); part "photos" writes docs/photo_inversion.json and
 docs/img/inversion.png (the astronaut and Grace Hopper photos: aligned crop, inverted face at the
-estimated pose and 30 deg to each side). The parts run as separate processes side by side.
-Run: .venv/bin/python scripts/edit_report.py [--part edits|photos|all] [--model default] [--quick]
+estimated pose and 30 deg to each side); part "paper-loss" writes docs/edit_eval_paper_loss.json:
+the same edits with the paper's loss and the official code's shared offset (no ROI cross-entropy,
+one offset for all W+ layers), to compare with the defaults. The parts run as separate processes.
+Run: .venv/bin/python scripts/edit_report.py [--part edits|photos|paper-loss|all] [--model default] [--quick]
 """
 
 import argparse
@@ -51,7 +53,7 @@ def main() -> None:
     ap.add_argument("--model", default="default")
     ap.add_argument("--quick", action="store_true", help="few steps: checks the script, not the figures")
     ap.add_argument("--out", default=str(ROOT / "docs"))
-    ap.add_argument("--part", choices=("edits", "photos", "all"), default="all")
+    ap.add_argument("--part", choices=("edits", "photos", "paper-loss", "all"), default="all")
     args = ap.parse_args()
     out = Path(args.out)
     (out / "img").mkdir(parents=True, exist_ok=True)
@@ -63,6 +65,11 @@ def main() -> None:
         _edits(engine, out, edit_steps, inv, {"model": args.model, "command": command})
     if args.part in ("photos", "all"):
         _photos(engine, out, inv, {"model": args.model, "command": command})
+    if args.part == "paper-loss":
+        edits, _ = evaluate_edits(engine, steps=edit_steps, log=print, ce_roi=0.0, per_layer=False)
+        (out / "edit_eval_paper_loss.json").write_text(json.dumps({"model": args.model, "command": command, "edits": edits}, indent=1) + "
+")
+        print(json.dumps(edits["mean"], indent=1))
 
 
 def _edits(engine, out: Path, edit_steps: int, inv: dict, report: dict) -> None:

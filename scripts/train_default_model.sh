@@ -4,7 +4,8 @@
 #      of a 3600-step schedule from those weights with the mapping's rate raised 100x (the shipped run
 #      also raised the camera embedding's, a bug since fixed, so this one differs there); 1700 steps
 #      from those weights (the shipped run stopped at its --max-minutes);
-#   2. stage 2 (NeRFFaceEditing) and its no-L_Sim ablation side by side, one core each, same steps;
+#   2. stage 2 (NeRFFaceEditing) and its no-L_Sim ablation side by side, one core each, same steps,
+#      then stage 2 alone for 1200 more steps;
 #   3. ships the pair (scripts/ship_default_model.sh: copies, `nfe eval`, every figure) and measures the ablation.
 # Each run stops cleanly at its --max-minutes and resumes where it stopped when run again.
 #   scripts/train_default_model.sh [OUT_DIR]        (default out/)
@@ -22,5 +23,7 @@ base="$out/train_base3/base.safetensors"
 OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --steps 800 --max-minutes 46 --out "$out/train_nfe2" &
 OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --steps 800 --max-minutes 46 --ablation no-sim --out "$out/train_nfe2_nosim" &
 wait
-scripts/ship_default_model.sh "$base" "$out/train_nfe2/nfe.safetensors"
+# stage 2, run 2: 1200 more steps from run 1's weights (the shipped stage 2 is both runs: 2000 steps)
+OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --init "$out/train_nfe2/nfe.safetensors" --steps 1200 --max-minutes 66 --out "$out/train_nfe3"
+scripts/ship_default_model.sh "$base" "$out/train_nfe3/nfe.safetensors"
 $nfe eval --model "$out/train_nfe2_nosim/nfe.safetensors" --base "$base" --json --out docs/model_eval_no_sim.json > /dev/null
