@@ -67,8 +67,7 @@ def main() -> None:
         _photos(engine, out, inv, {"model": args.model, "command": command})
     if args.part == "paper-loss":
         edits, _ = evaluate_edits(engine, steps=edit_steps, log=print, ce_roi=0.0, per_layer=False)
-        (out / "edit_eval_paper_loss.json").write_text(json.dumps({"model": args.model, "command": command, "edits": edits}, indent=1) + "
-")
+        (out / "edit_eval_paper_loss.json").write_text(json.dumps({"model": args.model, "command": command, "edits": edits}, indent=1) + "\n")
         print(json.dumps(edits["mean"], indent=1))
 
 

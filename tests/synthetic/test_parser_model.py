@@ -21,9 +21,11 @@ def held_out():
 
 def test_shipped_parser_is_small_and_accurate_on_held_out_views(held_out):
     assert EMBEDDED_PARSER.stat().st_size < 5_000_000
-    result = evaluate_parser(load_parser(), held_out["rgb"], held_out["labels"])
-    # measured 0.789 for the shipped parser (docs/parsing.md); the issue's 0.85 / 0.90 are not reached yet
-    assert result["miou"] > 0.75, result
+    parser = load_parser()
+    result = evaluate_parser(parser, held_out["rgb"], held_out["labels"])
+    # the issue asserts 0.85 (measured 0.863 over the 200 held-out views, docs/parsing.md; 0.90 is its report target)
+    assert result["miou"] > 0.85, result
+    assert parser.net.has_detail
     assert result["iou"]["skin"] > 0.85 and result["iou"]["hair"] > 0.9 and result["iou"]["background"] > 0.95
 
 
