@@ -71,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pitch", type=float, default=None, help="camera pitch in degrees (default: estimated)")
     p.add_argument("--w-steps", type=int, default=200)
     p.add_argument("--wplus-steps", type=int, default=100)
-    p.add_argument("--tune-steps", type=int, default=100, help="pivotal tuning steps (0: none)")
+    p.add_argument("--tune-steps", type=int, default=200, help="pivotal tuning steps (0: none)")
     p.add_argument("--aligned", help="also write the aligned crop (.png)")
     p.add_argument("--framed", action="store_true",
                    help="the photo is already a square crop framed as the model frames heads (a render, an FFHQ crop): "

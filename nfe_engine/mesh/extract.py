@@ -66,13 +66,14 @@ def _query(field_, points: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarr
 SURFACE_OPACITY = 0.3  # the accumulated opacity along a ray at which the mesh's surface sits
 
 
-def calibrate_level(engine, face, field_, resolution: int = 64, samples: int = 192) -> float:
+def calibrate_level(engine, face, field_, resolution: int = 32, samples: int = 192) -> float:
     """The surface level: along rays well inside the rendered silhouette (opacity > 0.95, three views)
     the raw density where the accumulated opacity first reaches SURFACE_OPACITY; the median over those rays.
 
     EG3D's FFHQ model meshes well at level 10; a smaller model's density has another scale, so the
-    level is read off the face's own rays. A small model's density rises slowly (opacity 0.1 -> 0.9
-    over ~0.13 of the box), so where along that ramp the surface goes matters: measured against the
+    level is read off the face's own rays (32^2 per view: the median is within 0.07 of 64^2's, 6x
+    faster). A small model's density rises slowly (opacity 0.1 -> 0.9 over ~0.13 of the box), so
+    where along that ramp the surface goes matters: measured against the
     oracle's surface on held-out heads (docs/mesh.md), this level puts the mesh 2.0-2.5 % of the head's
     height from the true surface; the silhouette-edge level used before (the densest sample on rays of
     opacity 0.35-0.65) inflated the mesh by ~0.03 units all round (2.4-4.5 %)."""
