@@ -70,7 +70,10 @@ def test_import_mesh_with_the_default_model(addon_zip, tmp_path):
     assert min(r["silhouette_iou"]) > SILHOUETTE_IOU_FLOOR
 
 
-SILHOUETTE_IOU_FLOOR = 0.95  # measured 0.972-0.983 with the default model
+# measured: lowest of the three views 0.836 with the default model. The mesh sits inside the neural
+# render's soft silhouette by design (its level is where interior rays reach opacity 0.3, docs/mesh.md);
+# it matched the silhouette (0.97-0.98) when the level was read off the silhouette's edge.
+SILHOUETTE_IOU_FLOOR = 0.78
 
 
 def test_install_engine_makes_a_working_engine(addon_zip, tmp_path):
