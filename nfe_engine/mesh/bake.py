@@ -49,30 +49,32 @@ def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, size: int, chunk: int = 409
     return rows[sel].numpy(), cols[sel].numpy(), fids[sel].numpy(), bary[sel].float().numpy()
 
 
+def _nearest_covered(covered: np.ndarray, pixels: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Empty texels within `pixels` (chessboard distance) of a covered one -> (mask (H, W), and the row and
+    column of that nearest covered texel for each of them)."""
+    from scipy import ndimage
+
+    distance, (rows, cols) = ndimage.distance_transform_cdt(~covered, metric="chessboard", return_indices=True)
+    fill = (~covered) & (distance <= pixels)
+    return fill, rows[fill], cols[fill]
+
+
 def dilate(texture: np.ndarray, covered: np.ndarray, pixels: int = 8) -> np.ndarray:
-    """Grow each chart's colours into empty texels for `pixels` steps (mean of covered neighbours)."""
-    t = torch.from_numpy(texture.astype(np.float32)).permute(2, 0, 1)[None]
-    m = torch.from_numpy(covered.astype(np.float32))[None, None]
-    kernel = torch.ones(1, 1, 3, 3)
-    for _ in range(pixels):
-        total = F.conv2d(t * m, kernel.expand(t.shape[1], 1, 3, 3), padding=1, groups=t.shape[1])
-        count = F.conv2d(m, kernel, padding=1)
-        grow = (count > 0) & (m == 0)
-        t = torch.where(grow, total / count.clamp(min=1), t)
-        m = torch.where(grow, torch.ones_like(m), m)
-    return t[0].permute(1, 2, 0).numpy()
+    """Grow each chart's colours `pixels` texels into the empty texels around it (each takes its nearest
+    covered texel's colour), so bilinear lookups at seams never reach black. One distance transform
+    (0.2 s at 2048^2) instead of `pixels` rounds of convolution (5 s)."""
+    out = texture.astype(np.float32, copy=True)
+    fill, rows, cols = _nearest_covered(covered, pixels)
+    out[fill] = texture[rows, cols]
+    return out
 
 
 def dilate_labels(labels: np.ndarray, covered: np.ndarray, pixels: int = 8) -> np.ndarray:
-    """The same for a label texture: empty texels take a covered neighbour's label (no blending)."""
-    lab = torch.from_numpy(labels.astype(np.int64))[None, None].float()
-    m = torch.from_numpy(covered)[None, None]
-    for _ in range(pixels):
-        grown = F.max_pool2d(torch.where(m, lab + 1, torch.zeros_like(lab)), 3, stride=1, padding=1)
-        new = (~m) & (grown > 0)
-        lab = torch.where(new, grown - 1, lab)
-        m = m | new
-    return lab[0, 0].to(torch.uint8).numpy()
+    """The same for a label texture: empty texels take their nearest covered texel's label (no blending)."""
+    out = labels.astype(np.uint8, copy=True)
+    fill, rows, cols = _nearest_covered(covered, pixels)
+    out[fill] = labels[rows, cols]
+    return out
 
 
 # views of the multi-view bake: a ring at eye level, rings above and below, one from the top

@@ -152,3 +152,18 @@ def test_engine_mesh_on_tiny(tiny_engine):
     assert m.texture.shape == (128, 128, 3) and m.label_texture.shape == (128, 128)
     assert m.vertex_labels.shape == (len(m.vertices),) and m.vertex_labels.max() < 15
     assert m.stats["fine_evaluated"] < m.stats["dense"]
+
+
+def test_dilation_grows_charts_by_their_nearest_texel():
+    covered = np.zeros((9, 9), bool)
+    covered[4, 2] = covered[4, 6] = True
+    tex = np.zeros((9, 9, 3), np.float32)
+    tex[4, 2], tex[4, 6] = (1, 0, 0), (0, 0, 1)
+    grown = bake.dilate(tex, covered, 1)
+    np.testing.assert_array_equal(grown[3, 1], (1, 0, 0))  # diagonal neighbour: chessboard distance 1
+    np.testing.assert_array_equal(grown[5, 7], (0, 0, 1))
+    assert not grown[4, 4].any() and not grown[0, 0].any()  # two texels away from both: stays empty
+    labels = np.zeros((9, 9), np.uint8)
+    labels[4, 2], labels[4, 6] = 3, 7
+    grown_labels = bake.dilate_labels(labels, covered, 1)
+    assert grown_labels[3, 3] == 3 and grown_labels[5, 5] == 7 and grown_labels[4, 4] == 0
