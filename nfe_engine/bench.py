@@ -185,7 +185,7 @@ def sample_photo(name: str):
 
 
 def bench_invert(model: str = "default", photo: str = "astronaut") -> dict:
-    """Inversion of a photo (`sample_photo`) with the default steps (W 200, W+ 100, pivotal tuning 100):
+    """Inversion of a photo (`sample_photo`) with the default steps (W 200, W+ 100, pivotal tuning 200):
     landmarks, alignment and pose included (in the total, and in the first stage's time)."""
     image = sample_photo(photo)
     engine = Engine.load(model)

@@ -47,6 +47,12 @@ def _chw(x: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None].float()
 
 
+def _confusion(truth: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """(15, 15) counts of (true label, predicted label) over two label maps of one shape."""
+    pairs = truth.reshape(-1).astype(np.int64) * NUM_LABELS + predicted.reshape(-1)
+    return np.bincount(pairs, minlength=NUM_LABELS**2).reshape(NUM_LABELS, NUM_LABELS)
+
+
 def _iou(confusion: np.ndarray) -> dict[str, float]:
     inter = np.diag(confusion)
     union = confusion.sum(0) + confusion.sum(1) - inter
@@ -83,15 +89,12 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
             out = engine.render(faces[h], cam, size, outputs, jitter=False)
             truth = data["rgb"][h, v] / 255.0
             own_psnr.append(image_psnr(out["rgb"], truth))
-            conf += np.bincount(data["labels"][h, v].reshape(-1).astype(np.int64) * NUM_LABELS + out["labels"].reshape(-1),
-                                minlength=NUM_LABELS**2).reshape(NUM_LABELS, NUM_LABELS)
+            conf += _confusion(data["labels"][h, v], out["labels"])
             if G is not None:
                 with torch.no_grad():
                     ref = G(faces[h].ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
                 ref = ref.clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5
-                truth_labels = data["labels"][h, v].reshape(-1).astype(np.int64)
-                parsed = parser.labels(_chw(ref))[0].numpy().reshape(-1)
-                conf_parser += np.bincount(truth_labels * NUM_LABELS + parsed, minlength=NUM_LABELS**2).reshape(NUM_LABELS, NUM_LABELS)
+                conf_parser += _confusion(data["labels"][h, v], parser.labels(_chw(ref))[0].numpy())
                 rec_psnr.append(image_psnr(out["rgb"], ref))
                 rec_lpips.append(float(lpips(_chw(out["rgb"]) * 2 - 1, _chw(ref) * 2 - 1)))
             if v:

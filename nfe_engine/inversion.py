@@ -47,7 +47,7 @@ PITCH_SLOPE = 0.8
 class InversionConfig:
     w_steps: int = 200
     wplus_steps: int = 100
-    tune_steps: int = 200  # 100 -> 200 took held-out renders from 26.5 to 27.x dB at the input view (docs/editing.md)
+    tune_steps: int = 200  # 100 -> 200 took held-out renders from 26.5 to 27.3 dB at the input view (docs/editing.md)
     lr: float = 0.01
     tune_lr: float = 3e-4
     lpips: float = 1.0

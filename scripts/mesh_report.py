@@ -18,7 +18,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-
 import torch
 
 from nfe_engine.bench import _chamfer

@@ -49,32 +49,22 @@ def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, size: int, chunk: int = 409
     return rows[sel].numpy(), cols[sel].numpy(), fids[sel].numpy(), bary[sel].float().numpy()
 
 
-def _nearest_covered(covered: np.ndarray, pixels: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Empty texels within `pixels` (chessboard distance) of a covered one -> (mask (H, W), and the row and
-    column of that nearest covered texel for each of them)."""
+def dilate(covered: np.ndarray, pixels: int, *textures: np.ndarray) -> list[np.ndarray]:
+    """Grow each chart `pixels` texels into the empty texels around it, so bilinear lookups at seams never
+    reach black: every empty texel within that chessboard distance of a covered one takes its nearest
+    covered texel's value (colours are not blended, so labels grow the same way). covered (H, W) bool;
+    textures (H, W[, C]) of any dtype, all grown from one distance transform (0.2 s at 2048^2)."""
     from scipy import ndimage
 
     distance, (rows, cols) = ndimage.distance_transform_cdt(~covered, metric="chessboard", return_indices=True)
     fill = (~covered) & (distance <= pixels)
-    return fill, rows[fill], cols[fill]
-
-
-def dilate(texture: np.ndarray, covered: np.ndarray, pixels: int = 8) -> np.ndarray:
-    """Grow each chart's colours `pixels` texels into the empty texels around it (each takes its nearest
-    covered texel's colour), so bilinear lookups at seams never reach black. One distance transform
-    (0.2 s at 2048^2) instead of `pixels` rounds of convolution (5 s)."""
-    out = texture.astype(np.float32, copy=True)
-    fill, rows, cols = _nearest_covered(covered, pixels)
-    out[fill] = texture[rows, cols]
-    return out
-
-
-def dilate_labels(labels: np.ndarray, covered: np.ndarray, pixels: int = 8) -> np.ndarray:
-    """The same for a label texture: empty texels take their nearest covered texel's label (no blending)."""
-    out = labels.astype(np.uint8, copy=True)
-    fill, rows, cols = _nearest_covered(covered, pixels)
-    out[fill] = labels[rows, cols]
-    return out
+    rows, cols = rows[fill], cols[fill]
+    grown = []
+    for texture in textures:
+        out = texture.copy()
+        out[fill] = texture[rows, cols]
+        grown.append(out)
+    return grown
 
 
 # views of the multi-view bake: a ring at eye level, rings above and below, one from the top

@@ -99,9 +99,10 @@ def calibrate_level(engine, face, field_, resolution: int = 32, samples: int = 1
         reached = weights[0, :, :, 0].cumsum(1) >= SURFACE_OPACITY  # (R, S-1)
         first = reached.float().argmax(1)
         levels.append(sigma[torch.arange(len(first)), first][reached.any(1)].numpy())
-    if not levels or not sum(len(v) for v in levels):
+    levels = np.concatenate(levels) if levels else np.zeros(0)
+    if not levels.size:
         raise NFEError("the face renders no opaque pixel from the front or the sides: there is no surface to mesh")
-    return float(np.median(np.concatenate(levels)))
+    return float(np.median(levels))
 
 
 def _colours(engine, face, field_, points: np.ndarray, normals: np.ndarray, cfg: MeshConfig, mesh) -> tuple[np.ndarray, np.ndarray]:
@@ -177,8 +178,7 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         texture[rows, cols] = colours
         label_texture[rows, cols] = labels
         covered[rows, cols] = True
-        texture = bake.dilate(texture, covered, pixels=max(4, size // 128))
-        label_texture = bake.dilate_labels(label_texture, covered, pixels=max(4, size // 128))
+        texture, label_texture = bake.dilate(covered, max(4, size // 128), texture, label_texture)
         coverage = float(covered.mean())
     else:
         t_uv = t_surface

@@ -138,9 +138,9 @@ def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, ou
         elapsed = time.time() - t0
         if step % 50 == 0 or step == 1:
             eta = elapsed / step * (cfg.steps - step)
-            entry = {"step": step, "loss": round(float(loss.detach()), 4), "lr": lr, "elapsed_s": round(elapsed, 1)}
-            record["log"].append(entry)
-            log(f"parser step {step}/{cfg.steps} loss {float(loss.detach()):.4f} lr {lr:.2e} elapsed {elapsed / 60:.1f} min eta {eta / 60:.1f} min")
+            value = float(loss.detach())
+            record["log"].append({"step": step, "loss": round(value, 4), "lr": lr, "elapsed_s": round(elapsed, 1)})
+            log(f"parser step {step}/{cfg.steps} loss {value:.4f} lr {lr:.2e} elapsed {elapsed / 60:.1f} min eta {eta / 60:.1f} min")
         if max_minutes is not None and elapsed > max_minutes * 60:
             log(f"parser: stopping at step {step} after {max_minutes} minutes")
             break

@@ -91,7 +91,7 @@ def test_unwrap_bake_and_dilate():
     assert 0.3 < covered.mean() < 0.95
     tex = np.zeros((256, 256, 3), np.float32)
     tex[covered] = 1.0
-    grown = bake.dilate(tex, covered, 4)
+    (grown,) = bake.dilate(covered, 4, tex)
     assert (grown > 0.99).all(-1).mean() > covered.mean()
     with pytest.raises(NFEError, match="did not finish"):
         uv.unwrap(mesh, 256, timeout=0.01)
@@ -107,7 +107,7 @@ def test_uv_rasteriser_covers_a_triangle_exactly():
     cov = np.zeros((16, 16), bool)
     labels[rows, cols] = 7
     cov[rows, cols] = True
-    assert (bake.dilate_labels(labels, cov, 20) == 7).all()
+    assert (bake.dilate(cov, 20, labels)[0] == 7).all()
 
 
 def _head_mesh():
@@ -159,11 +159,10 @@ def test_dilation_grows_charts_by_their_nearest_texel():
     covered[4, 2] = covered[4, 6] = True
     tex = np.zeros((9, 9, 3), np.float32)
     tex[4, 2], tex[4, 6] = (1, 0, 0), (0, 0, 1)
-    grown = bake.dilate(tex, covered, 1)
+    labels = np.zeros((9, 9), np.uint8)
+    labels[4, 2], labels[4, 6] = 3, 7
+    grown, grown_labels = bake.dilate(covered, 1, tex, labels)
     np.testing.assert_array_equal(grown[3, 1], (1, 0, 0))  # diagonal neighbour: chessboard distance 1
     np.testing.assert_array_equal(grown[5, 7], (0, 0, 1))
     assert not grown[4, 4].any() and not grown[0, 0].any()  # two texels away from both: stays empty
-    labels = np.zeros((9, 9), np.uint8)
-    labels[4, 2], labels[4, 6] = 3, 7
-    grown_labels = bake.dilate_labels(labels, covered, 1)
     assert grown_labels[3, 3] == 3 and grown_labels[5, 5] == 7 and grown_labels[4, 4] == 0
