@@ -31,7 +31,7 @@ from ..generator import TriPlaneGenerator
 from ..losses.lpips import LPIPS
 from ..synthetic.world import world_latent
 from .base_data import ViewSet, render_view_set
-from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run
+from .loop import Deadline, all_reduce_mean, end_distributed, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run, stop_together
 
 TRAIN_SET = ViewSet(first_seed=1_000_000, heads=2000, views=4, size=128, yaw_range=40.0)
 EVAL_SET = ViewSet(first_seed=900_000, heads=50, views=2, size=128, yaw_range=35.0)
@@ -140,7 +140,7 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     n_views = cfg.heads * cfg.views
     t0 = time.time()
     raw_size = G.cfg.rendering.neural_rendering_resolution
-    while step < min(cfg.steps, cfg.until or cfg.steps) and not deadline.expired():
+    while step < min(cfg.steps, cfg.until or cfg.steps) and not stop_together(deadline):
         set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         idx = rng.integers(0, n_views, cfg.batch)
         t = {k: v.to(dev) for k, v in _targets(data, idx, raw_size, G.cfg.rendering.white_back).items()}
@@ -154,6 +154,7 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     if rank == 0:
         finish_run(out_dir, step, {"G": G}, {"G": opt}, rng, asdict(cfg), "base.safetensors", G,
                    f"nfe train base --preset {cfg.preset}", "base")
+    end_distributed()
     return {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "model": str(out_dir / "base.safetensors")}
 
 

@@ -44,12 +44,39 @@ def init_distributed(device: str) -> tuple[int, int, torch.device]:
     return dist.get_rank(), dist.get_world_size(), dev
 
 
+def _all_reduce(t: torch.Tensor, op=dist.ReduceOp.SUM) -> torch.Tensor:
+    """In place across processes; nccl only reduces GPU tensors, so CPU values travel through the GPU."""
+    if dist.get_backend() == "nccl":
+        d = t.cuda()
+        dist.all_reduce(d, op=op)
+        t.copy_(d.cpu())
+    else:
+        dist.all_reduce(t, op=op)
+    return t
+
+
 def all_reduce_mean(values: dict[str, float], world: int) -> dict[str, float]:
     if world == 1:
         return values
-    t = torch.tensor(list(values.values()), dtype=torch.float64)
-    dist.all_reduce(t)
+    t = _all_reduce(torch.tensor(list(values.values()), dtype=torch.float64))
     return dict(zip(values, (t / world).tolist()))
+
+
+def stop_together(deadline: "Deadline") -> bool:
+    """`deadline.expired()` agreed by every process: clocks differ, and a process that left the loop
+    alone would leave the others waiting in the next step's gradient all-reduce."""
+    expired = deadline.expired()
+    if not dist.is_initialized():
+        return expired
+    return bool(_all_reduce(torch.tensor([float(expired)]), dist.ReduceOp.MAX).item())
+
+
+def end_distributed() -> None:
+    """Every process waits for rank 0's final writes, then leaves the process group; a process that
+    simply exits tears gloo's connections down under the others (a SIGABRT in the peer)."""
+    if dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
 
 
 # -------------------------------------------------------------------------------------------------

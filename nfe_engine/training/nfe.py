@@ -42,7 +42,7 @@ from ..generator import TriPlaneGenerator
 from ..losses.histogram import part_histogram_loss
 from ..losses.lpips import LPIPS
 from ..parsing import FaceParser
-from .loop import Deadline, all_reduce_mean, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run
+from .loop import Deadline, all_reduce_mean, end_distributed, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run, stop_together
 from .parser import load_parser
 
 ABLATIONS = ("no-sim", "whole-image-hist", "parser-masks", "shared-decoder", "label-branch")
@@ -184,7 +184,7 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
     poses = PoseDistribution()
     t0 = time.time()
     z_dim = G.cfg.mapping.z_dim
-    while step < cfg.steps and not deadline.expired():
+    while step < cfg.steps and not stop_together(deadline):
         set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         z = torch.from_numpy(rng.standard_normal((cfg.batch, z_dim))).float().to(dev)
         cams = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
@@ -198,4 +198,5 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
     if rank == 0:
         finish_run(out_dir, step, {"G~": Gt}, {"G~": opt}, rng, asdict(cfg), "nfe.safetensors", Gt,
                    f"nfe train nfe --base {Path(base).name}", "nfe")
+    end_distributed()
     return {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "model": str(out_dir / "nfe.safetensors")}

@@ -171,11 +171,11 @@ def test_two_process_training_with_torchrun(tmp_path):
     G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False))
     save_model(tmp_path / "base.safetensors", G)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29531", "-m", "nfe_engine",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "nfe_engine",
            "train", "nfe", "--base", str(tmp_path / "base.safetensors"), "--steps", "2", "--batch", "2",
            "--ablation", "no-sim", "--out", str(tmp_path / "run"), "--json"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300, check=False)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.returncode == 0, proc.stderr[:3000] + "\n...\n" + proc.stderr[-2000:]
     steps = [json.loads(x)["step"] for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert steps == [2]  # logged once, by rank 0
     assert (tmp_path / "run" / "nfe.safetensors").exists()
