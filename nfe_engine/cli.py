@@ -128,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mapping-lr-scale", type=float, default=None,
                    help="base: factor on the mapping's learning rate (default 100: undoes EG3D's lr_multiplier 0.01)")
     p.add_argument("--batch", type=int, default=None, help="images per step (default per stage)")
+    p.add_argument("--lr", type=float, default=None, help="peak learning rate of the cosine schedule (default per stage: 2e-3)")
     p.add_argument("--ablation", action="append", default=[], metavar="NAME",
                    help="nfe: an ablation baseline of the paper (repeatable; see docs/model-card.md)")
     p.add_argument("--max-minutes", type=float, default=None, help="stop cleanly (checkpoint written) after this long")
@@ -363,7 +364,7 @@ def _cmd_train(args) -> dict:
 
         cfg = BaseTrainConfig(preset=args.preset, seed=args.seed, init=args.init)
         cfg = replace(cfg, **{k: v for k, v in (("heads", args.heads), ("steps", args.steps), ("batch", args.batch), ("until", args.until),
-                                                ("mapping_lr_scale", args.mapping_lr_scale)) if v is not None})
+                                                ("mapping_lr_scale", args.mapping_lr_scale), ("lr", args.lr)) if v is not None})
         return train_base(cfg, args.out, args.cache or "out/base_data", args.device, args.max_minutes, not args.no_resume, log)
     if args.what == "nfe":
         from dataclasses import replace
@@ -373,7 +374,7 @@ def _cmd_train(args) -> dict:
         if not args.base:
             raise NFEError("nfe train nfe needs --base: the frozen base generator (.safetensors or EG3D .pkl)")
         cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation), init=args.init)
-        cfg = replace(cfg, **{k: v for k, v in (("steps", args.steps), ("batch", args.batch)) if v is not None})
+        cfg = replace(cfg, **{k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("lr", args.lr)) if v is not None})
         return train_nfe(cfg, args.base, args.out, args.device, args.max_minutes, not args.no_resume, log)
     return _train_parser(args, log)
 
@@ -408,7 +409,8 @@ def _train_parser(args, log) -> dict:
 
     rgb, labels = views(TRAIN_FIRST_SEED, args.views, "train")
     held_out = views(HELD_OUT_FIRST_SEED, args.held_out, "heldout")
-    cfg = ParserTrainConfig(size=args.size, seed=args.seed, init=args.init, **({"steps": args.steps} if args.steps else {}))
+    cfg = ParserTrainConfig(size=args.size, seed=args.seed, init=args.init,
+                            **{k: v for k, v in (("steps", args.steps), ("lr", args.lr)) if v is not None})
     record = train_parser(rgb, labels, cfg, args.out, args.max_minutes, log=log, eval_data=held_out)
     return {"outputs": {"parser": str(args.out)}, "steps": record["steps_done"], "minutes": record["minutes"], "eval": record["eval"]}
 

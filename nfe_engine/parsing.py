@@ -7,8 +7,9 @@ parameter names follow it, so the public `79999_iter.pth` (19 CelebAMask-HQ clas
 `torch.load(weights_only=True)` when a user supplies it; its logits are merged to our 15 labels.
 `width` scales every channel count for the small parser trained on the synthetic world.
 `detail` adds a light upsampling decoder (`DetailDecoder`, not in the public code) that refines the
-1/8-resolution logits with the ResNet's 1/4 and 1/2 features: glasses frames, earrings and
-necklaces are 1-3 px wide at 256^2, below what a 1/8 grid can place.
+1/8-resolution logits with the ResNet's 1/4 and 1/2 features (level 1) and then with the image at
+full resolution (level 2): glasses frames, earrings and necklaces are 1-3 px wide at 256^2, below
+what a 1/8 grid can place.
 """
 
 from __future__ import annotations
@@ -138,30 +139,43 @@ class BiSeNetOutput(nn.Module):
 
 
 class DetailDecoder(nn.Module):
-    """Fused 1/8 features (N, c8, H/8, W/8) + ResNet features at 1/4 (N, c4) and 1/2 (N, c2) -> logits at 1/2.
-    Each stage upsamples, concatenates the skip and mixes with one 3x3 conv (a U-Net's decoder, kept small)."""
+    """Fused 1/8 features (N, c8, H/8, W/8) + ResNet features at 1/4 (N, c4) and 1/2 (N, c2) -> logits at 1/2,
+    or with `full_res` at the input's size. Each stage upsamples, concatenates the skip and mixes with one
+    3x3 conv (a U-Net's decoder, kept small). The full-resolution stage's skip is the image itself (where
+    a 1 px frame's edges are): a residual whose last conv starts at zero, so a level-1 decoder's weights
+    give the same logits before it is trained (a 1x1 conv commutes with bilinear upsampling)."""
 
-    def __init__(self, c8: int, c4: int, c2: int, n_classes: int):
+    def __init__(self, c8: int, c4: int, c2: int, n_classes: int, full_res: bool = False):
         super().__init__()
         self.up4 = ConvBNReLU(c8 + c4, c4)
         self.up2 = ConvBNReLU(c4 + c2, c2)
         self.conv_out = nn.Conv2d(c2, n_classes, 1)
+        self.full_res = full_res
+        if full_res:
+            self.up1 = nn.Sequential(ConvBNReLU(c2 + 3, c2), nn.Conv2d(c2, c2, 3, padding=1))
+            nn.init.zeros_(self.up1[1].weight)
+            nn.init.zeros_(self.up1[1].bias)
 
-    def forward(self, fused8, feat4, feat2):
+    def forward(self, fused8, feat4, feat2, image=None):
         up = dict(mode="bilinear", align_corners=False)
         x = self.up4(torch.cat([F.interpolate(fused8, feat4.shape[2:], **up), feat4], 1))
         x = self.up2(torch.cat([F.interpolate(x, feat2.shape[2:], **up), feat2], 1))
+        if self.full_res:
+            x = F.interpolate(x, image.shape[2:], mode="bilinear", align_corners=True)
+            x = x + self.up1(torch.cat([x, image], 1))
         return self.conv_out(x)
 
 
 class BiSeNet(nn.Module):
     """image (N, 3, H, W), ImageNet-normalised -> logits (N, n_classes, H, W); with aux=True also the
     auxiliary heads' logits (a list, same size) for deep supervision: the 1/8 and 1/16 context heads, and
-    with `detail` the 1/8 fused head whose output the detail decoder refines."""
+    with `detail` the 1/8 fused head whose output the detail decoder refines. `detail`: 0 the public
+    network (logits at 1/8), 1 the decoder to 1/2, 2 and on to the input's resolution."""
 
-    def __init__(self, n_classes: int = NUM_LABELS, width: float = 1.0, detail: bool = False):
+    def __init__(self, n_classes: int = NUM_LABELS, width: float = 1.0, detail: int = 0):
         super().__init__()
-        self.n_classes, self.width, self.has_detail = n_classes, width, detail
+        self.n_classes, self.width, self.detail_level = n_classes, width, int(detail)
+        self.has_detail = self.detail_level > 0
         self.cp = ContextPath(width)
         c256 = _c(256, width)
         self.ffm = FeatureFusionModule(_c(128, width) + _c(128, width), c256)
@@ -169,7 +183,7 @@ class BiSeNet(nn.Module):
         self.conv_out16 = BiSeNetOutput(_c(128, width), _c(64, width), n_classes)
         self.conv_out32 = BiSeNetOutput(_c(128, width), _c(64, width), n_classes)
         if detail:
-            self.detail = DetailDecoder(c256, _c(64, width), _c(64, width), n_classes)
+            self.detail = DetailDecoder(c256, _c(64, width), _c(64, width), n_classes, full_res=self.detail_level >= 2)
 
     def forward(self, x: torch.Tensor, aux: bool = False):
         h, w = x.shape[2:]
@@ -177,7 +191,7 @@ class BiSeNet(nn.Module):
         up = dict(size=(h, w), mode="bilinear", align_corners=True)
         fused = self.ffm(feat8, cp8)
         coarse = self.conv_out(fused)
-        out = F.interpolate(self.detail(fused, feat4, feat2) if self.has_detail else coarse, **up)
+        out = F.interpolate(self.detail(fused, feat4, feat2, x) if self.has_detail else coarse, **up)
         if not aux:
             return out
         heads = [self.conv_out16(cp8), self.conv_out32(cp16)] + ([coarse] if self.has_detail else [])

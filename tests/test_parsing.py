@@ -91,3 +91,18 @@ def test_detail_decoder_predicts_at_full_size_and_keeps_the_public_keys():
     assert len(aux_plain) == 2
     detailed.eval()
     assert detailed(x).shape == (2, 15, 64, 64)
+
+
+def test_full_resolution_stage_starts_where_the_half_resolution_decoder_left_off():
+    """Level 2 adds a residual stage at the input's size (the image as its skip) whose last conv is
+    zero: loaded with a level-1 parser's weights it predicts the same logits until it is trained."""
+    torch.manual_seed(0)
+    half, full = BiSeNet(15, 0.25, detail=1).eval(), BiSeNet(15, 0.25, detail=2).eval()
+    missing, unexpected = full.load_state_dict(half.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("detail.up1.") for k in missing)
+    x = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(full(x), half(x), atol=1e-5, rtol=1e-5)
+    main, aux = full.train()(x, aux=True)
+    main.square().mean().backward()
+    assert full.detail.up1[1].weight.grad.abs().sum() > 0  # the new stage learns

@@ -41,13 +41,13 @@ class ParserTrainConfig:
     lr: float = 2e-3
     aux_weight: float = 0.4
     seed: int = 0
-    detail: bool = True  # the 1/4 + 1/2 resolution decoder (False: the public BiSeNet's 1/8 output)
+    detail: int = 2  # decoder stages: 2 to full resolution, 1 to 1/2, 0 the public BiSeNet's 1/8 output
     init: str | None = None  # start from this parser file's weights (a detail decoder it lacks starts fresh)
 
 
 def save_parser(path: str | os.PathLike, net: BiSeNet, input_size: int, extra: dict | None = None) -> None:
     meta = {"format": PARSER_FORMAT, "n_classes": str(net.n_classes), "width": str(net.width), "input_size": str(input_size),
-            "detail": str(int(net.has_detail)), "extra": json.dumps(extra or {})}
+            "detail": str(net.detail_level), "extra": json.dumps(extra or {})}
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
@@ -66,7 +66,7 @@ def load_parser(path: str | os.PathLike = EMBEDDED_PARSER) -> FaceParser:
         meta = f.metadata() or {}
     if meta.get("format") != PARSER_FORMAT:
         raise CheckpointError(f"{path} is not a face-parser file (format {meta.get('format')!r})")
-    net = BiSeNet(int(meta["n_classes"]), float(meta["width"]), detail=meta.get("detail", "0") == "1")
+    net = BiSeNet(int(meta["n_classes"]), float(meta["width"]), detail=int(meta.get("detail", "0")))
     net.load_state_dict(load_file(str(path)), strict=True)
     return FaceParser(net, input_size=int(meta["input_size"]))
 
