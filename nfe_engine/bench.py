@@ -125,7 +125,7 @@ def bench_mesh(model: str = "default", resolution: int = 256, texture_size: int 
 
     def density(points):
         with torch.no_grad():
-            return field(points[None])[0][0, :, 0].float()
+            return field.density(points[None])[0, :, 0].float()
 
     t0 = time.perf_counter()
     dense = grid.dense_grid(density, resolution)

@@ -46,6 +46,9 @@ class OSGDecoder(nn.Module):
         x = self.net(features)
         return x[..., :1], colour_activation(x[..., 1:])
 
+    def density(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features)[..., :1]
+
 
 class LabelledDecoder(nn.Module):
     """A decoder with semantic labels. `decode(geometry_features, appearance_features)`, both (..., 32) ->
@@ -55,6 +58,10 @@ class LabelledDecoder(nn.Module):
     normalised_geometry = True
 
     def decode(self, geometry_features: torch.Tensor, appearance_features: torch.Tensor):
+        raise NotImplementedError
+
+    def density(self, geometry_features: torch.Tensor, appearance_features: torch.Tensor | None) -> torch.Tensor:
+        """sigma (..., 1) alone (meshes need no colour); appearance features only where geometry is not normalised."""
         raise NotImplementedError
 
 
@@ -70,6 +77,9 @@ class DisentangledDecoder(LabelledDecoder):
     def decode(self, geometry_features: torch.Tensor, appearance_features: torch.Tensor):
         sigma, logits = self.geometry(geometry_features)
         return sigma, self.appearance(appearance_features), logits
+
+    def density(self, geometry_features: torch.Tensor, appearance_features: torch.Tensor | None) -> torch.Tensor:
+        return self.geo_net(geometry_features)[..., :1]
 
     def geometry(self, normalised_features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.geo_net(normalised_features)
@@ -106,6 +116,9 @@ class LabelBranchDecoder(LabelledDecoder):
     def decode(self, geometry_features: torch.Tensor, appearance_features: torch.Tensor):
         x = self.net(appearance_features)
         return x[..., :1], colour_activation(x[..., 1:]), self.seg_net(appearance_features)
+
+    def density(self, geometry_features: torch.Tensor, appearance_features: torch.Tensor | None) -> torch.Tensor:
+        return self.net(appearance_features)[..., :1]
 
     @torch.no_grad()
     def init_from(self, base: OSGDecoder) -> "LabelBranchDecoder":

@@ -57,20 +57,36 @@ class TriPlaneField:
     def __call__(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """points: (N, M, 3) -> raw density (N, M, 1), features (N, M, 32 [+ 15 logits])."""
         if not self.disentangled:
-            sample = sample_from_planes_reference if self.reference else sample_from_planes
-            return self.decoder(sample(self.planes, points, self.box_warp).mean(1))
+            return self.decoder(self._sample(points))
+        geo_in, app_in = self._features(points, appearance=True)
+        sigma, colour, logits = self.decoder.decode(geo_in, app_in)
+        return sigma, torch.cat([colour, logits], dim=-1)
+
+    def density(self, points: torch.Tensor) -> torch.Tensor:
+        """points: (N, M, 3) -> raw density (N, M, 1) alone, as `__call__` gives it: a density grid needs
+        neither colour nor labels (on NeRFFaceEditing's decoder that skips Psi_app: half the MLP)."""
+        if not self.disentangled:
+            return self.decoder.density(self._sample(points))
+        return self.decoder.density(*self._features(points, appearance=not self.decoder.normalised_geometry))
+
+    def _sample(self, points: torch.Tensor) -> torch.Tensor:
+        sample = sample_from_planes_reference if self.reference else sample_from_planes
+        return sample(self.planes, points, self.box_warp).mean(1)
+
+    def _features(self, points: torch.Tensor, appearance: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(geometry features, appearance features or None), each (N, M, 32): the geometry side is the
+        normalised planes' mean unless the decoder takes de-normalised ones (then the appearance side's)."""
         if self.reference:
             geo_in = sample_from_planes_reference(self.normalised, points, self.box_warp).mean(1)
-            app_in = sample_from_planes_reference(self.planes, points, self.box_warp).mean(1)
+            app_in = sample_from_planes_reference(self.planes, points, self.box_warp).mean(1) if appearance else None
         else:
             f = sample_from_planes(self.planes, points, self.box_warp)
             norm, coverage = f[..., :PLANE_CHANNELS], f[..., PLANE_CHANNELS:]
             geo_in = norm.mean(1)
-            app_in = (norm * self.stats.std[:, :, None] + self.stats.mean[:, :, None] * coverage).mean(1)
+            app_in = (norm * self.stats.std[:, :, None] + self.stats.mean[:, :, None] * coverage).mean(1) if appearance else None
         if not self.decoder.normalised_geometry:
             geo_in = app_in
-        sigma, colour, logits = self.decoder.decode(geo_in, app_in)
-        return sigma, torch.cat([colour, logits], dim=-1)
+        return geo_in, app_in
 
 
 class TriPlaneGenerator(nn.Module):

@@ -111,3 +111,18 @@ def test_unknown_decoder_variant_is_refused():
 
     with pytest.raises(CheckpointError, match="label-branch"):
         dataclasses.replace(preset("tiny"), decoder_variant="nonsense")
+
+
+@pytest.mark.parametrize("variant", [None, "disentangled", "shared", "label-branch"])
+@pytest.mark.parametrize("reference", [False, True])
+def test_density_alone_is_the_fields_density(variant, reference):
+    """`TriPlaneField.density` (what meshes sample) skips colour and labels but gives the same sigma."""
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(preset("tiny"), disentangled=variant is not None, **({"decoder_variant": variant} if variant else {}))
+    g = TriPlaneGenerator(cfg).eval()
+    c = torch.from_numpy(Camera.frontal().label())[None]
+    with torch.no_grad():
+        normalised, stats = g.normalised_planes(g.mapping(torch.randn(1, 128), c))
+        field = g.field(normalised, stats, reference=reference)
+        pts = torch.rand(1, 300, 3) - 0.5
+        torch.testing.assert_close(field.density(pts), field(pts)[0], rtol=0, atol=0)

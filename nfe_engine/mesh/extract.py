@@ -94,7 +94,7 @@ def calibrate_level(engine, face, field_, resolution: int = 32, samples: int = 1
         o, d = origins[0][inside], dirs[0][inside]
         pts = (o[:, None] + d[:, None] * t[None, :, None]).reshape(-1, 3)
         with torch.no_grad():
-            sigma = field_(pts[None].to(engine.device))[0][0, :, 0].float().cpu().reshape(-1, samples)
+            sigma = field_.density(pts[None].to(engine.device))[0, :, 0].float().cpu().reshape(-1, samples)
         weights, _ = interval_weights(sigma[None, :, :, None], t.expand_as(sigma)[None, :, :, None])
         reached = weights[0, :, :, 0].cumsum(1) >= SURFACE_OPACITY  # (R, S-1)
         first = reached.float().argmax(1)
@@ -136,7 +136,7 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
 
     def density(points: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            return field_(points[None].to(engine.device))[0][0, :, 0].float().cpu()
+            return field_.density(points[None].to(engine.device))[0, :, 0].float().cpu()
 
     level = calibrate_level(engine, face, field_) if cfg.level is None else float(cfg.level)
     report("density grid")

@@ -12,6 +12,7 @@ are evaluated in chunks, so memory stays bounded at 512^3 (the grid itself is fl
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 
 import numpy as np
@@ -66,19 +67,42 @@ def coarse_to_fine_grid(density: DensityFn, resolution: int, box: float = 1.0, l
         active = F.max_pool3d(active[None, None].float(), 2 * dilation + 1, stride=1, padding=dilation)[0, 0] > 0
     size = (coarse - 1) * block + 1
     grid = F.interpolate(coarse_vals[None, None], size=(size,) * 3, mode="trilinear", align_corners=True)[0, 0]
-    # fine node n along an axis belongs to fine cells n - 1 and n: it is evaluated if either is active
-    cell_fine = active.repeat_interleave(block, 0).repeat_interleave(block, 1).repeat_interleave(block, 2)
-    fine = F.max_pool3d(F.pad(cell_fine.float(), (1, 1, 1, 1, 1, 1))[None, None], 2, stride=1)[0, 0] > 0
     grid = grid[:resolution, :resolution, :resolution].contiguous()
-    fine = fine[:resolution, :resolution, :resolution]
-    idx = torch.nonzero(fine)
+    idx = torch.nonzero(_fine_nodes(active, block)[:resolution, :resolution, :resolution].reshape(-1)).squeeze(1)
     axis = torch.from_numpy(grid_points(resolution, box))
+    flat = grid.view(-1)
     for i in range(0, idx.shape[0], chunk):
         part = idx[i : i + chunk]
-        grid[part[:, 0], part[:, 1], part[:, 2]] = _evaluate(density, torch.stack([axis[part[:, 0]], axis[part[:, 1]], axis[part[:, 2]]], -1), chunk)
+        x, yz = part // resolution**2, part % resolution**2
+        flat[part] = _evaluate(density, torch.stack([axis[x], axis[yz // resolution], axis[yz % resolution]], -1), chunk)
     stats = {"coarse_evaluated": int(coarse**3), "fine_evaluated": int(idx.shape[0]), "dense": int(resolution**3),
              "active_cells": int(active.sum()), "cell": block}
     return grid.numpy(), stats
+
+
+def _fine_nodes(active: torch.Tensor, block: int) -> torch.Tensor:
+    """Active coarse cells (C-1, C-1, C-1) -> the fine nodes they hold, (C*block,)^3 bool, built at the
+    coarse size: a node at offset 0 of its block along an axis lies in the cells on both sides there,
+    one at offsets 1..block-1 only in its own, so each of the 8 boundary patterns has its own coarse
+    mask (the cell mask OR-ed with its shift along the pattern's boundary axes), broadcast per offset."""
+    owner = F.pad(active, (0, 1, 0, 1, 0, 1))  # (C, C, C): the cell whose block starts at node c * block
+    masks = torch.empty(2, 2, 2, *owner.shape, dtype=torch.bool)
+    for pattern in itertools.product((0, 1), repeat=3):  # 1: on a block boundary along that axis
+        m = owner
+        for axis, boundary in enumerate(pattern):
+            if boundary:
+                m = m | _shift_up(m, axis)
+        masks[pattern] = m
+    kind = (torch.arange(block) == 0).long()  # per offset in a block: 1 on the boundary
+    c = owner.shape[0]
+    return masks[kind][:, kind][:, :, kind].permute(3, 0, 4, 1, 5, 2).reshape(c * block, c * block, c * block)
+
+
+def _shift_up(m: torch.Tensor, axis: int) -> torch.Tensor:
+    """m[c - 1] along `axis` (False at c = 0)."""
+    pad = [0] * 6
+    pad[2 * (2 - axis)] = 1  # F.pad lists the last axis first
+    return F.pad(m, pad)[tuple(slice(0, n) for n in m.shape)]
 
 
 def trim_box(grid: np.ndarray, fraction: float = EG3D_TRIM, value: float = PAD_VALUE) -> np.ndarray:
