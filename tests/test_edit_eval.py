@@ -5,6 +5,7 @@ import numpy as np
 
 from nfe_engine.camera import Camera
 from nfe_engine.edit_eval import EDIT_LABELS, evaluate_edits, evaluate_inversion
+from nfe_engine.labels import label_index
 from nfe_engine.synthetic.world import SyntheticWorld
 
 
@@ -14,7 +15,8 @@ def test_edit_target_is_the_models_mask_with_the_oracles_change(tiny_engine):
     world = SyntheticWorld()
     cam = Camera.orbit(summary["yaw"], 0.0)
     truth = world.render([world.params(case.seed), world.params(case.seed, edits=("add_glasses",))], [cam, cam], 64)["labels"]
-    changed = truth[0] != truth[1]
+    glasses = label_index("glasses")
+    changed = (truth[0] != truth[1]) & ((truth[0] == glasses) | (truth[1] == glasses))  # only the edit's label is painted
     assert changed.sum() >= 10 and case.figures["changed_pixels"] == changed.sum()
     assert np.array_equal(case.target[changed], truth[1][changed])
     assert np.array_equal(case.target[~changed], case.source_mask[~changed])
