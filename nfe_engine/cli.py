@@ -123,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--heads", type=int, default=None, help="base/nfe: synthetic training heads")
     p.add_argument("--held-out", type=int, default=200, help="parser: held-out views it is measured on")
     p.add_argument("--size", type=int, default=256, help="parser: image size")
+    p.add_argument("--detail", type=int, choices=(0, 1, 2), default=None,
+                   help="parser: detail decoder stages (2: to full resolution, the default; 1: to 1/2; 0: the public BiSeNet's 1/8 output)")
     p.add_argument("--steps", type=int, default=None, help="optimisation steps (default per stage)")
     p.add_argument("--until", type=int, default=None, help="base: stop at this step; the learning-rate schedule still spans --steps")
     p.add_argument("--mapping-lr-scale", type=float, default=None,
@@ -410,7 +412,7 @@ def _train_parser(args, log) -> dict:
     rgb, labels = views(TRAIN_FIRST_SEED, args.views, "train")
     held_out = views(HELD_OUT_FIRST_SEED, args.held_out, "heldout")
     cfg = ParserTrainConfig(size=args.size, seed=args.seed, init=args.init,
-                            **{k: v for k, v in (("steps", args.steps), ("lr", args.lr)) if v is not None})
+                            **{k: v for k, v in (("steps", args.steps), ("lr", args.lr), ("detail", args.detail)) if v is not None})
     record = train_parser(rgb, labels, cfg, args.out, args.max_minutes, log=log, eval_data=held_out)
     return {"outputs": {"parser": str(args.out)}, "steps": record["steps_done"], "minutes": record["minutes"], "eval": record["eval"]}
 

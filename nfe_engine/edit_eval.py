@@ -2,10 +2,10 @@
 
 Edits. For a held-out head s and an oracle edit (hair longer, glasses, nose, mouth, brows), the world
 renders the head before and after the edit at the edit camera; the pixels whose true label changes to
-or from the edit's label are painted onto the model's own mask of the face (so the target is the
-model's mask with the oracle's change, as a user paints it; re-rendering also moves unrelated thin
-parts such as a necklace or a glasses frame by a pixel, which nobody paints), and `Engine.edit` runs
-with that target. Measured:
+or from one of the edit's labels (`PAINTED_LABELS`: the edit's own, and the lips for an opened mouth)
+are painted onto the model's own mask of the face (so the target is the model's mask with the
+oracle's change, as a user paints it; the oracle's edit also moves parts nobody would paint, such as
+hair strands and necklaces that hang on the moved mesh), and `Engine.edit` runs with that target. Measured:
 - IoU of the edit's label between the edited face's mask and the target at the edit camera;
 - IoU of that label between the edited face's mask and the oracle's edited head at cameras 30 deg to
   either side (multi-view consistency), beside the same IoU of the unedited face vs the unedited head
@@ -35,6 +35,8 @@ from .synthetic.world import SyntheticWorld
 
 # edit name -> the label whose region the edit changes
 EDIT_LABELS = {"hair_longer": "hair", "add_glasses": "glasses", "bigger_nose": "nose", "open_mouth": "mouth", "raise_brows": "brow"}
+# edit name -> the labels a user paints for it (an opened mouth also moves the lower lip)
+PAINTED_LABELS = {**{edit: (label,) for edit, label in EDIT_LABELS.items()}, "open_mouth": ("mouth", "lip")}
 FIRST_SEED = 900_100  # held out: the model trains on 1,000,000+, `nfe eval` uses 900,000..900,049
 
 
@@ -56,14 +58,19 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / union) if union else 1.0
 
 
-def _find_head(world: SyntheticWorld, edit: str, label: int, camera: Camera, size: int, start: int, min_pixels: int):
-    """The first seed from `start` whose true mask at `camera` gains or loses at least `min_pixels` of
-    `label` under `edit`:
+def _painted(before: np.ndarray, after: np.ndarray, edit: str) -> np.ndarray:
+    """(S, S) bool: the pixels whose true label changes to or from one of the edit's painted labels."""
+    labels = [label_index(name) for name in PAINTED_LABELS[edit]]
+    return (before != after) & (np.isin(before, labels) | np.isin(after, labels))
+
+
+def _find_head(world: SyntheticWorld, edit: str, camera: Camera, size: int, start: int, min_pixels: int):
+    """The first seed from `start` whose true mask at `camera` has at least `min_pixels` painted under `edit`:
     (seed, [params before, after], [true labels before, after])."""
     for seed in range(start, start + 200):
         heads = [world.params(seed), world.params(seed, edits=(edit,))]
         labels = world.render(heads, [camera, camera], size)["labels"]
-        if ((labels[0] != labels[1]) & ((labels[0] == label) | (labels[1] == label))).sum() >= min_pixels:
+        if _painted(labels[0], labels[1], edit).sum() >= min_pixels:
             return seed, heads, labels
     raise RuntimeError(f"no head from seed {start} changes under {edit}")
 
@@ -81,10 +88,10 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
         label = label_index(EDIT_LABELS[edit])
         seed, found = FIRST_SEED, 0
         while found < heads_per_edit:
-            seed, heads, (true_before, true_after) = _find_head(world, edit, label, cam, size, seed, min_pixels)
+            seed, heads, (true_before, true_after) = _find_head(world, edit, cam, size, seed, min_pixels)
             face = engine.generate(seed=seed, truncation=1.0)
             before = engine.render(face, cam, size, ("rgb", "labels"), jitter=False)
-            changed = (true_before != true_after) & ((true_before == label) | (true_after == label))
+            changed = _painted(true_before, true_after, edit)
             target = before["labels"].copy()
             target[changed] = true_after[changed]
             if np.array_equal(target, before["labels"]):  # the model's mask shows the change already

@@ -138,6 +138,9 @@ class BiSeNetOutput(nn.Module):
         return self.conv_out(self.conv(x))
 
 
+DETAIL_LEVELS = (0, 1, 2)  # BiSeNet(detail=...): no decoder, to 1/2, to the input's resolution
+
+
 class DetailDecoder(nn.Module):
     """Fused 1/8 features (N, c8, H/8, W/8) + ResNet features at 1/4 (N, c4) and 1/2 (N, c2) -> logits at 1/2,
     or with `full_res` at the input's size. Each stage upsamples, concatenates the skip and mixes with one
@@ -174,6 +177,8 @@ class BiSeNet(nn.Module):
 
     def __init__(self, n_classes: int = NUM_LABELS, width: float = 1.0, detail: int = 0):
         super().__init__()
+        if detail not in DETAIL_LEVELS:
+            raise ValueError(f"detail must be one of {DETAIL_LEVELS}, got {detail!r}")
         self.n_classes, self.width, self.detail_level = n_classes, width, int(detail)
         self.has_detail = self.detail_level > 0
         self.cp = ContextPath(width)
@@ -182,7 +187,7 @@ class BiSeNet(nn.Module):
         self.conv_out = BiSeNetOutput(c256, c256, n_classes)
         self.conv_out16 = BiSeNetOutput(_c(128, width), _c(64, width), n_classes)
         self.conv_out32 = BiSeNetOutput(_c(128, width), _c(64, width), n_classes)
-        if detail:
+        if self.has_detail:
             self.detail = DetailDecoder(c256, _c(64, width), _c(64, width), n_classes, full_res=self.detail_level >= 2)
 
     def forward(self, x: torch.Tensor, aux: bool = False):

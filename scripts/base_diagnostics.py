@@ -6,11 +6,15 @@
 - what the neural rendering resolution allows: the world's own 128^2 renders reduced to the neural
   size and enlarged again (bilinear, bicubic) give the PSNR of a perfect low-resolution image
   enlarged without detail (the super-resolution must add what is above it).
+The mean image is scored on the views it is the mean of (slightly optimistic for it). Views are
+rendered into out/base_data and out/eval_data when missing (a few minutes).
 
 Run: .venv/bin/python scripts/base_diagnostics.py [BASE_MODEL] [OUT_JSON]
-(defaults: nfe_engine/models/default_base.safetensors, docs/base_diagnostics.json). About a minute.
+(defaults: nfe_engine/models/default_base.safetensors, docs/base_diagnostics.json). About a minute
+with the views rendered.
 """
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -22,7 +26,7 @@ import torch.nn.functional as F
 from nfe_engine.camera import Camera
 from nfe_engine.checkpoint import load_model
 from nfe_engine.training.base import EVAL_SET, TRAIN_SET, _targets, evaluate_base
-from nfe_engine.training.base_data import CHUNK_HEADS, render_view_set
+from nfe_engine.training.base_data import render_view_set
 
 HEADS = 25  # of each set
 
@@ -62,8 +66,7 @@ def main(model: str, out: Path) -> dict:
     torch.manual_seed(0)
     G, _ = load_model(model)
     G.eval()
-    train = np.load(Path("out/base_data") / f"heads_{TRAIN_SET.first_seed}_{CHUNK_HEADS}_v{TRAIN_SET.views}_s{TRAIN_SET.size}_y{TRAIN_SET.yaw_range:g}.npz")
-    train = {k: train[k][:HEADS] for k in train.files}
+    train = render_view_set(dataclasses.replace(TRAIN_SET, heads=HEADS), "out/base_data")  # the first training heads
     held = {k: v[:HEADS] for k, v in render_view_set(EVAL_SET, "out/eval_data").items()}
     result = {
         "model": model,

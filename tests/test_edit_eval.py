@@ -16,7 +16,7 @@ def test_edit_target_is_the_models_mask_with_the_oracles_change(tiny_engine):
     cam = Camera.orbit(summary["yaw"], 0.0)
     truth = world.render([world.params(case.seed), world.params(case.seed, edits=("add_glasses",))], [cam, cam], 64)["labels"]
     glasses = label_index("glasses")
-    changed = (truth[0] != truth[1]) & ((truth[0] == glasses) | (truth[1] == glasses))  # only the edit's label is painted
+    changed = (truth[0] != truth[1]) & ((truth[0] == glasses) | (truth[1] == glasses))  # only the edit's labels are painted
     assert changed.sum() >= 10 and case.figures["changed_pixels"] == changed.sum()
     assert np.array_equal(case.target[changed], truth[1][changed])
     assert np.array_equal(case.target[~changed], case.source_mask[~changed])
@@ -30,3 +30,13 @@ def test_inversion_measures_input_and_side_views(tiny_engine):
     result = evaluate_inversion(tiny_engine, seeds=(900_150,), size=64, w_steps=1, wplus_steps=0, tune_steps=0)
     row = result["heads"][0]
     assert 5 < row["psnr_input_view"] < 60 and 5 < row["psnr_30deg"] < 60
+
+
+def test_an_opened_mouth_paints_the_mouth_and_the_moved_lip_but_not_the_hair():
+    from nfe_engine.edit_eval import _painted
+
+    L = label_index
+    before = np.array([[L("lip"), L("skin"), L("hair"), L("skin")]])
+    after = np.array([[L("mouth"), L("lip"), L("background"), L("skin")]])
+    assert _painted(before, after, "open_mouth").tolist() == [[True, True, False, False]]
+    assert _painted(before, after, "hair_longer").tolist() == [[False, False, True, False]]

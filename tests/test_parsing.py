@@ -106,3 +106,18 @@ def test_full_resolution_stage_starts_where_the_half_resolution_decoder_left_off
     main, aux = full.train()(x, aux=True)
     main.square().mean().backward()
     assert full.detail.up1[1].weight.grad.abs().sum() > 0  # the new stage learns
+
+
+def test_an_unknown_detail_level_is_refused(tmp_path):
+    from safetensors.torch import save_file
+
+    from nfe_engine.errors import CheckpointError
+    from nfe_engine.training.parser import PARSER_FORMAT, load_parser
+
+    with pytest.raises(ValueError, match="detail must be one of"):
+        BiSeNet(15, 0.25, detail=3)
+    net = BiSeNet(15, 0.25, detail=1)
+    meta = {"format": PARSER_FORMAT, "n_classes": "15", "width": "0.25", "input_size": "64", "detail": "7"}
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp_path / "p.safetensors"), metadata=meta)
+    with pytest.raises(CheckpointError, match="detail level '7'"):
+        load_parser(tmp_path / "p.safetensors")

@@ -25,9 +25,13 @@ from ..image_io import atomic_path
 
 # -------------------------------------------------------------------------------------------------
 # processes
+_OWN_GROUP = False  # whether init_distributed created the process group (end_distributed leaves only that)
+
+
 def init_distributed(device: str) -> tuple[int, int, torch.device]:
     """(rank, world size, device). Under torchrun (WORLD_SIZE set) joins the process group: nccl on
     GPUs (one per LOCAL_RANK), gloo on the CPU. Without torchrun: rank 0 of 1."""
+    global _OWN_GROUP
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if device == "cuda" and not torch.cuda.is_available():
         from ..errors import NFEError
@@ -40,6 +44,7 @@ def init_distributed(device: str) -> tuple[int, int, torch.device]:
         torch.cuda.set_device(local)
     if not dist.is_initialized():
         dist.init_process_group("nccl" if device == "cuda" else "gloo")
+        _OWN_GROUP = True
     dev = torch.device("cuda", local) if device == "cuda" else torch.device("cpu")
     return dist.get_rank(), dist.get_world_size(), dev
 
@@ -66,17 +71,20 @@ def stop_together(deadline: "Deadline") -> bool:
     """`deadline.expired()` agreed by every process: clocks differ, and a process that left the loop
     alone would leave the others waiting in the next step's gradient all-reduce."""
     expired = deadline.expired()
-    if not dist.is_initialized():
+    if not dist.is_initialized() or deadline.end is None:  # no --max-minutes: every process runs to the same step
         return expired
     return bool(_all_reduce(torch.tensor([float(expired)]), dist.ReduceOp.MAX).item())
 
 
 def end_distributed() -> None:
     """Every process waits for rank 0's final writes, then leaves the process group; a process that
-    simply exits tears gloo's connections down under the others (a SIGABRT in the peer)."""
-    if dist.is_initialized():
+    simply exits tears gloo's connections down under the others (a SIGABRT in the peer). A group the
+    caller made itself is left to the caller."""
+    global _OWN_GROUP
+    if dist.is_initialized() and _OWN_GROUP:
         dist.barrier()
         dist.destroy_process_group()
+        _OWN_GROUP = False
 
 
 # -------------------------------------------------------------------------------------------------

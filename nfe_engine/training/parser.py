@@ -25,7 +25,7 @@ from safetensors.torch import load_file, save_file
 from ..errors import CheckpointError, NFEError
 from ..image_io import atomic_path
 from ..labels import LABEL_NAMES, NUM_LABELS
-from ..parsing import IMAGENET_MEAN, IMAGENET_STD, BiSeNet, FaceParser
+from ..parsing import DETAIL_LEVELS, IMAGENET_MEAN, IMAGENET_STD, BiSeNet, FaceParser
 from .loop import set_cosine_lr
 
 PARSER_FORMAT = "nfe-parser"
@@ -66,7 +66,10 @@ def load_parser(path: str | os.PathLike = EMBEDDED_PARSER) -> FaceParser:
         meta = f.metadata() or {}
     if meta.get("format") != PARSER_FORMAT:
         raise CheckpointError(f"{path} is not a face-parser file (format {meta.get('format')!r})")
-    net = BiSeNet(int(meta["n_classes"]), float(meta["width"]), detail=int(meta.get("detail", "0")))
+    level = meta.get("detail", "0")
+    if level not in {str(v) for v in DETAIL_LEVELS}:
+        raise CheckpointError(f"{path} has detail level {level!r}; this version reads {', '.join(map(str, DETAIL_LEVELS))}")
+    net = BiSeNet(int(meta["n_classes"]), float(meta["width"]), detail=int(level))
     net.load_state_dict(load_file(str(path)), strict=True)
     return FaceParser(net, input_size=int(meta["input_size"]))
 
