@@ -9,44 +9,58 @@ import torch
 import torch.nn.functional as F
 
 
-def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, size: int, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, size: int, budget: int = 1 << 22) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """-> texel rows, cols (K,) of covered texels, their face index (K,) and barycentrics (K, 3).
-    Texture row 0 is the top (v = 1)."""
-    uv = torch.from_numpy(uvs).double()
-    tri = uv[torch.from_numpy(faces)] * size - 0.5  # (F, 3, 2) in texel-centre coordinates (x = u, y = v)
-    rows, cols, fids, bary = [], [], [], []
+    Texture row 0 is the top (v = 1); a texel on an edge two faces share goes to the lower face index.
+
+    Each face tests the texels of its bounding box. Barycentrics are affine in the texel position, so
+    their coefficients are set up once per face (float64) and evaluated in float32 relative to the
+    box's corner; faces are taken in order of box size, so a chunk (at most `budget` box texels)
+    pads little (a 2,048^2 texture of a 20k-face head: 1.5 s on one core beside training, 9.4 s in
+    face order and float64 throughout). Edge texels within 1e-6 may take either face: same point."""
+    n = len(faces)
+    tri = torch.from_numpy(uvs).double()[torch.from_numpy(faces)] * size - 0.5  # (F, 3, 2) texel-centre coordinates
     lo = tri.amin(1).floor().clamp(0, size - 1).long()
-    hi = tri.amax(1).ceil().clamp(0, size - 1).long()
-    extent = (hi - lo + 1)
-    for start in range(0, len(faces), chunk):
-        sl = slice(start, min(start + chunk, len(faces)))
-        ex = extent[sl]
-        wmax, hmax = int(ex[:, 0].max()), int(ex[:, 1].max())
-        gx = lo[sl, 0, None, None] + torch.arange(wmax)[None, None, :]
-        gy = lo[sl, 1, None, None] + torch.arange(hmax)[None, :, None]
-        px = gx.expand(-1, hmax, wmax).double()
-        py = gy.expand(-1, hmax, wmax).double()
-        a, b, c = tri[sl, 0], tri[sl, 1], tri[sl, 2]
-        det = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
-        det = torch.where(det.abs() < 1e-12, torch.full_like(det, 1e-12), det)[:, None, None]
-        l0 = ((b[:, 1] - c[:, 1])[:, None, None] * (px - c[:, 0, None, None]) + (c[:, 0] - b[:, 0])[:, None, None] * (py - c[:, 1, None, None])) / det
-        l1 = ((c[:, 1] - a[:, 1])[:, None, None] * (px - c[:, 0, None, None]) + (a[:, 0] - c[:, 0])[:, None, None] * (py - c[:, 1, None, None])) / det
+    extent = tri.amax(1).ceil().clamp(0, size - 1).long() - lo + 1
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    det = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+    det = torch.where(det.abs() < 1e-12, torch.full_like(det, 1e-12), det)
+    ax, ay = (b[:, 1] - c[:, 1]) / det, (c[:, 0] - b[:, 0]) / det  # l0 = ax * x + ay * y + a0
+    bx, by = (c[:, 1] - a[:, 1]) / det, (a[:, 0] - c[:, 0]) / det  # l1 likewise
+    ox, oy = lo[:, 0].double() - c[:, 0], lo[:, 1].double() - c[:, 1]
+    coef = torch.stack([ax, ay, ax * ox + ay * oy, bx, by, bx * ox + by * oy], 1).float()
+    order = torch.argsort(extent[:, 0] * (size + 1) + extent[:, 1])
+    rows, cols, fids, bary = [], [], [], []
+    start = 0
+    while start < n:
+        ex = extent[order[start:]]
+        padded = (ex[:, 0] * ex[:, 1]).cummax(0).values * torch.arange(1, len(ex) + 1)  # box texels of a chunk ending there
+        stop = start + max(1, int((padded <= budget).sum()))
+        sel = order[start:stop]
+        k = coef[sel]
+        x = torch.arange(int(extent[sel, 0].max()), dtype=torch.float32)[None, None, :]
+        y = torch.arange(int(extent[sel, 1].max()), dtype=torch.float32)[None, :, None]
+        l0 = k[:, 0, None, None] * x + k[:, 1, None, None] * y + k[:, 2, None, None]
+        l1 = k[:, 3, None, None] * x + k[:, 4, None, None] * y + k[:, 5, None, None]
         l2 = 1 - l0 - l1
-        inside = (l0 >= -1e-9) & (l1 >= -1e-9) & (l2 >= -1e-9)
-        inside &= (px <= hi[sl, 0, None, None]) & (py <= hi[sl, 1, None, None])
-        f, y, x = torch.nonzero(inside, as_tuple=True)
-        rows.append(size - 1 - gy[f, y, 0])
-        cols.append(gx[f, 0, x])
-        fids.append(f + start)
-        bary.append(torch.stack([l0[f, y, x], l1[f, y, x], l2[f, y, x]], -1))
+        inside = (l0 >= -1e-6) & (l1 >= -1e-6) & (l2 >= -1e-6)
+        inside &= (x < extent[sel, 0, None, None]) & (y < extent[sel, 1, None, None])
+        f, yy, xx = torch.nonzero(inside, as_tuple=True)
+        fid = sel[f]
+        rows.append(size - 1 - (lo[fid, 1] + yy))
+        cols.append(lo[fid, 0] + xx)
+        fids.append(fid)
+        bary.append(torch.stack([l0[f, yy, xx], l1[f, yy, xx], l2[f, yy, xx]], -1))
+        start = stop
     rows, cols, fids, bary = (torch.cat(t) for t in (rows, cols, fids, bary))
-    # a texel on a shared edge belongs to one face only
-    key = rows * size + cols
-    order = torch.argsort(key, stable=True)
-    keep = torch.ones_like(key, dtype=torch.bool)
-    keep[1:] = key[order][1:] != key[order][:-1]
+    # a texel on a shared edge belongs to one face only: the lowest index
+    key = (rows * size + cols) * n + fids
+    order = torch.argsort(key)
+    texel = key[order] // n
+    keep = torch.ones_like(texel, dtype=torch.bool)
+    keep[1:] = texel[1:] != texel[:-1]
     sel = order[keep]
-    return rows[sel].numpy(), cols[sel].numpy(), fids[sel].numpy(), bary[sel].float().numpy()
+    return rows[sel].numpy(), cols[sel].numpy(), fids[sel].numpy(), bary[sel].numpy()
 
 
 def dilate(covered: np.ndarray, pixels: int, *textures: np.ndarray) -> list[np.ndarray]:
