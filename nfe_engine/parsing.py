@@ -196,7 +196,9 @@ class BiSeNet(nn.Module):
         up = dict(size=(h, w), mode="bilinear", align_corners=True)
         fused = self.ffm(feat8, cp8)
         coarse = self.conv_out(fused)
-        out = F.interpolate(self.detail(fused, feat4, feat2, x) if self.has_detail else coarse, **up)
+        out = self.detail(fused, feat4, feat2, x) if self.has_detail else coarse
+        if out.shape[2:] != (h, w):  # level 2 predicts at the input's size already
+            out = F.interpolate(out, **up)
         if not aux:
             return out
         heads = [self.conv_out16(cp8), self.conv_out32(cp16)] + ([coarse] if self.has_detail else [])
