@@ -53,9 +53,16 @@ class EditCase:
     figures: dict
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
+def _iou(a: np.ndarray, b: np.ndarray) -> float | None:
+    """IoU of two bool masks; None where both are empty (no label to agree on: neither 0 nor 1)."""
     union = (a | b).sum()
-    return float((a & b).sum() / union) if union else 1.0
+    return float((a & b).sum() / union) if union else None
+
+
+def _mean(values) -> float | None:
+    """Mean of the defined values (None where there is none)."""
+    defined = [v for v in values if v is not None]
+    return float(np.mean(defined)) if defined else None
 
 
 def _painted(before: np.ndarray, after: np.ndarray, edit: str) -> np.ndarray:
@@ -115,15 +122,15 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
                 "seed": seed, "edit": edit, "label": EDIT_LABELS[edit], "changed_pixels": int(changed.sum()),
                 "iou_edited_view": _iou(after["labels"] == label, target == label),
                 "iou_edited_view_before": _iou(before["labels"] == label, target == label),
-                "iou_30deg": float(np.mean(away_iou)), "iou_30deg_unedited_model_vs_world": float(np.mean(away_base)),
-                "psnr_outside_roi": image_psnr(after["rgb"][~roi], before["rgb"][~roi]) if (~roi).any() else float("nan"), "seconds": round(seconds, 1),
+                "iou_30deg": _mean(away_iou), "iou_30deg_unedited_model_vs_world": _mean(away_base),
+                "psnr_outside_roi": image_psnr(after["rgb"][~roi], before["rgb"][~roi]) if (~roi).any() else None, "seconds": round(seconds, 1),
             }
             if log:
                 log(" ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in figures.items()))
             cases.append(EditCase(seed, edit, EDIT_LABELS[edit], before["rgb"], before["labels"], target, after["labels"], views, figures))
             seed, found = seed + 1, found + 1
     keys = ("iou_edited_view", "iou_edited_view_before", "iou_30deg", "iou_30deg_unedited_model_vs_world", "psnr_outside_roi", "seconds")
-    summary = {k: float(np.mean([c.figures[k] for c in cases])) for k in keys}
+    summary = {k: _mean(c.figures[k] for c in cases) for k in keys}
     return {"mean": summary, "cases": [c.figures for c in cases], "steps": steps, "yaw": yaw, "away": away, "size": size, "options": options}, cases
 
 

@@ -21,8 +21,9 @@ def test_edit_target_is_the_models_mask_with_the_oracles_change(tiny_engine):
     assert np.array_equal(case.target[changed], truth[1][changed])
     assert np.array_equal(case.target[~changed], case.source_mask[~changed])
     assert len(case.views) == 3 and case.views[0].shape == (64, 64, 3)
-    for key in ("iou_edited_view", "iou_30deg", "iou_30deg_unedited_model_vs_world"):
-        assert 0.0 <= summary["mean"][key] <= 1.0
+    assert 0.0 <= summary["mean"]["iou_edited_view"] <= 1.0  # the target always carries the label
+    for key in ("iou_30deg", "iou_30deg_unedited_model_vs_world"):  # None where neither mask has it
+        assert summary["mean"][key] is None or 0.0 <= summary["mean"][key] <= 1.0
     assert summary["cases"][0]["label"] == EDIT_LABELS["add_glasses"] == "glasses"
 
 
@@ -40,3 +41,11 @@ def test_an_opened_mouth_paints_the_mouth_and_the_moved_lip_but_not_the_hair():
     after = np.array([[L("mouth"), L("lip"), L("background"), L("skin")]])
     assert _painted(before, after, "open_mouth").tolist() == [[True, True, False, False]]
     assert _painted(before, after, "hair_longer").tolist() == [[False, False, True, False]]
+
+
+def test_iou_of_two_empty_masks_is_undefined_and_left_out_of_means():
+    from nfe_engine.edit_eval import _iou, _mean
+
+    empty, one = np.zeros((2, 2), bool), np.eye(2, dtype=bool)
+    assert _iou(empty, empty) is None and _iou(one, one) == 1.0 and _iou(one, empty) == 0.0
+    assert _mean([None, 0.5, 1.0]) == 0.75 and _mean([None, None]) is None
