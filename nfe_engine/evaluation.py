@@ -78,6 +78,7 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
     world = SyntheticWorld()
     conf = np.zeros((NUM_LABELS, NUM_LABELS), np.int64)
     conf_parser = np.zeros_like(conf)  # Theta on G's images vs the world's labels
+    conf_teacher = np.zeros_like(conf)  # Psi_geo's masks vs Theta on G's images: how well it fits its teacher
     rec_psnr, rec_lpips, own_psnr = [], [], []
     agree, depth_change, st_psnr, mix_psnr, to_donor, to_source = [], [], [], [], [], []
     depth_range = engine.cfg.rendering.ray_end - engine.cfg.rendering.ray_start
@@ -94,7 +95,9 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
                 with torch.no_grad():
                     ref = G(faces[h].ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
                 ref = ref.clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5
-                conf_parser += _confusion(data["labels"][h, v], parser.labels(_chw(ref))[0].numpy())
+                taught = parser.labels(_chw(ref))[0].numpy()
+                conf_parser += _confusion(data["labels"][h, v], taught)
+                conf_teacher += _confusion(taught, out["labels"])
                 rec_psnr.append(image_psnr(out["rgb"], ref))
                 rec_lpips.append(float(lpips(_chw(out["rgb"]) * 2 - 1, _chw(ref) * 2 - 1)))
             if v:
@@ -138,6 +141,9 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
         parser_iou = _iou(conf_parser)
         result["base"]["parser_miou"] = float(np.mean(list(parser_iou.values())))
         result["base"]["parser_iou"] = parser_iou
+        teacher_iou = _iou(conf_teacher)
+        result["masks"]["miou_vs_teacher"] = float(np.mean(list(teacher_iou.values())))
+        result["masks"]["iou_vs_teacher"] = teacher_iou
         result["disentanglement"]["style_mixing_psnr_vs_oracle"] = float(np.mean(mix_psnr))
         result["disentanglement"]["style_mixing_layer"] = mix_layer
     return result
