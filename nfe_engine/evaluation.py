@@ -32,7 +32,7 @@ from .labels import LABEL_NAMES, NUM_LABELS
 from .losses.histogram import part_histogram_loss
 from .losses.lpips import LPIPS
 from .training.base import EVAL_SET, evaluate_base
-from .training.base_data import render_view_set
+from .training.base_data import ViewSet, render_view_set
 from .training.parser import load_parser
 
 EMBEDDED_BASE = Path(__file__).parent / "models" / "default_base.safetensors"
@@ -45,6 +45,11 @@ def image_psnr(a: np.ndarray, b: np.ndarray) -> float:
 
 def _chw(x: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x)).permute(2, 0, 1)[None].float()
+
+
+def _at_size(image: torch.Tensor, size: int) -> torch.Tensor:
+    """(N, C, H, W) -> (N, C, size, size) by area averaging (G renders at its own resolution)."""
+    return image if image.shape[-1] == size else F.interpolate(image, size=(size, size), mode="area")
 
 
 def _confusion(truth: np.ndarray, predicted: np.ndarray) -> np.ndarray:
@@ -60,7 +65,10 @@ def _iou(confusion: np.ndarray) -> dict[str, float]:
 
 
 def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | None = None, cache: str | os.PathLike = "out/eval_data",
-             mix_layer: int = 6, log=None) -> dict:
+             mix_layer: int = 6, log=None, view_set: ViewSet = EVAL_SET) -> dict:
+    """`nfe eval`: a NeRFFaceEditing model against the synthetic oracle on `view_set` (rendered once into
+    `cache`), and against its base G where one is known. Returns the JSON figures of the model card:
+    masks (vs the world; vs Theta on G's images), disentanglement, reconstruction, base."""
     engine = Engine.load(model, precision="fp32")
     if not engine.generator.disentangled:
         from .errors import NFEError
@@ -69,7 +77,7 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
     base = base or (EMBEDDED_BASE if str(model) == "default" else None)
     G: TriPlaneGenerator | None = load_model(base)[0].eval() if base else None
     parser = load_parser() if G is not None else None
-    data = render_view_set(EVAL_SET, cache, log=log)
+    data = render_view_set(view_set, cache, log=log)
     heads, views = data["rgb"].shape[:2]
     size = data["rgb"].shape[2]
     lpips = LPIPS.pretrained()
@@ -94,7 +102,7 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
             if G is not None:
                 with torch.no_grad():
                     ref = G(faces[h].ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
-                ref = ref.clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5
+                ref = _at_size(ref, size).clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5
                 taught = parser.labels(_chw(ref))[0].numpy()
                 conf_parser += _confusion(data["labels"][h, v], taught)
                 conf_teacher += _confusion(taught, out["labels"])
@@ -121,10 +129,10 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
                 ws[:, mix_layer:] = faces[b].ws[:, mix_layer:]
                 with torch.no_grad():
                     img = G(ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
-                mix_psnr.append(image_psnr(img.clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5, oracle["rgb"][0]))
+                mix_psnr.append(image_psnr(_at_size(img, size).clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5, oracle["rgb"][0]))
     iou = _iou(conf)
     result = {
-        "set": {"first_seed": EVAL_SET.first_seed, "heads": heads, "views": heads * views, "size": size, "yaw_range": EVAL_SET.yaw_range},
+        "set": {"first_seed": view_set.first_seed, "heads": heads, "views": heads * views, "size": size, "yaw_range": view_set.yaw_range},
         "model_psnr_vs_world": float(np.mean(own_psnr)),
         "masks": {"miou": float(np.mean(list(iou.values()))), "iou": iou},
         "disentanglement": {

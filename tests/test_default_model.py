@@ -79,3 +79,17 @@ def test_mesh_level_sits_where_the_rays_become_opaque(engine):
     first = (sigma[:, :-1] >= level).float().argmax(1)
     at_level = acc[torch.arange(len(first)), first]
     assert 0.5 * SURFACE_OPACITY < float(at_level.median()) < 2 * SURFACE_OPACITY
+
+
+def test_nfe_eval_protocol_on_two_heads(tmp_path):
+    from nfe_engine.evaluation import evaluate
+    from nfe_engine.training.base_data import ViewSet
+
+    result = evaluate("default", cache=tmp_path, view_set=ViewSet(first_seed=900_000, heads=2, views=2, size=64, yaw_range=35.0))
+    assert result["set"]["views"] == 4 and result["set"]["size"] == 64
+    dis = result["disentanglement"]
+    assert dis["label_agreement"] == 1.0 and dis["depth_change"] == 0.0  # Psi_geo never sees F_app
+    masks = result["masks"]
+    assert 0.0 < masks["miou"] < 1.0 and 0.0 < masks["miou_vs_teacher"] < 1.0
+    assert masks["iou"]["background"] > 0.7 and masks["iou_vs_teacher"]["background"] > 0.7
+    assert result["reconstruction"]["psnr"] > 22 and 0.0 < result["base"]["parser_miou"] < 1.0
