@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Ships a trained pair as the embedded default model, then measures it and redraws every figure the
-# docs show of it (model card, meshes, style map, edits, inversion, the Blender demo), jobs side by side:
+# docs show of it (model card, meshes, style map, edits and their paper-loss variant, inversion, the Blender demo), jobs side by side:
 #   scripts/ship_default_model.sh out/train_base/base.safetensors out/train_nfe/nfe.safetensors
 # (the training commands that make them are in docs/model-card.md and scripts/train_default_model.sh).
 set -euo pipefail
@@ -14,7 +14,8 @@ export OMP_NUM_THREADS=1
 (.venv/bin/nfe eval --model default --json --out docs/model_eval.json > /dev/null && .venv/bin/python scripts/make_default_model_figure.py) \
     > out/ship/eval.log 2>&1 &
 (.venv/bin/python scripts/mesh_report.py --json docs/mesh_report.json && .venv/bin/python scripts/make_style_grid.py) > out/ship/mesh.log 2>&1 &
-.venv/bin/python scripts/edit_report.py --part edits > out/ship/edits.log 2>&1 &
+(.venv/bin/python scripts/edit_report.py --part edits && .venv/bin/python scripts/edit_report.py --part paper-loss) \
+    > out/ship/edits.log 2>&1 &
 .venv/bin/python scripts/edit_report.py --part photos > out/ship/photos.log 2>&1 &
 (scripts/demo.sh && cp out/demo/demo.png docs/img/blender_demo.png) > out/ship/demo.log 2>&1 &
 status=0
