@@ -23,7 +23,7 @@ def test_shipped_parser_is_small_and_accurate_on_held_out_views(held_out):
     assert EMBEDDED_PARSER.stat().st_size < 5_000_000
     parser = load_parser()
     result = evaluate_parser(parser, held_out["rgb"], held_out["labels"])
-    # the issue asserts 0.85 (measured 0.8995 over the 200 held-out views, 0.901 on these 40, docs/parsing.md; 0.90 is its report target)
+    # the issue asserts 0.85 (measured 0.901 over the 200 held-out views, 0.9025 on these 40, docs/parsing.md; 0.90 is its report target)
     assert result["miou"] > 0.85, result
     assert parser.net.detail_level == 2
     assert result["iou"]["skin"] > 0.85 and result["iou"]["hair"] > 0.9 and result["iou"]["background"] > 0.95
