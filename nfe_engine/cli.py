@@ -382,35 +382,12 @@ def _cmd_train(args) -> dict:
 
 
 def _train_parser(args, log) -> dict:
-    import numpy as np
+    from .synthetic.dataset import HELD_OUT_FIRST_SEED, TRAIN_FIRST_SEED
+    from .training.parser import ParserTrainConfig, cached_views, train_parser
 
-    from .image_io import atomic_path
-    from .synthetic.dataset import HELD_OUT_FIRST_SEED, TRAIN_FIRST_SEED, render_views, sample_views
-    from .synthetic.world import SyntheticWorld
-    from .training.parser import ParserTrainConfig, load_views_npz, train_parser
-
-    cache = Path(args.cache or "out/parser_data")
-    cache.mkdir(parents=True, exist_ok=True)
-    world = None
-    chunk = 500
-
-    def views(first: int, count: int, name: str):
-        nonlocal world
-        files = []
-        for start in range(0, count, chunk):
-            n = min(chunk, count - start)
-            path = cache / f"{name}_{first + start}_{n}_{args.size}.npz"
-            if not path.exists():
-                world = world or SyntheticWorld()
-                data = render_views(world, sample_views(first + start, n), args.size)
-                with atomic_path(path) as tmp:
-                    np.savez(tmp, rgb=data["rgb"], labels=data["labels"])
-                log(f"parser: rendered {path.name}")
-            files.append(path)
-        return load_views_npz(files)
-
-    rgb, labels = views(TRAIN_FIRST_SEED, args.views, "train")
-    held_out = views(HELD_OUT_FIRST_SEED, args.held_out, "heldout")
+    cache = args.cache or "out/parser_data"
+    rgb, labels = cached_views(TRAIN_FIRST_SEED, args.views, args.size, cache, "train", log)
+    held_out = cached_views(HELD_OUT_FIRST_SEED, args.held_out, args.size, cache, "heldout", log)
     cfg = ParserTrainConfig(size=args.size, seed=args.seed, init=args.init,
                             **{k: v for k, v in (("steps", args.steps), ("lr", args.lr), ("detail", args.detail)) if v is not None})
     record = train_parser(rgb, labels, cfg, args.out, args.max_minutes, log=log, eval_data=held_out)

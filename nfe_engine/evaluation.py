@@ -33,7 +33,8 @@ from .losses.histogram import part_histogram_loss
 from .losses.lpips import LPIPS
 from .training.base import EVAL_SET, evaluate_base
 from .training.base_data import ViewSet, render_view_set
-from .training.parser import load_parser
+from .synthetic.dataset import HELD_OUT_FIRST_SEED
+from .training.parser import cached_views, evaluate_parser, load_parser
 
 EMBEDDED_BASE = Path(__file__).parent / "models" / "default_base.safetensors"
 
@@ -65,10 +66,12 @@ def _iou(confusion: np.ndarray) -> dict[str, float]:
 
 
 def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | None = None, cache: str | os.PathLike = "out/eval_data",
-             mix_layer: int = 6, log=None, view_set: ViewSet = EVAL_SET) -> dict:
+             mix_layer: int = 6, log=None, view_set: ViewSet = EVAL_SET, parser_cache: str | os.PathLike = "out/parser_data",
+             parser_views: int = 200) -> dict:
     """`nfe eval`: a NeRFFaceEditing model against the synthetic oracle on `view_set` (rendered once into
     `cache`), and against its base G where one is known. Returns the JSON figures of the model card:
-    masks (vs the world; vs Theta on G's images), disentanglement, reconstruction, base."""
+    masks (vs the world; vs Theta on G's images), disentanglement, reconstruction, base, and Theta itself
+    on `parser_views` held-out synthetic views at 256² (the views `nfe train parser` reports on)."""
     engine = Engine.load(model, precision="fp32")
     if not engine.generator.disentangled:
         from .errors import NFEError
@@ -143,6 +146,9 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
             "histogram_distance_to_source": float(np.mean(to_source)),
         },
     }
+    theta = parser or load_parser()
+    rgb, labels = cached_views(HELD_OUT_FIRST_SEED, parser_views, 256, parser_cache, "heldout", log)
+    result["parser"] = {"views": parser_views, "size": 256, **evaluate_parser(theta, rgb, labels)}
     if G is not None:
         result["reconstruction"] = {"psnr": float(np.mean(rec_psnr)), "lpips": float(np.mean(rec_lpips))}
         result["base"] = evaluate_base(G, data)

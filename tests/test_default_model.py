@@ -85,7 +85,8 @@ def test_nfe_eval_protocol_on_two_heads(tmp_path):
     from nfe_engine.evaluation import evaluate
     from nfe_engine.training.base_data import ViewSet
 
-    result = evaluate("default", cache=tmp_path, view_set=ViewSet(first_seed=900_000, heads=2, views=2, size=64, yaw_range=35.0))
+    result = evaluate("default", cache=tmp_path, view_set=ViewSet(first_seed=900_000, heads=2, views=2, size=64, yaw_range=35.0),
+                      parser_cache=tmp_path, parser_views=4)
     assert result["set"]["views"] == 4 and result["set"]["size"] == 64
     dis = result["disentanglement"]
     assert dis["label_agreement"] == 1.0 and dis["depth_change"] == 0.0  # Psi_geo never sees F_app
@@ -93,3 +94,4 @@ def test_nfe_eval_protocol_on_two_heads(tmp_path):
     assert 0.0 < masks["miou"] < 1.0 and 0.0 < masks["miou_vs_teacher"] < 1.0
     assert masks["iou"]["background"] > 0.7 and masks["iou_vs_teacher"]["background"] > 0.7
     assert result["reconstruction"]["psnr"] > 22 and 0.0 < result["base"]["parser_miou"] < 1.0
+    assert result["parser"]["views"] == 4 and result["parser"]["miou"] > 0.8  # Theta on held-out renders

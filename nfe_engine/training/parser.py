@@ -180,3 +180,26 @@ def load_views_npz(paths) -> tuple[np.ndarray, np.ndarray]:
     if not parts:
         raise NFEError("no training data files given")
     return np.concatenate([p["rgb"] for p in parts]), np.concatenate([p["labels"] for p in parts])
+
+
+def cached_views(first_seed: int, count: int, size: int, cache: str | os.PathLike, name: str, log=None) -> tuple[np.ndarray, np.ndarray]:
+    """`count` synthetic views from `first_seed` at size² (rgb (N, S, S, 3) uint8, labels (N, S, S)),
+    rendered once into `cache` in files of 500 views (`name`_first_count_size.npz) and read from there after."""
+    from ..synthetic.dataset import render_views, sample_views
+    from ..synthetic.world import SyntheticWorld
+
+    cache = Path(cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    world, files = None, []
+    for start in range(0, count, 500):
+        n = min(500, count - start)
+        path = cache / f"{name}_{first_seed + start}_{n}_{size}.npz"
+        if not path.exists():
+            world = world or SyntheticWorld()
+            data = render_views(world, sample_views(first_seed + start, n), size)
+            with atomic_path(path) as tmp:
+                np.savez(tmp, rgb=data["rgb"], labels=data["labels"])
+            if log:
+                log(f"parser: rendered {path.name}")
+        files.append(path)
+    return load_views_npz(files)
