@@ -1,13 +1,16 @@
 """`nfe eval`: the default model (or any NeRFFaceEditing model and its base) against the synthetic oracle.
 
-A fixed held-out set: heads 900000..900049 of the world, two cameras each (yaw uniform +-35 deg, pitch
-N(0, 8 deg)), 128^2. Head s is the generator's seed s (same latent, truncation 1, frontal
+A fixed held-out set (`view_set`, default `training.base.EVAL_SET`): heads 900000..900049 of the world,
+two cameras each (yaw uniform +-35 deg, pitch N(0, 8 deg)), 128^2. Head s is the generator's seed s (same latent, truncation 1, frontal
 conditioning). Figures:
 - base: PSNR of G's super-resolved image vs the world's render, depth error on covered pixels / depth range;
   the mIoU of the embedded parser Theta on G's images vs the world's labels (what L_Recon's CE teaches
   Psi_geo: its ceiling);
 - reconstruction: PSNR and LPIPS of G~(w, F_app(w)) vs G(w) at the same camera (jitter off);
-- masks: per-label IoU and mIoU of G~'s rendered labels vs the world's true labels;
+- masks: per-label IoU and mIoU of G~'s rendered labels vs the world's true labels, and vs Theta's labels
+  of G's image (`miou_vs_teacher`: how far Psi_geo has fitted what it is taught; the shipped Theta,
+  not necessarily the one a model was trained with). IoUs are over the labels the reference shows;
+- parser: Theta itself on the 200 held-out synthetic views at 256^2 that `nfe train parser` reports on;
 - disentanglement: head a rendered with the appearance of head b = a + 1: label agreement with a's own
   labels, depth change on covered pixels / depth range, PSNR vs the oracle's combine(a, b) render; the
   same PSNR for the base generator's style mixing (ws of a for the first `mix_layer` layers, then b);
@@ -31,9 +34,9 @@ from .generator import TriPlaneGenerator
 from .labels import LABEL_NAMES, NUM_LABELS
 from .losses.histogram import part_histogram_loss
 from .losses.lpips import LPIPS
+from .synthetic.dataset import HELD_OUT_FIRST_SEED
 from .training.base import EVAL_SET, evaluate_base
 from .training.base_data import ViewSet, render_view_set
-from .synthetic.dataset import HELD_OUT_FIRST_SEED
 from .training.parser import cached_views, evaluate_parser, load_parser
 
 EMBEDDED_BASE = Path(__file__).parent / "models" / "default_base.safetensors"

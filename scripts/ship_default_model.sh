@@ -11,8 +11,9 @@ cp "$base" nfe_engine/models/default_base.safetensors
 cp "$nfe" nfe_engine/models/default.safetensors
 mkdir -p out/ship
 export OMP_NUM_THREADS=1
-(.venv/bin/nfe eval --model default --json --out docs/model_eval.json > /dev/null && .venv/bin/python scripts/make_default_model_figure.py) \
-    > out/ship/eval.log 2>&1 &
+(.venv/bin/nfe eval --model default --json --out docs/model_eval.json > /dev/null && .venv/bin/python scripts/make_default_model_figure.py \
+    && .venv/bin/python scripts/base_diagnostics.py nfe_engine/models/default_base.safetensors docs/base_diagnostics.json \
+    && .venv/bin/python scripts/plot_history.py all out) > out/ship/eval.log 2>&1 &
 (.venv/bin/python scripts/mesh_report.py --json docs/mesh_report.json && .venv/bin/python scripts/make_style_grid.py) > out/ship/mesh.log 2>&1 &
 (.venv/bin/python scripts/edit_report.py --part edits && .venv/bin/python scripts/edit_report.py --part paper-loss) \
     > out/ship/edits.log 2>&1 &

@@ -5,8 +5,9 @@
 #      also raised the camera embedding's, a bug since fixed, so this one differs there); 1700 steps
 #      from those weights (the shipped run stopped at its --max-minutes);
 #   2. stage 2 (NeRFFaceEditing) and its no-L_Sim ablation side by side, one core each, same steps,
-#      then stage 2 alone for 1200 more steps;
-#   3. ships the pair (scripts/ship_default_model.sh: copies, `nfe eval`, every figure) and measures the ablation.
+#      then stage 2 alone for 1200 more steps (and the ablation measured);
+#   3. stage 1, run 4 (a fresh lr-1e-3 schedule from run 3), stage 2 run 3 on it from stage 2's weights;
+#   4. ships the pair (scripts/ship_default_model.sh: copies, `nfe eval`, every figure).
 # Each run stops cleanly at its --max-minutes and resumes where it stopped when run again.
 #   scripts/train_default_model.sh [OUT_DIR]        (default out/)
 set -euo pipefail
@@ -23,7 +24,13 @@ base="$out/train_base3/base.safetensors"
 OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --steps 800 --max-minutes 46 --out "$out/train_nfe2" &
 OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --steps 800 --max-minutes 46 --ablation no-sim --out "$out/train_nfe2_nosim" &
 wait
-# stage 2, run 2: 1200 more steps from run 1's weights (the shipped stage 2 is both runs: 2000 steps)
+# stage 2, run 2: 1200 more steps from run 1's weights
 OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --init "$out/train_nfe2/nfe.safetensors" --steps 1200 --max-minutes 66 --out "$out/train_nfe3"
-scripts/ship_default_model.sh "$base" "$out/train_nfe3/nfe.safetensors"
 $nfe eval --model "$out/train_nfe2_nosim/nfe.safetensors" --base "$base" --json --out docs/model_eval_no_sim.json > /dev/null
+# stage 1, run 4: a fresh schedule from run 3's weights (the shipped run stopped at its --max-minutes, 2866 steps)
+OMP_NUM_THREADS=1 $nfe train base --preset tiny --steps 3000 --lr 1e-3 --batch 4 --init "$base" --max-minutes 100 \
+    --cache "$out/base_data" --out "$out/train_base4"
+base="$out/train_base4/base.safetensors"
+# stage 2, run 3: from run 2's weights on the new base (stopped at its --max-minutes, 1182 steps)
+OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --init "$out/train_nfe3/nfe.safetensors" --steps 1200 --max-minutes 70 --out "$out/train_nfe4"
+scripts/ship_default_model.sh "$base" "$out/train_nfe4/nfe.safetensors"
