@@ -119,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="tiny", help="base: generator preset (tiny, ffhq512, ...)")
     p.add_argument("--base", help="nfe: the frozen base generator (.safetensors or EG3D .pkl)")
     p.add_argument("--init", help="start from this file's weights: base/nfe a model file (e.g. nfe_engine/models/default_base.safetensors), parser a parser file")
+    p.add_argument("--parser", default=None, help="nfe: Theta, the teacher of the cross-entropy (a parser file or the public "
+                   "79999_iter.pth; default: the embedded parser)")
     p.add_argument("--views", type=int, default=4000, help="parser: synthetic training views")
     p.add_argument("--heads", type=int, default=None, help="base/nfe: synthetic training heads")
     p.add_argument("--held-out", type=int, default=200, help="parser: held-out views it is measured on")
@@ -375,7 +377,7 @@ def _cmd_train(args) -> dict:
 
         if not args.base:
             raise NFEError("nfe train nfe needs --base: the frozen base generator (.safetensors or EG3D .pkl)")
-        cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation), init=args.init)
+        cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation), init=args.init, parser=args.parser)
         cfg = replace(cfg, **{k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("lr", args.lr)) if v is not None})
         return train_nfe(cfg, args.base, args.out, args.device, args.max_minutes, not args.no_resume, log)
     return _train_parser(args, log)

@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 
 from ..camera import PoseDistribution
-from ..checkpoint import load_model
+from ..checkpoint import file_digest, load_model
 from ..disentangle import AppearanceStats
 from ..errors import NFEError
 from ..generator import TriPlaneGenerator
@@ -43,7 +43,7 @@ from ..losses.histogram import part_histogram_loss
 from ..losses.lpips import LPIPS
 from ..parsing import FaceParser
 from .loop import Deadline, all_reduce_mean, end_distributed, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run, stop_together
-from .parser import load_parser
+from .parser import EMBEDDED_PARSER, load_parser
 
 ABLATIONS = ("no-sim", "whole-image-hist", "parser-masks", "shared-decoder", "label-branch")
 DECODER_ABLATIONS = {"shared-decoder": "shared", "label-branch": "label-branch"}  # ablation -> decoder_variant
@@ -64,6 +64,7 @@ class NFETrainConfig:
     seed: int = 0
     checkpoint_every: int = 50
     init: str | None = None  # start G~ from this NeRFFaceEditing model file (e.g. the shipped default) instead of a copy of G
+    parser: str | None = None  # Theta, the teacher of L_Recon's cross-entropy (a parser file or the public .pth; default: the embedded one)
 
 
 def disentangled_copy(G: TriPlaneGenerator, variant: str = "disentangled") -> TriPlaneGenerator:
@@ -175,8 +176,10 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
     Gt = Gt.to(dev).train()
     Gt.backbone.mapping.requires_grad_(False)
     lpips = LPIPS.pretrained().to(dev)
-    parser = load_parser()
+    teacher = Path(cfg.parser) if cfg.parser else EMBEDDED_PARSER
+    parser = load_parser(teacher)
     parser.net.to(dev).requires_grad_(False)
+    config = {**asdict(cfg), "parser_digest": file_digest(teacher)}  # which Theta taught it, recorded in the model file
     model, opt, rng, step, progress = start_run(out_dir, "G~", Gt, lambda net, *a: nfe_losses(G, net, *a), cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
     ckpt = out_dir / "checkpoint.pt"
     deadline = Deadline(max_minutes)
@@ -194,9 +197,9 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
         step += 1
         progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
         if rank == 0 and step % cfg.checkpoint_every == 0:
-            save_checkpoint(ckpt, step, {"G~": Gt}, {"G~": opt}, rng, {"config": asdict(cfg)})
+            save_checkpoint(ckpt, step, {"G~": Gt}, {"G~": opt}, rng, {"config": config})
     if rank == 0:
-        finish_run(out_dir, step, {"G~": Gt}, {"G~": opt}, rng, asdict(cfg), "nfe.safetensors", Gt,
+        finish_run(out_dir, step, {"G~": Gt}, {"G~": opt}, rng, config, "nfe.safetensors", Gt,
                    f"nfe train nfe --base {Path(base).name}", "nfe")
     end_distributed()
     return {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "model": str(out_dir / "nfe.safetensors")}

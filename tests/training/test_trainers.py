@@ -10,7 +10,7 @@ import torch
 from nfe_engine.checkpoint import load_model, save_model
 from nfe_engine.config import preset
 from nfe_engine.engine import Engine
-from nfe_engine.errors import NFEError
+from nfe_engine.errors import CheckpointError, NFEError
 from nfe_engine.generator import TriPlaneGenerator
 from nfe_engine.training.base import BaseTrainConfig, evaluate_base, train_base
 from nfe_engine.training.base_data import ViewSet, render_view_set
@@ -109,6 +109,13 @@ def test_nfe_training_makes_a_model_with_labels(tmp_path):
     face = engine.generate(seed=3)
     out = engine.render(face, engine_camera(), size=32, outputs=("rgb", "labels"))
     assert out["labels"].shape == (32, 32)
+    from nfe_engine.checkpoint import file_digest
+    from nfe_engine.training.parser import EMBEDDED_PARSER
+
+    _, meta = load_model(tmp_path / "run" / "nfe.safetensors")
+    assert json.loads(meta["extra"])["config"]["parser_digest"] == file_digest(EMBEDDED_PARSER)  # which Theta taught it
+    with pytest.raises(CheckpointError, match="does not exist"):
+        train_nfe(dataclasses.replace(cfg, parser=str(tmp_path / "missing.safetensors")), tmp_path / "base.safetensors", tmp_path / "run4")
     with pytest.raises(NFEError, match="ablation"):
         train_nfe(NFETrainConfig(steps=1, ablations=("nonsense",)), tmp_path / "base.safetensors", tmp_path / "run2")
     with pytest.raises(NFEError, match="already a NeRFFaceEditing model"):
