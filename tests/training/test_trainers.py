@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from nfe_engine.checkpoint import load_model, save_model
+from nfe_engine.checkpoint import file_digest, load_model, save_model
 from nfe_engine.config import preset
 from nfe_engine.engine import Engine
 from nfe_engine.errors import CheckpointError, NFEError
@@ -16,6 +16,7 @@ from nfe_engine.training.base import BaseTrainConfig, evaluate_base, train_base
 from nfe_engine.training.base_data import ViewSet, render_view_set
 from nfe_engine.training.loop import Progress, load_checkpoint, loss_curve_png, param_groups, save_checkpoint, set_cosine_lr
 from nfe_engine.training.nfe import NFETrainConfig, disentangled_copy, train_nfe
+from nfe_engine.training.parser import EMBEDDED_PARSER
 
 
 def test_checkpoint_round_trip_restores_rng_and_optimiser(tmp_path):
@@ -109,9 +110,6 @@ def test_nfe_training_makes_a_model_with_labels(tmp_path):
     face = engine.generate(seed=3)
     out = engine.render(face, engine_camera(), size=32, outputs=("rgb", "labels"))
     assert out["labels"].shape == (32, 32)
-    from nfe_engine.checkpoint import file_digest
-    from nfe_engine.training.parser import EMBEDDED_PARSER
-
     _, meta = load_model(tmp_path / "run" / "nfe.safetensors")
     assert json.loads(meta["extra"])["config"]["parser_digest"] == file_digest(EMBEDDED_PARSER)  # which Theta taught it
     with pytest.raises(CheckpointError, match="does not exist"):
