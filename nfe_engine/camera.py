@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import NFEError
+
 FFHQ_FOCAL = 4.2647
 FRONTAL_RADIUS = 2.7
 FRONTAL_PIVOT = (0.0, 0.0, 0.2)
@@ -26,7 +28,7 @@ FRONTAL_PIVOT = (0.0, 0.0, 0.2)
 def focal_from_fov(fov_degrees: float) -> float:
     """Normalised focal length for a (vertical) field of view in degrees."""
     if not 0.0 < fov_degrees < 180.0:
-        raise ValueError(f"field of view must be in (0, 180) degrees, got {fov_degrees}")
+        raise NFEError(f"field of view must be in (0, 180) degrees, got {fov_degrees}")
     return 0.5 / math.tan(math.radians(fov_degrees) / 2.0)
 
 
@@ -48,7 +50,7 @@ def look_at(origin, target, world_up=(0.0, 1.0, 0.0)) -> np.ndarray:
     right = -np.cross(np.asarray(world_up, dtype=np.float64), forward)
     norm = np.linalg.norm(right)
     if norm < 1e-9:
-        raise ValueError("camera looks straight along the up axis; its roll is undefined")
+        raise NFEError("camera looks straight along the up axis; its roll is undefined")
     right /= norm
     up = np.cross(forward, right)
     up /= np.linalg.norm(up)
@@ -72,7 +74,7 @@ class Camera:
         """Camera on a sphere about the world origin looking at `pivot`; yaw and pitch in degrees."""
         y, p = math.radians(yaw), math.radians(pitch)
         if abs(p) >= math.pi / 2:
-            raise ValueError(f"pitch must be within (-90, 90) degrees, got {pitch}")
+            raise NFEError(f"pitch must be within (-90, 90) degrees, got {pitch}")
         origin = radius * np.array([math.cos(p) * math.sin(y), math.sin(p), math.cos(p) * math.cos(y)])
         return cls(look_at(origin, pivot), intrinsics_matrix(focal))
 
@@ -85,7 +87,7 @@ class Camera:
     def from_label(cls, label) -> "Camera":
         label = np.asarray(label, dtype=np.float32).reshape(-1)
         if label.shape != (25,):
-            raise ValueError(f"a camera label has 25 values (16 cam2world + 9 intrinsics), got {label.shape[0]}")
+            raise NFEError(f"a camera label has 25 values (16 cam2world + 9 intrinsics), got {label.shape[0]}")
         return cls(label[:16].reshape(4, 4).copy(), label[16:].reshape(3, 3).copy())
 
     def label(self) -> np.ndarray:

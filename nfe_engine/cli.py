@@ -1,7 +1,9 @@
 """The `nfe` command line (also `python -m nfe_engine`).
 
-Every command takes --model, --device, --seed and --json (one JSON object on stdout with the outputs'
-paths and figures). Errors: exit code 2 and one readable line on stderr, no traceback.
+Commands take --json (one JSON object on stdout with the outputs' paths and figures) and, where they
+apply, --model, --device and --seed (which draws every random number a command uses). Errors: exit
+code 2 and one readable line on stderr, no traceback; outputs are checked before the work starts and
+written atomically, so a failed command leaves the files as they were.
 """
 
 from __future__ import annotations
@@ -19,11 +21,35 @@ class _Parser(argparse.ArgumentParser):
         raise NFEError(f"{self.prog}: {message}")
 
 
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default="default", help="default | init:PRESET | model.safetensors | EG3D .pkl")
-    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    p.add_argument("--seed", type=int, default=0)
+def _common(p: argparse.ArgumentParser, model: bool = True, device: bool = True) -> None:
+    if model:
+        p.add_argument("--model", default="default", help="default | init:PRESET | model.safetensors | EG3D .pkl")
+    if device:
+        p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object with outputs and figures")
+
+
+def _number(parse, low=None, high=None, low_open=False, high_open=False, what="a number"):
+    """An argparse type: `parse` (int or float) of the text, finite and within the bounds given."""
+    def check(text: str):
+        try:
+            value = parse(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        bad = value != value or value in (float("inf"), float("-inf"))
+        bad = bad or (low is not None and (value <= low if low_open else value < low))
+        bad = bad or (high is not None and (value >= high if high_open else value > high))
+        if bad:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
+        return value
+    return check
+
+
+_seed = _number(int, 0, 2**32 - 1, what="a seed in 0 .. 4294967295")
+_finite = _number(float, what="a finite number")
+_steps = _number(int, 1, what="a whole number of steps, at least 1")
+_steps0 = _number(int, 0, what="a whole number of steps, 0 or more")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,7 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("generate", help="generate a face from a seed")
     _common(p)
-    p.add_argument("--truncation", type=float, default=0.7)
+    p.add_argument("--truncation", type=_number(float, 0, 2, what="a truncation in 0 .. 2"), default=0.7,
+                   help="0: the average face, 1: none (default 0.7)")
     p.add_argument("--out", required=True, help="face file to write (.nfe)")
 
     p = sub.add_parser("render", help="render a face file from a camera")
@@ -53,25 +80,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mask", required=True, help="target label mask in palette colours (PNG, any size)")
     p.add_argument("--roi", help="region of interest (white = may change); default: the changed labels, dilated")
     _camera_args(p)
-    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--steps", type=_steps, default=100)
     p.add_argument("--out", required=True, help="edited face file (.nfe)")
 
     p = sub.add_parser("style", help="give a face another face's appearance (its geometry stays exactly)")
     _common(p)
     p.add_argument("face", help="geometry: face file (.nfe)")
     p.add_argument("--appearance", required=True, help="appearance donor: face file (.nfe)")
-    p.add_argument("--mix", type=float, default=1.0, help="0 = own look, 1 = the donor's; in between interpolates")
+    p.add_argument("--mix", type=_finite, default=1.0, help="0 = own look, 1 = the donor's; in between interpolates")
     p.add_argument("--out", required=True, help="face file to write (.nfe)")
 
     p = sub.add_parser("invert", help="turn a photo into a face (landmarks, alignment, pose, W/W+ optimisation, pivotal tuning)")
     _common(p)
     p.add_argument("photo", help="photo with one face (PNG, JPEG, ...)")
     p.add_argument("--out", required=True, help="face file (.nfe); the generator tuning is written beside it")
-    p.add_argument("--yaw", type=float, default=None, help="camera yaw in degrees (default: estimated from the landmarks)")
-    p.add_argument("--pitch", type=float, default=None, help="camera pitch in degrees (default: estimated)")
-    p.add_argument("--w-steps", type=int, default=200)
-    p.add_argument("--wplus-steps", type=int, default=100)
-    p.add_argument("--tune-steps", type=int, default=200, help="pivotal tuning steps (0: none)")
+    p.add_argument("--yaw", type=_finite, default=None, help="camera yaw in degrees (default: estimated from the landmarks)")
+    p.add_argument("--pitch", type=_pitch, default=None, help="camera pitch in degrees (default: estimated)")
+    p.add_argument("--w-steps", type=_steps, default=200)
+    p.add_argument("--wplus-steps", type=_steps0, default=100)
+    p.add_argument("--tune-steps", type=_steps0, default=200, help="pivotal tuning steps (0: none)")
     p.add_argument("--aligned", help="also write the aligned crop (.png)")
     p.add_argument("--framed", action="store_true",
                    help="the photo is already a square crop framed as the model frames heads (a render, an FFHQ crop): "
@@ -86,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--level", type=float, default=None, help="raw density of the surface (default: read off the face's renders; EG3D's models: 10)")
     p.add_argument("--max-faces", type=int, default=None, help="decimate the untextured mesh to this many faces")
     p.add_argument("--uv-faces", type=int, default=20000, help="faces of the textured mesh (decimated before unwrapping)")
-    p.add_argument("--scale", type=float, default=1.0, help="multiply vertex positions (world units: the head is about 0.5 tall)")
+    p.add_argument("--scale", type=_number(float, 0, low_open=True, what="a positive number"), default=1.0, help="multiply vertex positions (world units: the head is about 0.5 tall)")
 
     p = sub.add_parser("worker", help="serve JSON requests on stdin (one per line) for the Blender add-on")
     _common(p)
@@ -98,17 +125,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key", default="G_ema", help="network in the pickle (default G_ema)")
 
     p = sub.add_parser("synth", help="render a head of the synthetic world (training data and oracle)")
-    _common(p)
+    _common(p, model=False, device=False)
     p.add_argument("--edit", action="append", default=[], metavar="NAME", help="oracle edit, repeatable (see --list-edits)")
-    p.add_argument("--appearance-of", type=int, metavar="SEED", help="take the appearance of this seed's head")
-    p.add_argument("--yaw", type=float, default=0.0, help="degrees")
-    p.add_argument("--pitch", type=float, default=0.0, help="degrees")
+    p.add_argument("--appearance-of", type=_seed, metavar="SEED", help="take the appearance of this seed's head")
+    p.add_argument("--yaw", type=_finite, default=0.0, help="degrees")
+    p.add_argument("--pitch", type=_pitch, default=0.0, help="degrees")
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--out", help="folder for rgb.png, labels.png, depth.exr, params.json")
     p.add_argument("--list-edits", action="store_true", help="print the oracle edits and exit")
 
     p = sub.add_parser("segment", help="label a face image with the face parser Theta")
-    _common(p)
+    _common(p, model=False, device=False)
     p.add_argument("image", help="RGB image (PNG, JPEG, EXR)")
     p.add_argument("--out", required=True, help="label mask in palette colours (.png)")
     p.add_argument("--parser", default=None, help="parser file (default: the embedded one) or the public BiSeNet 79999_iter.pth")
@@ -141,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="parser: file to write (.safetensors); base/nfe: run folder")
 
     p = sub.add_parser("eval", help="measure a NeRFFaceEditing model against the synthetic oracle (held-out heads)")
-    _common(p)
+    _common(p, device=False)
     p.add_argument("--base", default=None, help="its base generator (default: the embedded one for --model default)")
     p.add_argument("--cache", default="out/eval_data", help="folder for the rendered held-out views")
     p.add_argument("--out", default=None, help="also write the figures to this JSON file")
@@ -167,6 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_generate(args) -> dict:
     from .engine import Engine
 
+    from .image_io import check_output
+
+    check_output(args.out, (".nfe",), "face")
     engine = Engine.load(args.model, args.device)
     face = engine.generate(seed=args.seed, truncation=args.truncation)
     face.save(args.out)
@@ -183,13 +213,16 @@ def _load_faces(engine, *paths):
 def _camera(args):
     from .camera import FFHQ_FOCAL, Camera, focal_from_fov
 
-    return Camera.orbit(args.yaw, args.pitch, focal=focal_from_fov(args.fov) if args.fov else FFHQ_FOCAL)
+    return Camera.orbit(args.yaw, args.pitch, focal=focal_from_fov(args.fov) if args.fov is not None else FFHQ_FOCAL)
+
+
+_pitch = _number(float, -90, 90, True, True, what="a pitch in degrees, strictly between -90 and 90")
 
 
 def _camera_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--yaw", type=float, default=0.0, help="degrees, camera toward the head's left")
-    p.add_argument("--pitch", type=float, default=0.0, help="degrees, camera above")
-    p.add_argument("--fov", type=float, default=None,
+    p.add_argument("--yaw", type=_finite, default=0.0, help="degrees, camera toward the head's left")
+    p.add_argument("--pitch", type=_pitch, default=0.0, help="degrees, camera above")
+    p.add_argument("--fov", type=_number(float, 0, 180, True, True, what="a field of view in degrees, strictly between 0 and 180"), default=None,
                    help="true vertical field of view in degrees (default 13.37, FFHQ focal 4.2647; EG3D scripts' --fov-deg 18.837 is the same camera)")
 
 
@@ -197,15 +230,14 @@ def _cmd_edit(args) -> dict:
     import numpy as np
 
     from .engine import Engine
-    from .image_io import read_label_mask, read_roi_mask
+    from .image_io import check_output, read_label_mask, read_roi_mask
 
-    if Path(args.out).suffix != ".nfe":
-        raise NFEError(f"{args.out}: the edited face is written as a .nfe face file")
+    check_output(args.out, (".nfe",), "edited face")
     engine = Engine.load(args.model, args.device)
     (face,) = _load_faces(engine, args.face)
     target = read_label_mask(args.mask)
     roi = read_roi_mask(args.roi) if args.roi else None
-    edited = engine.edit(face, _camera(args), target, roi, steps=args.steps,
+    edited = engine.edit(face, _camera(args), target, roi, steps=args.steps, seed=args.seed,
                          progress=lambda s, n, losses: print(f"edit {s}/{n} " + " ".join(f"{k} {v:.4f}" for k, v in losses.items()),
                                                              file=sys.stderr) if s % 10 == 0 or s == n else None)
     edited.save(args.out)
@@ -214,9 +246,9 @@ def _cmd_edit(args) -> dict:
 
 def _cmd_style(args) -> dict:
     from .engine import Engine
+    from .image_io import check_output
 
-    if Path(args.out).suffix != ".nfe":
-        raise NFEError(f"{args.out}: the result is written as a .nfe face file")
+    check_output(args.out, (".nfe",), "result")
     if not 0.0 <= args.mix <= 1.0:
         raise NFEError(f"--mix must be between 0 (the face's own look) and 1 (the donor's), got {args.mix}")
     engine = Engine.load(args.model, args.device)
@@ -228,31 +260,33 @@ def _cmd_style(args) -> dict:
 
 def _cmd_invert(args) -> dict:
     from .engine import Engine
-    from .image_io import read_image, write_png
+    from .image_io import atomic_group, check_output, read_image, write_png
 
-    if Path(args.out).suffix != ".nfe":
-        raise NFEError(f"{args.out}: the face is written as a .nfe face file")
+    check_output(args.out, (".nfe",), "face")
+    if args.aligned:
+        check_output(args.aligned, (".png",), "aligned crop")
     photo = read_image(args.photo)
     engine = Engine.load(args.model, args.device)
     face, info = engine.invert(photo, args.yaw, args.pitch, w_steps=args.w_steps, wplus_steps=args.wplus_steps, tune_steps=args.tune_steps,
                                framed=args.framed, progress=lambda s, n, stage, l: print(f"invert {stage} {s}/{n} " + " ".join(f"{k} {v:.4f}" for k, v in l.items()),
                                                                      file=sys.stderr) if s % 20 == 0 or s == n else None)
-    face.save(args.out)
     outputs = {"face": str(args.out)}
+    with atomic_group() as claim:  # the face, its tuning and the crop: all or none
+        face.save(args.out, claim)
+        if args.aligned:
+            write_png(claim(args.aligned), info["aligned"])
+            outputs["aligned"] = str(args.aligned)
     if face.tuning:
         outputs["tuning"] = str(Path(args.out).with_name(Path(args.out).name + ".tuning.safetensors"))
-    if args.aligned:
-        write_png(args.aligned, info["aligned"])
-        outputs["aligned"] = str(args.aligned)
     return {"outputs": outputs, "yaw": info["yaw"], "pitch": info["pitch"], "estimated_pose": info["estimated_pose"], "losses": info["losses"]}
 
 
 def _cmd_mesh(args) -> dict:
     from .engine import Engine
+    from .image_io import check_output
     from .mesh.export import FORMATS, export
 
-    if Path(args.out).suffix.lower() not in FORMATS:
-        raise NFEError(f"{args.out}: mesh files are {', '.join(FORMATS)}")
+    check_output(args.out, FORMATS, "mesh")
     engine = Engine.load(args.model, args.device)
     (face,) = _load_faces(engine, args.face)
     mesh = engine.mesh(face, args.resolution, args.texture_size, progress=lambda stage: print(f"mesh: {stage}", file=sys.stderr),
@@ -269,27 +303,25 @@ def _cmd_worker(args) -> dict:
 
 def _cmd_render(args) -> dict:
     from .engine import Engine
-    from .image_io import colourise_labels, write_exr, write_png
+    from .image_io import atomic_group, check_output, colourise_labels, write_exr, write_png
 
     for path, suffix in ((args.out, ".png"), (args.raw, ".png"), (args.labels, ".png"), (args.depth, ".exr")):
-        if path and Path(path).suffix.lower() != suffix:
-            raise NFEError(f"{path}: expected a {suffix} file name")
+        if path:
+            check_output(path, (suffix,))
     engine = Engine.load(args.model, args.device)
     face, appearance = _load_faces(engine, args.face, args.appearance)
     camera = _camera(args)
     outputs = ["rgb"] + (["rgb_raw"] if args.raw else []) + (["labels"] if args.labels else []) + (["depth"] if args.depth else [])
     result = engine.render(face, camera, size=args.size, outputs=outputs, appearance=appearance, jitter=not args.no_jitter, seed=args.seed)
-    write_png(args.out, result["rgb"])
-    written = {"rgb": str(args.out)}
-    if args.raw:
-        write_png(args.raw, result["rgb_raw"])
-        written["raw"] = str(args.raw)
-    if args.labels:
-        write_png(args.labels, colourise_labels(result["labels"]))
-        written["labels"] = str(args.labels)
-    if args.depth:
-        write_exr(args.depth, result["depth"])
-        written["depth"] = str(args.depth)
+    written = {}
+    with atomic_group() as claim:  # every image or none
+        for name, path, write in (("rgb", args.out, lambda p: write_png(p, result["rgb"])),
+                                  ("raw", args.raw, lambda p: write_png(p, result["rgb_raw"])),
+                                  ("labels", args.labels, lambda p: write_png(p, colourise_labels(result["labels"]))),
+                                  ("depth", args.depth, lambda p: write_exr(p, result["depth"]))):
+            if path:
+                write(claim(path))
+                written[name] = str(path)
     return {"outputs": written, "model_id": engine.model_id, "size": int(result["rgb"].shape[0])}
 
 
@@ -298,8 +330,10 @@ def _cmd_convert(args) -> dict:
     from .eg3d_pickle import import_generator
 
     out_dir = Path(args.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise NFEError(f"{out_dir} is a file; name a folder for the converted model")
     generator, source = import_generator(args.pickle, key=args.key)
+    out_dir.mkdir(parents=True, exist_ok=True)
     out = out_dir / (Path(args.pickle).stem + ".safetensors")
     save_model(out, generator, source=source)
     return {"outputs": {"model": str(out)}, "preset": generator.cfg.name,
@@ -316,22 +350,24 @@ def _cmd_synth(args) -> dict:
     if not 8 <= args.size <= 2048:
         raise NFEError(f"synth: --size must be between 8 and 2048, got {args.size}")
     from .camera import Camera
-    from .image_io import atomic_path, colourise_labels, write_exr, write_png
+    from .image_io import atomic_group, colourise_labels, write_exr, write_png
     from .synthetic.world import SyntheticWorld
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise NFEError(f"{out} is a file; synth --out names a folder (for rgb.png, labels.png, depth.exr, params.json)")
     world = SyntheticWorld()
     params = world.params(seed=args.seed, edits=tuple(args.edit), appearance_of=args.appearance_of)
     camera = Camera.orbit(args.yaw, args.pitch)
     result = world.render([params], [camera], size=args.size)
-    write_png(out / "rgb.png", result["rgb"][0])
-    write_png(out / "labels.png", colourise_labels(result["labels"][0]))
-    write_exr(out / "depth.exr", result["depth"][0])
     record = {"seed": args.seed, "edits": args.edit, "appearance_of": args.appearance_of, "yaw": args.yaw,
               "pitch": args.pitch, "size": args.size, "camera_label": camera.label().tolist(), **params.to_json()}
-    with atomic_path(out / "params.json") as tmp:
-        tmp.write_text(json.dumps(record, indent=1))
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_group() as claim:
+        write_png(claim(out / "rgb.png"), result["rgb"][0])
+        write_png(claim(out / "labels.png"), colourise_labels(result["labels"][0]))
+        write_exr(claim(out / "depth.exr"), result["depth"][0])
+        claim(out / "params.json").write_text(json.dumps(record, indent=1))
     names = {"rgb": "rgb.png", "labels": "labels.png", "depth": "depth.exr", "params": "params.json"}
     return {"outputs": {k: str(out / v) for k, v in names.items()}, "hair": params.geometry["hair"]["style"],
             "coverage": float(result["opacity"][0].mean())}
@@ -341,11 +377,10 @@ def _cmd_segment(args) -> dict:
     import numpy as np
     import torch
 
-    from .image_io import colourise_labels, read_image, write_png
+    from .image_io import check_output, colourise_labels, read_image, write_png
     from .training.parser import EMBEDDED_PARSER, load_parser
 
-    if Path(args.out).suffix.lower() != ".png":
-        raise NFEError(f"{args.out}: expected a .png file name")
+    check_output(args.out, (".png",), "label mask")
     image = read_image(args.image)
     if image.shape[2] not in (3, 4):
         raise NFEError(f"{args.image} has {image.shape[2]} channels; an RGB (or RGBA) image is needed")
@@ -399,6 +434,10 @@ def _train_parser(args, log) -> dict:
 def _cmd_eval(args) -> dict:
     from .evaluation import evaluate
 
+    if args.out:
+        from .image_io import check_output
+
+        check_output(args.out, (".json",), "figures")
     result = evaluate(args.model, args.base, args.cache, log=lambda m: print(m, file=sys.stderr))
     if args.out:
         from .image_io import atomic_path

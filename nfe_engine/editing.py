@@ -50,6 +50,7 @@ class EditConfig:
     mse: float = 10.0
     dilate: int = 3  # pixels the label change is grown by to make the region of interest
     size: int | None = None  # image size the losses are taken at (default: the model's output)
+    seed: int = 0  # draws the offset's start and the rays' jitter
 
 
 def dilate_mask(mask: torch.Tensor, pixels: int) -> torch.Tensor:
@@ -74,11 +75,16 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
               progress: Callable[[int, int, dict], None] | None = None, cancel: Callable[[], bool] | None = None) -> Face:
     """A new Face whose Psi_geo mask at `camera` is `target` (H, W) uint8 labels; `roi` (H, W) bool optional."""
     cfg = cfg or EditConfig()
+    if cfg.steps < 1:
+        raise NFEError(f"an edit takes at least 1 optimisation step, got {cfg.steps}")
     g = engine.generator_for(face)
     if not g.disentangled:
         raise NFEError(f"model {engine.model_id} has no geometry decoder, so its faces cannot be edited by masks")
     if target.dtype != np.uint8 or target.max(initial=0) >= NUM_LABELS:
         raise NFEError(f"target mask labels must be 0..{NUM_LABELS - 1} (uint8); got values up to {int(target.max())}")
+    for name, mask in (("target mask", target), ("region of interest", roi)):
+        if mask is not None and mask.ndim == 2 and mask.shape[0] != mask.shape[1]:
+            raise NFEError(f"the {name} must be square, as the camera's view is; got {mask.shape[1]}x{mask.shape[0]} pixels")
     size = cfg.size or engine.cfg.image_resolution
     target = resize_labels(target, size)
     before = engine.render(face, camera, size, ("rgb", "labels"), jitter=False)
@@ -87,6 +93,8 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
     else:
         roi_t = torch.from_numpy(resize_labels(roi.astype(np.uint8), size) > 0)
     if not roi_t.any():
+        if roi is not None:
+            raise NFEError("the region of interest is empty: paint white where the face may change")
         raise NFEError("the target mask equals the face's current mask at this camera: nothing to edit")
     dev = engine.device
     keep = (~roi_t).float().to(dev)[None, None]
@@ -96,13 +104,13 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
     stats = face.appearance.to(dev)
     ws0 = face.ws.to(dev)
     shape = ws0.shape if cfg.per_layer else (1, 1, ws0.shape[-1])
-    init = torch.Generator().manual_seed(0)
+    init = torch.Generator().manual_seed(cfg.seed)
     delta = (torch.randn(shape, generator=init) * cfg.init_std).to(dev).requires_grad_()
     opt = torch.optim.Adam([delta], lr=cfg.lr)
     cam2world = torch.from_numpy(camera.cam2world).to(dev)[None]
     intrinsics = torch.from_numpy(camera.intrinsics).to(dev)[None]
     lpips = engine.lpips()
-    gen = torch.Generator(device=dev).manual_seed(0)
+    gen = torch.Generator(device=dev).manual_seed(cfg.seed)
     for step in range(1, cfg.steps + 1):
         if cancel is not None and cancel():
             raise Cancelled("edit cancelled; the face is unchanged")

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from .camera import Camera
 from .checkpoint import file_digest, load_model
-from .config import preset
+from .config import PLANE_CHANNELS, preset
 from .disentangle import AppearanceStats, denormalise
 from .errors import NFEError
 from .face import Face
@@ -121,6 +121,9 @@ class Engine:
         if tuple(face.ws.shape[1:]) != (self.cfg.num_ws, self.cfg.mapping.w_dim):
             raise NFEError(f"{what}: face latent has shape {tuple(face.ws.shape)}, but model {self.model_id} expects "
                            f"(1, {self.cfg.num_ws}, {self.cfg.mapping.w_dim}); use the model it was made with ({face.model_id})")
+        if face.appearance.mean.shape[-1] != PLANE_CHANNELS:
+            raise NFEError(f"{what}: face appearance has {face.appearance.mean.shape[-1]} channels per plane, but model "
+                           f"{self.model_id} has {PLANE_CHANNELS}; use the model it was made with ({face.model_id})")
         return face
 
     def generator_for(self, face: Face | None) -> TriPlaneGenerator:
@@ -165,6 +168,8 @@ class Engine:
 
     def generate(self, seed: int = 0, truncation: float = 1.0, truncation_cutoff: int | None = 14, camera: Camera | None = None) -> Face:
         """The face of `seed`: EG3D's latent for that seed, mapped with the frontal camera (or `camera`)."""
+        if not np.isfinite(truncation):
+            raise NFEError(f"truncation must be a finite number (0: the average face, 1: none), got {truncation}")
         z = torch.from_numpy(seed_latent(seed, self.cfg.mapping.z_dim)).float()
         ws = self.mapping(z, camera, truncation, truncation_cutoff)
         op = {"op": "generate", "seed": seed, "truncation": truncation}
@@ -205,9 +210,9 @@ class Engine:
         if ({"labels", "logits"} & set(outputs)) and not self.generator.disentangled:
             raise NFEError(f"model {self.model_id} has no geometry decoder, so it renders no semantic labels "
                            "(EG3D weights gain one through NeRFFaceEditing fine-tuning)")
-        size = size or self.cfg.image_resolution
-        if not 8 <= size <= 4096:
-            raise NFEError(f"size must be between 8 and 4096 pixels, got {size}")
+        size = self.cfg.image_resolution if size is None else size
+        if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 8 <= size <= 4096:
+            raise NFEError(f"size must be a whole number of pixels between 8 and 4096, got {size!r}")
         g = self.generator_for(face)
         normalised, _ = self._synthesise(face.ws, g)
         field = g.field(normalised, self._stats(face, appearance))

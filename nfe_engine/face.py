@@ -19,7 +19,7 @@ from safetensors.torch import load_file, save_file
 
 from .disentangle import AppearanceStats
 from .errors import NFEError
-from .image_io import atomic_path
+from .image_io import atomic_group
 
 FACE_FORMAT = "nfe-face"
 FACE_VERSION = "1"
@@ -48,8 +48,12 @@ class Face:
             self._tuning_digest = h.hexdigest()
         return self._tuning_digest
 
-    def save(self, path: str | os.PathLike) -> None:
-        """Write the face file atomically (bit-exact tensors)."""
+    def save(self, path: str | os.PathLike, claim=None) -> None:
+        """Write the face file (and its tuning file) atomically, bit-exact tensors. `claim`: an
+        `atomic_group`'s, when the face is one of several outputs that are written together."""
+        if claim is None:
+            with atomic_group() as claim:
+                return self.save(path, claim)
         path = Path(path)
         tensors = {
             "ws": self.ws.detach().cpu().contiguous(),
@@ -66,11 +70,9 @@ class Face:
         }
         if self.tuning:
             sidecar = path.with_name(path.name + ".tuning.safetensors")
-            with atomic_path(sidecar) as tmp:
-                save_file({k: v.detach().cpu().contiguous() for k, v in self.tuning.items()}, str(tmp), metadata={"format": "nfe-tuning"})
+            save_file({k: v.detach().cpu().contiguous() for k, v in self.tuning.items()}, str(claim(sidecar)), metadata={"format": "nfe-tuning"})
             meta["tuning"] = sidecar.name
-        with atomic_path(path) as tmp:
-            save_file(tensors, str(tmp), metadata=meta)
+        save_file(tensors, str(claim(path)), metadata=meta)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Face":
@@ -90,19 +92,35 @@ class Face:
         missing = {"ws", "appearance_mean", "appearance_std"} - set(tensors)
         if missing:
             raise NFEError(f"face file {path} lacks {', '.join(sorted(missing))}")
+        ws, mean, std = tensors["ws"], tensors["appearance_mean"], tensors["appearance_std"]
+        if ws.ndim != 3 or ws.shape[0] != 1 or mean.shape != std.shape or mean.ndim != 3 or mean.shape[:2] != (1, 3):
+            raise NFEError(f"face file {path} is damaged: ws {tuple(ws.shape)}, appearance {tuple(mean.shape)} / {tuple(std.shape)}; "
+                           "a face holds ws (1, num_ws, w_dim) and appearance statistics (1, 3, channels)")
+        if not all(bool(torch.isfinite(t).all()) for t in (ws, mean, std)):
+            raise NFEError(f"face file {path} is damaged: its tensors hold NaN or infinite values")
+        try:
+            seed, truncation, history = (json.loads(meta.get(k, d)) for k, d in (("seed", "null"), ("truncation", "null"), ("history", "[]")))
+        except ValueError as exc:
+            raise NFEError(f"face file {path} is damaged: its metadata is not valid JSON ({exc})") from exc
         tuning = None
         if meta.get("tuning"):
-            sidecar = path.with_name(meta["tuning"])
+            name = meta["tuning"]
+            if Path(name).name != name or not name.endswith(".tuning.safetensors"):
+                raise NFEError(f"face file {path} names its tuning file {name!r}; it must be a file name beside it (*.tuning.safetensors)")
+            sidecar = path.with_name(name)
             if not sidecar.is_file():
                 raise NFEError(f"face file {path} refers to its generator tuning {sidecar.name}, which is missing; "
                                "keep the two files together")
-            tuning = load_file(str(sidecar))
+            try:
+                tuning = load_file(str(sidecar))
+            except (SafetensorError, OSError, ValueError) as exc:
+                raise NFEError(f"{sidecar} (the generator tuning of {path}) is not a safetensors file: {exc}") from exc
         return cls(
-            ws=tensors["ws"],
-            appearance=AppearanceStats(tensors["appearance_mean"], tensors["appearance_std"]),
+            ws=ws,
+            appearance=AppearanceStats(mean, std),
             model_id=meta.get("model_id", ""),
-            seed=json.loads(meta.get("seed", "null")),
-            truncation=json.loads(meta.get("truncation", "null")),
-            history=json.loads(meta.get("history", "[]")),
+            seed=seed,
+            truncation=truncation,
+            history=history if isinstance(history, list) else [],
             tuning=tuning,
         )

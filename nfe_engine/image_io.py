@@ -22,20 +22,51 @@ from .errors import NFEError
 from .labels import PALETTE
 
 
+def check_output(path: str | os.PathLike, suffixes: tuple[str, ...] | None = None, what: str = "output") -> Path:
+    """`path` as a Path if a file can be written there (commands check before their work, not after):
+    its folder exists, it is not a folder itself, and its suffix is one of `suffixes` where given."""
+    path = Path(path)
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise NFEError(f"{path}: expected a {' or '.join(suffixes)} file name for the {what}")
+    if not path.parent.is_dir():
+        problem = "does not exist" if not path.parent.exists() else "is not a folder"
+        raise NFEError(f"cannot write {path}: {path.parent} {problem}")
+    if path.is_dir():
+        raise NFEError(f"cannot write {path}: it is a folder; name a file")
+    return path
+
+
+@contextlib.contextmanager
+def atomic_group() -> Iterator:
+    """For outputs that belong together: `tmp = claim(path)` gives a temporary path (see `atomic_path`) for
+    each; all are renamed into place when the block succeeds, none when it fails."""
+    with contextlib.ExitStack() as stack:
+        yield lambda path: stack.enter_context(atomic_path(path))
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yields a temporary path beside `path` (same suffix); renames it onto `path` if the block succeeds."""
-    path = Path(path)
-    if not path.parent.exists():
-        raise NFEError(f"cannot write {path}: folder {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    """Yields a temporary path beside `path` (same suffix); renames it onto `path` if the block succeeds.
+
+    A folder that is missing or not writable, or a `path` that is a folder, is an NFEError naming it; so
+    is any OSError while the block writes (a full disk): the temporary file goes, `path` stays as it was.
+    """
+    path = check_output(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    except OSError as exc:
+        raise NFEError(f"cannot write {path}: {exc.strerror or exc}") from exc
     os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; outputs get the usual permissions
     try:
         yield Path(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        # mkstemp makes the file private (and some writers, such as safetensors, replace it with a private
+        # one): outputs get the usual permissions
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
+    except OSError as exc:
+        raise NFEError(f"cannot write {path}: {exc.strerror or exc}") from exc
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

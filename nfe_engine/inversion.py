@@ -134,6 +134,9 @@ def invert(engine, image: np.ndarray, yaw: float | None = None, pitch: float | N
     `framed`: the image is already cropped as the model's cameras frame a head (an FFHQ-style crop, or a
     render); detection and alignment are skipped and the pose is the given one (default frontal)."""
     cfg = cfg or InversionConfig()
+    if cfg.w_steps < 1 or cfg.wplus_steps < 0 or cfg.tune_steps < 0:
+        raise NFEError(f"inversion steps: w_steps at least 1, wplus_steps and tune_steps 0 or more; got "
+                       f"{cfg.w_steps}, {cfg.wplus_steps}, {cfg.tune_steps}")
     image = as_rgb_float(image)
     size = engine.cfg.image_resolution
     if framed:

@@ -34,6 +34,19 @@ from .errors import NFEError
 PROTOCOL_VERSION = 1
 
 
+def _number(params: dict, key: str, default, kind=float):
+    """params[key] as a finite `kind` (int or float), or `default` when absent; else an NFEError naming it."""
+    value = params.get(key)
+    if value is None:
+        return default
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+    if ok and kind is int:
+        ok = float(value).is_integer()
+    if not ok:
+        raise NFEError(f"{key} must be {'a whole number' if kind is int else 'a number'}, got {json.dumps(value)[:100]}")
+    return kind(value)
+
+
 class Worker:
     def __init__(self, model: str = "default", device: str = "cpu", out=sys.stdout):
         self.model, self.device = model, device
@@ -67,14 +80,19 @@ class Worker:
         return self._engine().check_face(Face.load(path), path)
 
     @staticmethod
-    def _camera(spec: dict) -> Camera:
-        if "cam2world" in spec:
-            c2w = np.asarray(spec["cam2world"], np.float32).reshape(4, 4)
-            intr = np.asarray(spec["intrinsics"], np.float32).reshape(3, 3)
-            return Camera(c2w, intr)
-        if "yaw" in spec or "pitch" in spec:
-            return Camera.orbit(float(spec.get("yaw", 0.0)), float(spec.get("pitch", 0.0)))
-        raise NFEError("a camera is {'yaw', 'pitch'} in degrees or {'cam2world': 16 numbers, 'intrinsics': 9 numbers}")
+    def _camera(spec) -> Camera:
+        usage = "a camera is {'yaw', 'pitch'} in degrees or {'cam2world': 16 numbers, 'intrinsics': 9 numbers}"
+        try:
+            if isinstance(spec, dict) and "cam2world" in spec:
+                c2w = np.asarray(spec["cam2world"], np.float32).reshape(4, 4)
+                intr = np.asarray(spec["intrinsics"], np.float32).reshape(3, 3)
+                if np.isfinite(c2w).all() and np.isfinite(intr).all():
+                    return Camera(c2w, intr)
+            elif isinstance(spec, dict) and ("yaw" in spec or "pitch" in spec):
+                return Camera.orbit(_number(spec, "yaw", 0.0), _number(spec, "pitch", 0.0))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise NFEError(f"{usage} ({exc})") from exc
+        raise NFEError(f"{usage}; got {json.dumps(spec)[:200]}")
 
     # -- ops ----------------------------------------------------------------------------------------
     def op_ping(self, job, p):
@@ -88,87 +106,108 @@ class Worker:
         return {"model_id": e.model_id, "image_resolution": e.cfg.image_resolution, "labels": e.generator.disentangled}
 
     def op_generate(self, job, p):
-        e = self._engine()
-        face = e.generate(seed=int(p.get("seed", 0)), truncation=float(p.get("truncation", 0.7)))
-        face.save(p["out"])
-        result = {"face": p["out"], "seed": face.seed, "model_id": e.model_id}
-        if p.get("thumbnail"):
-            from .image_io import write_png
+        from .image_io import atomic_group, check_output, write_png
 
-            size = int(p.get("thumbnail_size", 128))
-            write_png(p["thumbnail"], e.render(face, Camera.frontal(), size, ("rgb",), jitter=False)["rgb"])
-            result["thumbnail"] = p["thumbnail"]
+        check_output(p["out"], (".nfe",), "face")
+        if p.get("thumbnail"):
+            check_output(p["thumbnail"], (".png",), "thumbnail")
+        e = self._engine()
+        face = e.generate(seed=_number(p, "seed", 0, int), truncation=_number(p, "truncation", 0.7))
+        result = {"face": p["out"], "seed": face.seed, "model_id": e.model_id}
+        with atomic_group() as claim:  # the face and its thumbnail: both or neither
+            if p.get("thumbnail"):
+                size = _number(p, "thumbnail_size", 128, int)
+                write_png(claim(p["thumbnail"]), e.render(face, Camera.frontal(), size, ("rgb",), jitter=False)["rgb"])
+                result["thumbnail"] = p["thumbnail"]
+            face.save(p["out"], claim)
         return result
 
     def op_render(self, job, p):
-        from .image_io import colourise_labels, write_exr, write_png
+        from .image_io import atomic_group, colourise_labels, write_exr, write_png
 
         e = self._engine()
         face = self._face(p["face"])
         appearance = self._face(p["appearance"]) if p.get("appearance") else None
-        outputs = tuple(p.get("outputs", ["rgb"]))
-        out = e.render(face, self._camera(p["camera"]), p.get("size"), outputs, appearance=appearance, jitter=False)
+        outputs = p.get("outputs", ["rgb"])
+        outputs = (outputs,) if isinstance(outputs, str) else tuple(outputs) if isinstance(outputs, list) else None
+        if outputs is None or not all(isinstance(o, str) for o in outputs):
+            raise NFEError(f"render: outputs is a list of names, e.g. [\"rgb\", \"labels\"]; got {json.dumps(p.get('outputs'))[:200]}")
+        size = _number(p, "size", None, int)
+        out = e.render(face, self._camera(p["camera"]), size, outputs, appearance=appearance, jitter=False)
         folder = Path(p["out_dir"])
+        if folder.exists() and not folder.is_dir():
+            raise NFEError(f"render: out_dir {folder} is a file; name a folder")
         folder.mkdir(parents=True, exist_ok=True)
         written = {}
-        for name in outputs:
-            if name in ("rgb", "rgb_raw", "opacity"):
-                path = folder / f"{name}.png"
-                write_png(path, out[name])
-            elif name == "labels":
-                path = folder / "labels.png"
-                write_png(path, colourise_labels(out["labels"]))
-            elif name == "depth":
-                path = folder / "depth.exr"
-                write_exr(path, out["depth"])
-            else:
-                continue
-            written[name] = str(path)
+        with atomic_group() as claim:  # every image or none
+            for name in outputs:
+                if name in ("rgb", "rgb_raw", "opacity"):
+                    path = folder / f"{name}.png"
+                    write_png(claim(path), out[name])
+                elif name == "labels":
+                    path = folder / "labels.png"
+                    write_png(claim(path), colourise_labels(out["labels"]))
+                elif name == "depth":
+                    path = folder / "depth.exr"
+                    write_exr(claim(path), out["depth"])
+                else:
+                    continue
+                written[name] = str(path)
         return {"outputs": written}
 
     def op_edit(self, job, p):
-        from .image_io import read_label_mask, read_roi_mask
+        from .image_io import check_output, read_label_mask, read_roi_mask
 
+        check_output(p["out"], (".nfe",), "edited face")
         e = self._engine()
         face = self._face(p["face"])
         target = read_label_mask(p["mask"])
         roi = read_roi_mask(p["roi"]) if p.get("roi") else None
-        steps = int(p.get("steps", 100))
-        edited = e.edit(face, self._camera(p["camera"]), target, roi, steps=steps,
+        steps = _number(p, "steps", 100, int)
+        edited = e.edit(face, self._camera(p["camera"]), target, roi, steps=steps, seed=_number(p, "seed", 0, int),
                         progress=lambda s, n, losses: self.progress(job, s / n, f"edit step {s}/{n}"),
                         cancel=lambda: job in self.cancelled)
         edited.save(p["out"])
         return {"face": p["out"], "edit": edited.history[-1]}
 
     def op_style(self, job, p):
+        from .image_io import check_output
+
+        check_output(p["out"], (".nfe",), "result")
         e = self._engine()
-        styled = e.style(self._face(p["face"]), self._face(p["appearance"]), float(p.get("mix", 1.0)))
+        styled = e.style(self._face(p["face"]), self._face(p["appearance"]), _number(p, "mix", 1.0))
         styled.save(p["out"])
         return {"face": p["out"]}
 
     def op_invert(self, job, p):
-        from .image_io import read_image, write_png
+        from .image_io import atomic_group, check_output, read_image, write_png
 
+        check_output(p["out"], (".nfe",), "face")
+        if p.get("aligned"):
+            check_output(p["aligned"], (".png",), "aligned crop")
         e = self._engine()
         photo = read_image(p["photo"])
-        steps = {k: int(p[k]) for k in ("w_steps", "wplus_steps", "tune_steps") if k in p}
-        face, info = e.invert(photo, p.get("yaw"), p.get("pitch"), **steps, framed=bool(p.get("framed", False)),
+        steps = {k: _number(p, k, None, int) for k in ("w_steps", "wplus_steps", "tune_steps") if k in p}
+        face, info = e.invert(photo, _number(p, "yaw", None), _number(p, "pitch", None), **steps, framed=bool(p.get("framed", False)),
                               progress=lambda s, n, stage, losses: self.progress(job, s / n, f"invert: {stage} {s}/{n}"),
                               cancel=lambda: job in self.cancelled)
-        face.save(p["out"])
         result = {"face": p["out"], "yaw": info["yaw"], "pitch": info["pitch"]}
-        if p.get("aligned"):
-            write_png(p["aligned"], info["aligned"])
-            result["aligned"] = p["aligned"]
+        with atomic_group() as claim:  # the face, its tuning and the crop: all or none
+            face.save(p["out"], claim)
+            if p.get("aligned"):
+                write_png(claim(p["aligned"]), info["aligned"])
+                result["aligned"] = p["aligned"]
         return result
 
     def op_mesh(self, job, p):
-        from .mesh.export import export
+        from .image_io import check_output
+        from .mesh.export import FORMATS, export
 
+        check_output(p["out"], FORMATS, "mesh")
         e = self._engine()
         face = self._face(p["face"])
         stages = ["density grid", "surface", "uv unwrap", "bake"]
-        mesh = e.mesh(face, int(p.get("resolution", 256)), int(p.get("texture_size", 2048)),
+        mesh = e.mesh(face, _number(p, "resolution", 256, int), _number(p, "texture_size", 2048, int),
                       progress=lambda stage: self.progress(job, stages.index(stage) / len(stages), f"mesh: {stage}"))
         self.progress(job, 0.95, "mesh: writing")
         return {"outputs": export(mesh, p["out"]), "stats": mesh.stats}
@@ -176,10 +215,11 @@ class Worker:
     # -- loop ---------------------------------------------------------------------------------------
     def handle(self, request: dict) -> bool:
         """Run one request; returns False on shutdown."""
-        job = str(request.get("id", ""))
+        rid = request.get("id")
+        job = "" if rid is None else str(rid)
         op = request.get("op")
         if op == "shutdown":
-            self.emit({"id": job, "event": "result", "result": {"shutdown": True}})
+            self.emit({"id": rid if rid is None else job, "event": "result", "result": {"shutdown": True}})
             return False
         fn = getattr(self, f"op_{op}", None) if isinstance(op, str) else None
         if fn is None:
@@ -212,24 +252,31 @@ def serve(model: str = "default", device: str = "cpu", stdin=sys.stdin, stdout=s
     requests: queue.Queue = queue.Queue()
 
     def read():
-        for line in stdin:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                request = json.loads(line)
-                if not isinstance(request, dict):
-                    raise ValueError("not an object")
-            except ValueError as exc:
-                worker.emit({"id": None, "event": "error", "message": f"a request is one JSON object per line ({exc})"})
-                continue
-            if request.get("op") == "cancel":
-                target = str((request.get("params") or {}).get("job", ""))
-                worker.cancelled.add(target)
-                worker.emit({"id": request.get("id"), "event": "result", "result": {"cancelling": target}})
-                continue
-            requests.put(request)
-        requests.put({"op": "shutdown", "id": None})
+        try:
+            for line in stdin:
+                line = line.strip()
+                if not line:
+                    continue
+                request = None
+                try:
+                    request = json.loads(line)
+                    if not isinstance(request, dict):
+                        raise ValueError("not an object")
+                    if not isinstance(request.get("params", {}), (dict, type(None))):
+                        raise ValueError(f"params must be an object, got {json.dumps(request['params'])[:100]}")
+                except ValueError as exc:
+                    rid = request.get("id") if isinstance(request, dict) else None
+                    worker.emit({"id": rid, "event": "error", "message": f"a request is one JSON object per line, "
+                                 f'{{"id", "op", "params": {{...}}}} ({exc})'})
+                    continue
+                if request.get("op") == "cancel":
+                    target = str((request.get("params") or {}).get("job", ""))
+                    worker.cancelled.add(target)
+                    worker.emit({"id": request.get("id"), "event": "result", "result": {"cancelling": target}})
+                    continue
+                requests.put(request)
+        finally:  # end of input, or a reader that failed: the loop ends either way, it never waits forever
+            requests.put({"op": "shutdown", "id": None})
 
     threading.Thread(target=read, daemon=True).start()
     while worker.handle(requests.get()):

@@ -33,4 +33,7 @@ OMP_NUM_THREADS=1 $nfe train base --preset tiny --steps 3000 --lr 1e-3 --batch 4
 base="$out/train_base4/base.safetensors"
 # stage 2, run 3: from run 2's weights on the new base (stopped at its --max-minutes, 1182 steps)
 OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --init "$out/train_nfe3/nfe.safetensors" --steps 1200 --max-minutes 70 --out "$out/train_nfe4"
-scripts/ship_default_model.sh "$base" "$out/train_nfe4/nfe.safetensors"
+# stage 2, run 4: a fresh schedule from run 3's weights, taught by the retrained Theta (the shipped run: 1200 steps in two
+# sittings, 55 + 30 min; the second was the same command again, which resumes from the checkpoint)
+OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --init "$out/train_nfe4/nfe.safetensors" --steps 1200 --out "$out/train_nfe5"
+scripts/ship_default_model.sh "$base" "$out/train_nfe5/nfe.safetensors"

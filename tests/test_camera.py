@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from nfe_engine.camera import Camera, PoseDistribution, eg3d_lookat_pose, focal_from_fov, fov_from_focal
+from nfe_engine.errors import NFEError
 
 
 def test_frontal_camera_sits_at_radius_looking_at_pivot():
@@ -32,7 +33,7 @@ def test_label_round_trip_and_layout():
     np.testing.assert_array_equal(label[:16].reshape(4, 4), cam.cam2world)
     back = Camera.from_label(label)
     np.testing.assert_array_equal(back.cam2world, cam.cam2world)
-    with pytest.raises(ValueError, match="25 values"):
+    with pytest.raises(NFEError, match="25 values"):
         Camera.from_label(np.zeros(24))
 
 

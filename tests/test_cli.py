@@ -38,7 +38,7 @@ def test_errors_are_one_line_with_exit_code_2(tmp_path):
         (["render", str(tmp_path / "missing.nfe"), "--model", "init:tiny", "--out", str(tmp_path / "x.png")], "does not exist"),
         (["generate", "--model", "init:tiny", "--out", str(tmp_path / "nofolder" / "f.nfe")], "does not exist"),
         (["generate", "--model", "init:nope", "--out", str(tmp_path / "f.nfe")], "accepted: ffhq512"),
-        (["generate", "--seed", "abc", "--out", "f.nfe"], "invalid int value"),
+        (["generate", "--seed", "abc", "--out", "f.nfe"], "expected a seed"),
         (["render", "f.nfe", "--out", "x.jpg", "--model", "init:tiny"], "expected a .png"),
     ):
         proc = run(*args)
@@ -46,6 +46,34 @@ def test_errors_are_one_line_with_exit_code_2(tmp_path):
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and needle in lines[0], proc.stderr
         assert "Traceback" not in proc.stderr
+
+
+def test_bad_values_and_outputs_are_refused_before_any_work(tmp_path, capsys):
+    face, mask = tmp_path / "f.nfe", tmp_path / "m.png"
+    assert main(["generate", "--model", "init:tiny", "--out", str(face)]) == 0
+    (tmp_path / "folder.nfe").mkdir()
+    capsys.readouterr()
+    tiny = ["--model", "init:tiny"]
+    for args, needle in (
+        (["render", str(face), "--pitch", "90", "--out", str(tmp_path / "r.png")], "strictly between -90 and 90"),
+        (["render", str(face), "--fov", "0", "--out", str(tmp_path / "r.png")], "field of view"),
+        (["render", str(face), "--size", "0", "--out", str(tmp_path / "r.png")], "between 8 and 4096"),
+        (["render", str(face), "--out", str(tmp_path / "r.png"), "--labels", str(tmp_path / "none" / "l.png")], "does not exist"),
+        (["generate", "--truncation", "nan", "--out", str(tmp_path / "g.nfe")], "truncation"),
+        (["generate", "--seed", "-1", "--out", str(tmp_path / "g.nfe")], "expected a seed"),
+        (["generate", "--out", str(tmp_path / "g.png")], "expected a .nfe"),
+        (["generate", "--out", str(tmp_path / "folder.nfe")], "it is a folder"),
+        (["edit", str(face), "--mask", str(mask), "--steps", "0", "--out", str(tmp_path / "e.nfe")], "at least 1"),
+        (["edit", str(face), "--mask", str(mask), "--out", str(tmp_path / "none" / "e.nfe")], "does not exist"),
+        (["invert", str(mask), "--w-steps", "-1", "--out", str(tmp_path / "i.nfe")], "at least 1"),
+        (["mesh", str(face), "--uv-faces", "5", "--out", str(tmp_path / "m.glb")], "at least 500"),
+        (["mesh", str(face), "--scale", "0", "--out", str(tmp_path / "m.glb")], "positive number"),
+        (["synth", "--out", str(face)], "is a file"),
+    ):
+        assert main([*args, *tiny] if args[0] != "synth" else args) == 2, args
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], (args, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.nfe", "folder.nfe"]  # nothing written by any of them
 
 
 def test_render_refuses_a_face_from_another_model(tmp_path, capsys):

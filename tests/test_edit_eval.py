@@ -49,3 +49,13 @@ def test_iou_of_two_empty_masks_is_undefined_and_left_out_of_means():
     empty, one = np.zeros((2, 2), bool), np.eye(2, dtype=bool)
     assert _iou(empty, empty) is None and _iou(one, one) == 1.0 and _iou(one, empty) == 0.0
     assert _mean([None, 0.5, 1.0]) == 0.75 and _mean([None, None]) is None
+
+
+def test_a_grown_nose_is_painted_whole_not_as_the_ring_it_grew_by():
+    from nfe_engine.edit_eval import _painted
+
+    L = label_index
+    before = np.array([[L("skin"), L("nose"), L("nose"), L("skin")]])
+    after = np.array([[L("nose"), L("nose"), L("nose"), L("skin")]])
+    assert _painted(before, after, "bigger_nose").tolist() == [[True, True, True, False]]
+    assert _painted(before, after, "raise_brows").tolist() == [[False, False, False, False]]

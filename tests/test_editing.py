@@ -63,6 +63,12 @@ def test_edit_cancel_and_bad_masks(tiny_engine):
         tiny_engine.edit(face, CAM, np.full((64, 64), 20, np.uint8), steps=1, size=64)
     with pytest.raises(NFEError, match="single-channel"):
         resize_labels(np.zeros((4, 4, 3), np.uint8), 8)
+    with pytest.raises(NFEError, match="must be square"):
+        tiny_engine.edit(face, CAM, target[:, :48], steps=1, size=64)
+    with pytest.raises(NFEError, match="region of interest is empty"):
+        tiny_engine.edit(face, CAM, target, np.zeros((64, 64), bool), steps=1, size=64)
+    with pytest.raises(NFEError, match="at least 1"):
+        tiny_engine.edit(face, CAM, target, steps=0, size=64)
 
 
 def test_resize_labels_is_nearest():

@@ -89,7 +89,7 @@ def test_failed_save_keeps_the_previous_file(tmp_path, tiny_engine, monkeypatch)
         raise OSError("disk full")
 
     monkeypatch.setattr(face_module, "save_file", broken)
-    with pytest.raises(OSError):
+    with pytest.raises(NFEError, match="cannot write .*disk full"):
         tiny_engine.generate(seed=10).save(path)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["f.nfe"]
@@ -116,6 +116,36 @@ def test_bad_requests_give_actionable_errors(tmp_path, tiny_engine):
     (tmp_path / "bad.nfe").write_text("hello")
     with pytest.raises(NFEError, match="not a face file"):
         Face.load(tmp_path / "bad.nfe")
+
+
+def test_damaged_face_files_are_refused_with_what_is_wrong(tmp_path, tiny_engine):
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    path = tmp_path / "f.nfe"
+    tiny_engine.generate(seed=2).save(path)
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+    tensors = load_file(str(path))
+
+    def damaged(name, meta_changes=None, **tensor_changes):
+        out = tmp_path / name
+        save_file({k: v.contiguous() for k, v in {**tensors, **tensor_changes}.items()}, str(out), metadata={**meta, **(meta_changes or {})})
+        return out
+
+    cases = [
+        (damaged("history.nfe", {"history": "[{"}), "not valid JSON"),
+        (damaged("escape.nfe", {"tuning": "../../etc/hostname"}), "file name beside it"),
+        (damaged("batch.nfe", ws=tensors["ws"].repeat(2, 1, 1)), "damaged: ws"),
+        (damaged("nan.nfe", appearance_std=tensors["appearance_std"] * float("nan")), "NaN"),
+    ]
+    for bad, needle in cases:
+        with pytest.raises(NFEError, match=needle):
+            Face.load(bad)
+    narrow = Face.load(damaged("narrow.nfe", appearance_mean=tensors["appearance_mean"][..., :16],
+                               appearance_std=tensors["appearance_std"][..., :16]))
+    with pytest.raises(NFEError, match="16 channels per plane"):
+        tiny_engine.check_face(narrow)
 
 
 def test_untrained_weights_are_seeded_and_leave_the_global_rng_alone():

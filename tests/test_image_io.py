@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 
@@ -47,3 +49,29 @@ def test_label_masks_round_trip_snap_and_refuse_unknown_colours(tmp_path):
     (tmp_path / "x.png").write_text("not an image")
     with pytest.raises(NFEError, match="cannot read image"):
         read_image(tmp_path / "x.png")
+
+
+def test_outputs_written_together_land_all_or_none_with_the_usual_permissions(tmp_path):
+    from nfe_engine.image_io import atomic_group, check_output
+
+    pixels = np.full((4, 4, 3), 0.5, np.float32)
+    with pytest.raises(RuntimeError):
+        with atomic_group() as claim:
+            write_png(claim(tmp_path / "a.png"), pixels)
+            claim(tmp_path / "b.json").write_text("{}")
+            raise RuntimeError("the job failed after writing both")
+    assert list(tmp_path.iterdir()) == []
+    old = os.umask(0o022)
+    try:
+        with atomic_group() as claim:
+            write_png(claim(tmp_path / "a.png"), pixels)
+            claim(tmp_path / "b.json").write_text("{}")
+    finally:
+        os.umask(old)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.json"]
+    assert {oct(p.stat().st_mode & 0o777) for p in tmp_path.iterdir()} == {"0o644"}
+    (tmp_path / "dir.png").mkdir()
+    for path, needle in ((tmp_path / "dir.png", "it is a folder"), (tmp_path / "a.png" / "x.png", "is not a folder"),
+                         (tmp_path / "none" / "x.png", "does not exist"), (tmp_path / "x.jpg", "expected a .png")):
+        with pytest.raises(NFEError, match=needle):
+            check_output(path, (".png",))

@@ -88,3 +88,27 @@ def test_errors_keep_the_worker_serving(client, tmp_path):
     assert "colour" in message or "palette" in message
     client.send("p", "ping")
     assert client.until_done("p")[-1]["result"]["protocol"] == 1
+
+
+def test_malformed_requests_are_answered_and_end_of_input_ends_the_worker(tmp_path):
+    lines = [
+        {"id": "1", "op": "cancel", "params": [1]},
+        {"id": "2", "op": "render", "params": "x"},
+        {"id": "3", "op": "generate", "params": {"seed": "one", "out": str(tmp_path / "a.nfe")}},
+        {"id": "4", "op": "generate", "params": {"seed": 1, "out": str(tmp_path / "b.nfe"), "thumbnail": str(tmp_path / "no" / "t.png")}},
+        {"id": "5", "op": "ping"},
+    ]
+    proc = subprocess.run([sys.executable, "-m", "nfe_engine", "worker", "--model", "init:tiny"],
+                          input="".join(json.dumps(r) + "\n" for r in lines) + "not json\n", capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    events = [json.loads(line) for line in proc.stdout.splitlines()]
+    by_id = {e["id"]: e for e in events}
+    assert by_id["1"]["event"] == "error" and "params must be an object" in by_id["1"]["message"]
+    assert by_id["2"]["event"] == "error" and "params must be an object" in by_id["2"]["message"]
+    assert by_id["3"]["event"] == "error" and "seed must be a whole number" in by_id["3"]["message"]
+    assert by_id["4"]["event"] == "error" and "does not exist" in by_id["4"]["message"]
+    assert by_id["5"]["result"]["protocol"] == 1
+    unnamed = [e for e in events if e["id"] is None and e["event"] == "error"]  # the reader answers these as they arrive
+    assert len(unnamed) == 1 and "one JSON object per line" in unnamed[0]["message"]
+    assert events[-1] == {"id": None, "event": "result", "result": {"shutdown": True}}  # end of input: a clean exit
+    assert list(tmp_path.iterdir()) == []  # no face without its thumbnail

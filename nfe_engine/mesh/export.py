@@ -1,6 +1,6 @@
 """Writing a HeadMesh: GLB with the texture embedded, OBJ + MTL + PNG, PLY with vertex colours.
 
-Every file is written atomically. Textures are PNGs written by OpenImageIO (`image_io`); the GLB
+Every file is written atomically, and a mesh's files together: all or none. Textures are PNGs written by OpenImageIO (`image_io`); the GLB
 embeds the same PNG bytes. Per-vertex labels travel as a custom vertex attribute `_LABEL` (GLB),
 a `label` property (PLY), a `<name>_labels.png` label texture and `<name>_vertex_labels.npz`
 (vertex positions and labels, for importers that reorder vertices) beside OBJ/GLB files.
@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ..errors import NFEError
-from ..image_io import atomic_path, colourise_labels, write_png
+from ..image_io import atomic_group, check_output, colourise_labels, write_png
 from .extract import HeadMesh
 
 FORMATS = (".glb", ".obj", ".ply")
@@ -45,38 +44,35 @@ def _textured(mesh: HeadMesh, image_bytes: bytes | None) -> trimesh.Trimesh:
 
 
 def export(mesh: HeadMesh, path: str | os.PathLike) -> list[str]:
-    """Write `path` (.glb, .obj or .ply) and its companions; returns every path written."""
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in FORMATS:
-        raise NFEError(f"{path}: mesh files are {', '.join(FORMATS)}")
-    if not path.parent.exists():
-        raise NFEError(f"cannot write {path}: folder {path.parent} does not exist")
-    written = []
+    """Write `path` (.glb, .obj or .ply) and its companions, all or none; returns every path written."""
+    path = check_output(path, FORMATS, "mesh")
+    with atomic_group() as claim:
+        return _export(mesh, path, path.suffix.lower(), claim)
+
+
+def _export(mesh: HeadMesh, path: Path, suffix: str, claim) -> list[str]:
     if suffix == ".ply":
         tm = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_normals=mesh.normals, process=False)
         tm.visual.vertex_colors = np.concatenate([np.round(mesh.vertex_colours * 255), np.full((len(mesh.vertices), 1), 255)], 1).astype(np.uint8)
         tm.vertex_attributes["label"] = mesh.vertex_labels.astype(np.uint8)
-        with atomic_path(path) as tmp:
-            tmp.write_bytes(tm.export(file_type="ply", include_attributes=True))
+        claim(path).write_bytes(tm.export(file_type="ply", include_attributes=True))
         return [str(path)]
+    written = []
     texture_bytes = _png_bytes(mesh.texture) if mesh.texture is not None else None
     sidecar = path.with_name(path.stem + "_vertex_labels.npz")  # positions + labels: importers may reorder vertices
-    with atomic_path(sidecar) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, vertices=mesh.vertices.astype(np.float32), labels=mesh.vertex_labels.astype(np.uint8))
+    with open(claim(sidecar), "wb") as f:
+        np.savez(f, vertices=mesh.vertices.astype(np.float32), labels=mesh.vertex_labels.astype(np.uint8))
     written.append(str(sidecar))
     if mesh.label_texture is not None:
         label_path = path.with_name(path.stem + "_labels.png")
-        write_png(label_path, colourise_labels(mesh.label_texture))
+        write_png(claim(label_path), colourise_labels(mesh.label_texture))
         written.append(str(label_path))
     tm = _textured(mesh, texture_bytes)
     if suffix == ".glb":
         tm.vertex_attributes["_LABEL"] = mesh.vertex_labels.astype(np.float32)
-        with atomic_path(path) as tmp:
-            tmp.write_bytes(tm.export(file_type="glb", include_normals=True))
+        claim(path).write_bytes(tm.export(file_type="glb", include_normals=True))
         return [str(path), *written]
-    # OBJ + MTL + PNG: trimesh names the companions; write them all through atomic paths
+    # OBJ + MTL + PNG: trimesh names the companions
     files = trimesh.exchange.obj.export_obj(tm, include_normals=True, include_texture=True, return_texture=True,
                                             mtl_name=path.stem + ".mtl")
     text, extras = files if isinstance(files, tuple) else (files, {})
@@ -84,9 +80,7 @@ def export(mesh: HeadMesh, path: str | os.PathLike) -> list[str]:
         target = path.with_name(name)
         if target.suffix.lower() == ".png" and texture_bytes is not None:
             data = texture_bytes  # the texture as OpenImageIO wrote it
-        with atomic_path(target) as tmp:
-            tmp.write_bytes(data)
+        claim(target).write_bytes(data)
         written.append(str(target))
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
+    claim(path).write_text(text)
     return [str(path), *written]

@@ -10,6 +10,7 @@ the face toward +z, as glTF), `scale` multiplies them.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -19,6 +20,8 @@ import trimesh
 
 from ..errors import NFEError
 from . import bake, grid, surface, uv
+
+MIN_FACES = 500  # the smallest decimation budget accepted: fewer faces no longer make a head
 
 
 @dataclass
@@ -128,6 +131,11 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         raise NFEError(f"mesh resolution must be between 32 and 1024, got {cfg.resolution}")
     if cfg.texture_size and not 64 <= cfg.texture_size <= 8192:
         raise NFEError(f"texture size must be between 64 and 8192, got {cfg.texture_size}")
+    for name, budget in (("max_faces", cfg.max_faces), ("uv_faces", cfg.uv_faces)):
+        if budget is not None and budget < MIN_FACES:
+            raise NFEError(f"{name} must be at least {MIN_FACES} (a head needs that many faces), got {budget}")
+    if not (math.isfinite(cfg.scale) and cfg.scale > 0):
+        raise NFEError(f"scale must be a positive number, got {cfg.scale}")
     report = progress or (lambda stage: None)
     t0 = time.perf_counter()
     normalised, _ = engine._synthesise(face.ws, g)

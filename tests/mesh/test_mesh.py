@@ -134,7 +134,7 @@ def test_export_glb_obj_ply(tmp_path):
     export(m, tmp_path / "head.ply")
     ply = (tmp_path / "head.ply").read_bytes()
     assert b"property uchar label" in ply.split(b"end_header")[0]
-    with pytest.raises(NFEError, match="mesh files"):
+    with pytest.raises(NFEError, match="expected a .glb or .obj or .ply"):
         export(m, tmp_path / "head.stl")
 
 
