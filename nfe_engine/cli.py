@@ -308,6 +308,9 @@ def _cmd_render(args) -> dict:
     for path, suffix in ((args.out, ".png"), (args.raw, ".png"), (args.labels, ".png"), (args.depth, ".exr")):
         if path:
             check_output(path, (suffix,))
+    named = [Path(p).absolute() for p in (args.out, args.raw, args.labels) if p]
+    if len(set(named)) < len(named):
+        raise NFEError("--out, --raw and --labels name the same file; give each image its own")
     engine = Engine.load(args.model, args.device)
     face, appearance = _load_faces(engine, args.face, args.appearance)
     camera = _camera(args)

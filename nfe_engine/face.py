@@ -68,11 +68,12 @@ class Face:
             "truncation": json.dumps(self.truncation),
             "history": json.dumps(self.history),
         }
+        face_tmp = claim(path)  # claimed first, renamed last: the face never refers to a tuning not yet in place
         if self.tuning:
             sidecar = path.with_name(path.name + ".tuning.safetensors")
             save_file({k: v.detach().cpu().contiguous() for k, v in self.tuning.items()}, str(claim(sidecar)), metadata={"format": "nfe-tuning"})
             meta["tuning"] = sidecar.name
-        save_file(tensors, str(claim(path)), metadata=meta)
+        save_file(tensors, str(face_tmp), metadata=meta)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Face":

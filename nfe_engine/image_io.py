@@ -36,12 +36,29 @@ def check_output(path: str | os.PathLike, suffixes: tuple[str, ...] | None = Non
     return path
 
 
+_CLAIMED: dict[str, Path] = {}  # temporary path -> the output it becomes, for errors that name the output
+
+
 @contextlib.contextmanager
 def atomic_group() -> Iterator:
     """For outputs that belong together: `tmp = claim(path)` gives a temporary path (see `atomic_path`) for
-    each; all are renamed into place when the block succeeds, none when it fails."""
+    each; when the block fails none is written. When it succeeds all are renamed into place, the first
+    claimed last (claim the file that refers to the others first)."""
+    claimed: dict[Path, Path] = {}
     with contextlib.ExitStack() as stack:
-        yield lambda path: stack.enter_context(atomic_path(path))
+        def claim(path) -> Path:
+            key = Path(path).absolute()
+            if key in claimed:
+                raise NFEError(f"{path} is named for two outputs; give each its own file")
+            tmp = claimed[key] = stack.enter_context(atomic_path(path))
+            _CLAIMED[str(tmp)] = Path(path)
+            return tmp
+
+        try:
+            yield claim
+        finally:
+            for tmp in claimed.values():
+                _CLAIMED.pop(str(tmp), None)
 
 
 @contextlib.contextmanager
@@ -52,10 +69,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     is any OSError while the block writes (a full disk): the temporary file goes, `path` stays as it was.
     """
     path = check_output(path)
+    shown = _CLAIMED.get(str(path), path)  # a writer given a claimed temporary path names the output
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     except OSError as exc:
-        raise NFEError(f"cannot write {path}: {exc.strerror or exc}") from exc
+        raise NFEError(f"cannot write {shown}: {exc.strerror or exc}") from exc
     os.close(fd)
     try:
         yield Path(tmp)
@@ -66,7 +84,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except OSError as exc:
-        raise NFEError(f"cannot write {path}: {exc.strerror or exc}") from exc
+        raise NFEError(f"cannot write {shown}: {exc.strerror or exc}") from exc
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -82,14 +100,15 @@ def _write(path: Path, pixels: np.ndarray, type_desc: str) -> None:
     spec = oiio.ImageSpec(w, h, c, type_desc)
     if c == 4:
         spec.attribute("oiio:UnassociatedAlpha", 1)
+    shown = _CLAIMED.get(str(path), path)
     with atomic_path(path) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
         if out is None or not out.open(str(tmp), spec):
-            raise NFEError(f"cannot write image {path}: {oiio.geterror()}")
+            raise NFEError(f"cannot write image {shown}: {oiio.geterror()}")
         ok = out.write_image(pixels)
         out.close()
         if not ok:
-            raise NFEError(f"cannot write image {path}: {oiio.geterror()}")
+            raise NFEError(f"cannot write image {shown}: {oiio.geterror()}")
 
 
 def write_png(path: str | os.PathLike, image: np.ndarray, bits: int = 8) -> None:

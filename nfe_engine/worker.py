@@ -19,6 +19,7 @@ A camera is {"yaw", "pitch"} in degrees or {"cam2world": 16 floats (OpenCV, row-
 from __future__ import annotations
 
 import json
+import math
 import queue
 import sys
 import threading
@@ -39,7 +40,7 @@ def _number(params: dict, key: str, default, kind=float):
     value = params.get(key)
     if value is None:
         return default
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (isinstance(value, int) or math.isfinite(value))
     if ok and kind is int:
         ok = float(value).is_integer()
     if not ok:
@@ -133,10 +134,10 @@ class Worker:
         if outputs is None or not all(isinstance(o, str) for o in outputs):
             raise NFEError(f"render: outputs is a list of names, e.g. [\"rgb\", \"labels\"]; got {json.dumps(p.get('outputs'))[:200]}")
         size = _number(p, "size", None, int)
-        out = e.render(face, self._camera(p["camera"]), size, outputs, appearance=appearance, jitter=False)
         folder = Path(p["out_dir"])
         if folder.exists() and not folder.is_dir():
             raise NFEError(f"render: out_dir {folder} is a file; name a folder")
+        out = e.render(face, self._camera(p["camera"]), size, outputs, appearance=appearance, jitter=False)
         folder.mkdir(parents=True, exist_ok=True)
         written = {}
         with atomic_group() as claim:  # every image or none
@@ -187,7 +188,7 @@ class Worker:
             check_output(p["aligned"], (".png",), "aligned crop")
         e = self._engine()
         photo = read_image(p["photo"])
-        steps = {k: _number(p, k, None, int) for k in ("w_steps", "wplus_steps", "tune_steps") if k in p}
+        steps = {k: _number(p, k, None, int) for k in ("w_steps", "wplus_steps", "tune_steps") if p.get(k) is not None}
         face, info = e.invert(photo, _number(p, "yaw", None), _number(p, "pitch", None), **steps, framed=bool(p.get("framed", False)),
                               progress=lambda s, n, stage, losses: self.progress(job, s / n, f"invert: {stage} {s}/{n}"),
                               cancel=lambda: job in self.cancelled)
@@ -264,7 +265,7 @@ def serve(model: str = "default", device: str = "cpu", stdin=sys.stdin, stdout=s
                         raise ValueError("not an object")
                     if not isinstance(request.get("params", {}), (dict, type(None))):
                         raise ValueError(f"params must be an object, got {json.dumps(request['params'])[:100]}")
-                except ValueError as exc:
+                except (ValueError, RecursionError) as exc:  # RecursionError: JSON nested too deep
                     rid = request.get("id") if isinstance(request, dict) else None
                     worker.emit({"id": rid, "event": "error", "message": f"a request is one JSON object per line, "
                                  f'{{"id", "op", "params": {{...}}}} ({exc})'})

@@ -70,6 +70,14 @@ def test_outputs_written_together_land_all_or_none_with_the_usual_permissions(tm
         os.umask(old)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.json"]
     assert {oct(p.stat().st_mode & 0o777) for p in tmp_path.iterdir()} == {"0o644"}
+    with pytest.raises(NFEError, match="named for two outputs"):
+        with atomic_group() as claim:
+            claim(tmp_path / "c.png")
+            claim(tmp_path / "c.png")
+    with pytest.raises(NFEError, match=r"cannot write image .*/d\.png"):  # the output's name, not its temporary's
+        with atomic_group() as claim:
+            write_png(claim(tmp_path / "d.png"), np.zeros((0, 0, 3), np.uint8))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.json"]
     (tmp_path / "dir.png").mkdir()
     for path, needle in ((tmp_path / "dir.png", "it is a folder"), (tmp_path / "a.png" / "x.png", "is not a folder"),
                          (tmp_path / "none" / "x.png", "does not exist"), (tmp_path / "x.jpg", "expected a .png")):

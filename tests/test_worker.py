@@ -96,10 +96,11 @@ def test_malformed_requests_are_answered_and_end_of_input_ends_the_worker(tmp_pa
         {"id": "2", "op": "render", "params": "x"},
         {"id": "3", "op": "generate", "params": {"seed": "one", "out": str(tmp_path / "a.nfe")}},
         {"id": "4", "op": "generate", "params": {"seed": 1, "out": str(tmp_path / "b.nfe"), "thumbnail": str(tmp_path / "no" / "t.png")}},
-        {"id": "5", "op": "ping"},
+        {"id": "5", "op": "generate", "params": {"seed": 2**70, "out": str(tmp_path / "c.nfe")}},
+        {"id": "6", "op": "ping"},
     ]
     proc = subprocess.run([sys.executable, "-m", "nfe_engine", "worker", "--model", "init:tiny"],
-                          input="".join(json.dumps(r) + "\n" for r in lines) + "not json\n", capture_output=True, text=True, timeout=120)
+                          input="".join(json.dumps(r) + "\n" for r in lines) + "not json\n" + "[" * 100000 + "\n", capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     events = [json.loads(line) for line in proc.stdout.splitlines()]
     by_id = {e["id"]: e for e in events}
@@ -107,8 +108,9 @@ def test_malformed_requests_are_answered_and_end_of_input_ends_the_worker(tmp_pa
     assert by_id["2"]["event"] == "error" and "params must be an object" in by_id["2"]["message"]
     assert by_id["3"]["event"] == "error" and "seed must be a whole number" in by_id["3"]["message"]
     assert by_id["4"]["event"] == "error" and "does not exist" in by_id["4"]["message"]
-    assert by_id["5"]["result"]["protocol"] == 1
+    assert by_id["5"]["event"] == "error" and "seed must be in 0 .. 2**32-1" in by_id["5"]["message"]
+    assert by_id["6"]["result"]["protocol"] == 1
     unnamed = [e for e in events if e["id"] is None and e["event"] == "error"]  # the reader answers these as they arrive
-    assert len(unnamed) == 1 and "one JSON object per line" in unnamed[0]["message"]
+    assert len(unnamed) == 2 and all("one JSON object per line" in e["message"] for e in unnamed)
     assert events[-1] == {"id": None, "event": "result", "result": {"shutdown": True}}  # end of input: a clean exit
     assert list(tmp_path.iterdir()) == []  # no face without its thumbnail
