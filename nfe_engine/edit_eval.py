@@ -3,9 +3,9 @@
 Edits. For a held-out head s and an oracle edit (hair longer, glasses, nose, mouth, brows), the world
 renders the head before and after the edit at the edit camera; the pixels whose true label changes to
 or from one of the edit's labels (`PAINTED_LABELS`: the edit's own, and the lips for an opened mouth)
-are painted onto the model's own mask of the face, and for an edit that grows a part (the nose) that
-part of the edited head whole (so the target is the model's mask with the oracle's change, as a user
-paints it; the oracle's edit also moves parts nobody would paint, such as
+are painted onto the model's own mask of the face, and for an edit that grows or moves a part (nose,
+brows) that part whole as the edited head has it (so the target is the model's mask with the oracle's
+change, as a user paints it; the oracle's edit also moves parts nobody would paint, such as
 hair strands and necklaces that hang on the moved mesh), and `Engine.edit` runs with that target. Measured:
 - IoU of the edit's label between the edited face's mask and the target at the edit camera;
 - IoU of that label between the edited face's mask and the oracle's edited head at cameras 30 deg to
@@ -38,9 +38,10 @@ from .synthetic.world import SyntheticWorld
 EDIT_LABELS = {"hair_longer": "hair", "add_glasses": "glasses", "bigger_nose": "nose", "open_mouth": "mouth", "raise_brows": "brow"}
 # edit name -> the labels a user paints for it (an opened mouth also moves the lower lip)
 PAINTED_LABELS = {**{edit: (label,) for edit, label in EDIT_LABELS.items()}, "open_mouth": ("mouth", "lip")}
-# edits that grow a part: the oracle's change is the ring by which the part grew, but on a model mask
-# where that part is faint a user paints the whole grown part
-WHOLE_PART_EDITS = {"bigger_nose": "nose"}
+# edits that grow or move a part: the oracle's change is the ring by which the part grew (or the
+# crescents by which it moved), but a user paints the part whole where it should be and erases it
+# where it should not, wherever the model's mask had it
+WHOLE_PART_EDITS = {"bigger_nose": "nose", "raise_brows": "brow"}
 FIRST_SEED = 900_100  # held out: the model trains on 1,000,000+, `nfe eval` uses 900,000..900,049
 
 
@@ -75,12 +76,17 @@ def _changed(before: np.ndarray, after: np.ndarray, edit: str) -> np.ndarray:
     return (before != after) & (np.isin(before, labels) | np.isin(after, labels))
 
 
-def _painted(before: np.ndarray, after: np.ndarray, edit: str) -> np.ndarray:
-    """(S, S) bool: what a user paints for `edit`: the changed pixels, and the whole of a grown part."""
+def paint_target(model_mask: np.ndarray, before: np.ndarray, after: np.ndarray, edit: str) -> np.ndarray:
+    """(S, S) labels: what a user paints for `edit` on the model's mask, given the world's true labels
+    before and after it: the changed pixels; for an edit that grows or moves a part, that part whole as
+    the edited head has it (painted where it is, erased where only the model's mask has it)."""
     painted = _changed(before, after, edit)
     if edit in WHOLE_PART_EDITS:
-        painted |= after == label_index(WHOLE_PART_EDITS[edit])
-    return painted
+        label = label_index(WHOLE_PART_EDITS[edit])
+        painted |= (after == label) | (model_mask == label)
+    target = model_mask.copy()
+    target[painted] = after[painted]
+    return target
 
 
 def _find_head(world: SyntheticWorld, edit: str, camera: Camera, size: int, start: int, min_pixels: int):
@@ -110,9 +116,8 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
             seed, heads, (true_before, true_after) = _find_head(world, edit, cam, size, seed, min_pixels)
             face = engine.generate(seed=seed, truncation=1.0)
             before = engine.render(face, cam, size, ("rgb", "labels"), jitter=False)
-            changed = _painted(true_before, true_after, edit)  # painted onto the model's mask
-            target = before["labels"].copy()
-            target[changed] = true_after[changed]
+            target = paint_target(before["labels"], true_before, true_after, edit)
+            changed = target != before["labels"]
             if np.array_equal(target, before["labels"]):  # the model's mask shows the change already
                 seed += 1
                 continue

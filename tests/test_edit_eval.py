@@ -34,13 +34,13 @@ def test_inversion_measures_input_and_side_views(tiny_engine):
 
 
 def test_an_opened_mouth_paints_the_mouth_and_the_moved_lip_but_not_the_hair():
-    from nfe_engine.edit_eval import _painted
+    from nfe_engine.edit_eval import _changed
 
     L = label_index
     before = np.array([[L("lip"), L("skin"), L("hair"), L("skin")]])
     after = np.array([[L("mouth"), L("lip"), L("background"), L("skin")]])
-    assert _painted(before, after, "open_mouth").tolist() == [[True, True, False, False]]
-    assert _painted(before, after, "hair_longer").tolist() == [[False, False, True, False]]
+    assert _changed(before, after, "open_mouth").tolist() == [[True, True, False, False]]
+    assert _changed(before, after, "hair_longer").tolist() == [[False, False, True, False]]
 
 
 def test_iou_of_two_empty_masks_is_undefined_and_left_out_of_means():
@@ -51,11 +51,14 @@ def test_iou_of_two_empty_masks_is_undefined_and_left_out_of_means():
     assert _mean([None, 0.5, 1.0]) == 0.75 and _mean([None, None]) is None
 
 
-def test_a_grown_nose_is_painted_whole_not_as_the_ring_it_grew_by():
-    from nfe_engine.edit_eval import _painted
+def test_a_grown_or_moved_part_is_painted_whole_where_the_edited_head_has_it():
+    from nfe_engine.edit_eval import paint_target
 
     L = label_index
-    before = np.array([[L("skin"), L("nose"), L("nose"), L("skin")]])
-    after = np.array([[L("nose"), L("nose"), L("nose"), L("skin")]])
-    assert _painted(before, after, "bigger_nose").tolist() == [[True, True, True, False]]
-    assert _painted(before, after, "raise_brows").tolist() == [[False, False, False, False]]
+    model = np.array([[L("skin"), L("skin"), L("nose"), L("skin"), L("nose")]])  # a faint nose, one pixel astray
+    before = np.array([[L("skin"), L("nose"), L("nose"), L("skin"), L("skin")]])
+    after = np.array([[L("nose"), L("nose"), L("nose"), L("skin"), L("skin")]])  # the nose grew by a ring
+    assert paint_target(model, before, after, "bigger_nose").tolist() == [[L("nose")] * 3 + [L("skin")] * 2]
+    hair = np.array([[L("hair"), L("skin"), L("skin"), L("skin"), L("skin")]])
+    longer = np.array([[L("hair"), L("hair"), L("skin"), L("skin"), L("skin")]])
+    assert paint_target(model, hair, longer, "hair_longer").tolist() == [[L("skin"), L("hair"), L("nose"), L("skin"), L("nose")]]
