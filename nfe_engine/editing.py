@@ -110,6 +110,8 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
     cam2world = torch.from_numpy(camera.cam2world).to(dev)[None]
     intrinsics = torch.from_numpy(camera.intrinsics).to(dev)[None]
     lpips = engine.lpips()
+    with torch.no_grad():
+        reference = lpips.features(image0 * keep)  # the outside of the ROI as it was: fixed, so made once
     gen = torch.Generator(device=dev).manual_seed(cfg.seed)
     for step in range(1, cfg.steps + 1):
         if cancel is not None and cancel():
@@ -126,7 +128,7 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
             "ce": ce.mean(),
             "ce_roi": ce[roi_d].mean(),
             "mse": ((image - image0) * keep).square().mean(),
-            "lpips": lpips(image * keep, image0 * keep).mean(),
+            "lpips": lpips.distance(image * keep, reference).mean(),
         }
         loss = cfg.ce * terms["ce"] + cfg.ce_roi * terms["ce_roi"] + cfg.mse * terms["mse"] + cfg.lpips * terms["lpips"]
         opt.zero_grad(set_to_none=True)

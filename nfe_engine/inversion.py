@@ -156,6 +156,8 @@ def invert(engine, image: np.ndarray, yaw: float | None = None, pitch: float | N
     dev = engine.device
     target = torch.from_numpy(aligned).permute(2, 0, 1)[None].to(dev) * 2 - 1
     lpips = engine.lpips()
+    with torch.no_grad():
+        reference = lpips.features(target)  # the photo's VGG features: fixed, so made once
     cam = torch.from_numpy(camera.label())[None].float().to(dev)
     G = engine.generator
     total = cfg.w_steps + cfg.wplus_steps + cfg.tune_steps
@@ -165,7 +167,7 @@ def invert(engine, image: np.ndarray, yaw: float | None = None, pitch: float | N
         image_out = g(ws, cam, jitter=False)["image"]
         if image_out.shape[-1] != size:
             image_out = F.interpolate(image_out, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
-        terms = {"lpips": lpips(image_out, target).mean(), "mse": (image_out - target).square().mean()}
+        terms = {"lpips": lpips.distance(image_out, reference).mean(), "mse": (image_out - target).square().mean()}
         return cfg.lpips * terms["lpips"] + cfg.mse * terms["mse"], terms
 
     def run(stage: str, steps: int, params, g, make_ws, lr):

@@ -62,6 +62,18 @@ class LPIPS(nn.Module):
         """The fetched LPIPS-VGG weights (error naming `nfe weights fetch` when absent)."""
         return cls(weights.require(weights.LPIPS_VGG.name))
 
+    def features(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """x (N, 3, H, W) in [-1, 1] -> its unit-normalised VGG taps: made once for a side that stays fixed
+        over an optimisation (an edit's or an inversion's target), then `distance` each step."""
+        return [f / (f.square().sum(1, keepdim=True).sqrt() + 1e-10) for f in self.net((x - self.shift) / self.scale)]
+
+    def distance(self, a: torch.Tensor, reference: list[torch.Tensor]) -> torch.Tensor:
+        """a (N, 3, H, W) against `features(b)` -> (N,) distances, as `self(a, b)`."""
+        total = 0.0
+        for f, r, lin in zip(self.features(a), reference, self.lins):
+            total = total + lin((f - r).square()).mean((1, 2, 3))
+        return total
+
     def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         n = a.shape[0]
         feats = self.net((torch.cat([a, b]) - self.shift) / self.scale)

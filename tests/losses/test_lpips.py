@@ -85,3 +85,11 @@ def test_weight_pickle_cannot_run_code(tmp_path):
     path.write_bytes(pickle.dumps({"a": np.array([object()], dtype=object)}))
     with pytest.raises(CheckpointError):
         weights.convert_pickle(path, "lpips_vgg16")
+
+
+def test_distance_to_precomputed_features_equals_the_pair_distance(lpips):
+    torch.manual_seed(3)
+    a, b = torch.rand(2, 3, 64, 64) * 2 - 1, torch.rand(2, 3, 64, 64) * 2 - 1
+    with torch.no_grad():
+        reference = lpips.features(b)
+    torch.testing.assert_close(lpips.distance(a, reference), lpips(a, b))
