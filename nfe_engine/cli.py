@@ -50,6 +50,7 @@ _seed = _number(int, 0, 2**32 - 1, what="a seed in 0 .. 4294967295")
 _finite = _number(float, what="a finite number")
 _steps = _number(int, 1, what="a whole number of steps, at least 1")
 _steps0 = _number(int, 0, what="a whole number of steps, 0 or more")
+_pitch = _number(float, -90, 90, True, True, what="a pitch in degrees, strictly between -90 and 90")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -193,7 +194,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cmd_generate(args) -> dict:
     from .engine import Engine
-
     from .image_io import check_output
 
     check_output(args.out, (".nfe",), "face")
@@ -214,9 +214,6 @@ def _camera(args):
     from .camera import FFHQ_FOCAL, Camera, focal_from_fov
 
     return Camera.orbit(args.yaw, args.pitch, focal=focal_from_fov(args.fov) if args.fov is not None else FFHQ_FOCAL)
-
-
-_pitch = _number(float, -90, 90, True, True, what="a pitch in degrees, strictly between -90 and 90")
 
 
 def _camera_args(p: argparse.ArgumentParser) -> None:

@@ -118,7 +118,7 @@ def evaluate_edits(engine: Engine, edits=tuple(EDIT_LABELS), heads_per_edit: int
             before = engine.render(face, cam, size, ("rgb", "labels"), jitter=False)
             target = paint_target(before["labels"], true_before, true_after, edit)
             changed = target != before["labels"]
-            if np.array_equal(target, before["labels"]):  # the model's mask shows the change already
+            if not changed.any():  # the model's mask shows the change already
                 seed += 1
                 continue
             roi = dilate_mask(torch.from_numpy(target != before["labels"]), dilate).numpy()
