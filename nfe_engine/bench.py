@@ -6,6 +6,7 @@ in the same process, which are the figures to compare across machines.
 
 from __future__ import annotations
 
+import copy
 import math
 import resource
 import statistics
@@ -166,6 +167,90 @@ def bench_edit(model: str = "default", steps: int = 100, seed: int = 900_003, si
     seconds = time.perf_counter() - t0
     return {"model": engine.model_id, "steps": steps, "size": size, "seconds": round(seconds, 2),
             "per_step_s": round(seconds / steps, 3), "painted_pixels": int(band.sum()), "peak_rss_mb": _peak_rss_mb()}
+
+
+def _training_steps(batch: int = 4):
+    """One fixed batch of each training stage on the embedded models, as {stage: (loss_fn, params)}:
+    loss_fn(precision) -> (loss, terms). The base's targets are its own renders of other latents
+    (realistic images without rendering the world)."""
+    import numpy as np
+
+    from .camera import PoseDistribution
+    from .checkpoint import load_model
+    from .losses.lpips import LPIPS
+    from .precision import training_autocast
+    from .training.base import BaseTrainConfig, base_losses
+    from .training.nfe import NFETrainConfig, load_base, nfe_losses
+    from .training.parser import EMBEDDED_PARSER, load_parser
+    from .engine import EMBEDDED_MODEL
+    from .evaluation import EMBEDDED_BASE
+
+    rng = np.random.default_rng(0)
+    lpips = LPIPS.pretrained()
+    G = load_base(EMBEDDED_BASE).eval().requires_grad_(False)
+    cams = torch.from_numpy(np.stack([c.label() for c in PoseDistribution().sample(rng, batch)])).float()
+    z = torch.from_numpy(rng.standard_normal((2, batch, G.cfg.mapping.z_dim))).float()
+    with torch.no_grad():
+        out = G(G.mapping(z[1], cams), cams, jitter=False)
+    t = {"z": z[0], "camera": cams, "rgb": out["image"].clamp(-1, 1), "raw": out["rgb_raw"], "opacity_raw": out["opacity"],
+         "depth_raw": out["depth"], "covered_raw": (out["opacity"] > 0.99).float()}
+    learner = copy.deepcopy(G).train().requires_grad_(True)
+    Gt, _ = load_model(EMBEDDED_MODEL)
+    Gt = Gt.train().requires_grad_(True)
+    Gt.backbone.mapping.requires_grad_(False)
+    parser = load_parser(EMBEDDED_PARSER)
+    parser.net.requires_grad_(False)
+    base_cfg, nfe_cfg = BaseTrainConfig(), NFETrainConfig()
+
+    def base(precision):
+        learner.set_precision(precision)
+        torch.manual_seed(0)
+        with training_autocast("cpu", precision):
+            return base_losses(learner, t, lpips, base_cfg, cams, update_w_avg=False)
+
+    def nfe(precision):
+        G.set_precision(precision)
+        Gt.set_precision(precision)
+        torch.manual_seed(0)
+        with training_autocast("cpu", precision):
+            return nfe_losses(G, Gt, parser, lpips, nfe_cfg, z[0, :3], cams[:3], cams[:3])
+
+    return {"base": (base, [p for p in learner.parameters() if p.requires_grad]),
+            "nfe": (nfe, [p for p in Gt.parameters() if p.requires_grad])}
+
+
+def gradient(loss: torch.Tensor, params: list[torch.Tensor]) -> torch.Tensor:
+    """d loss / d params, flattened into one vector (zeros for parameters the loss does not use)."""
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    return torch.cat([(g if g is not None else torch.zeros_like(p)).flatten() for g, p in zip(grads, params)])
+
+
+def bench_train(repeats: int = 3) -> dict:
+    """A training step (forward and backward) of each stage in fp32 and under bf16 autocast, alternated in
+    one run; and, on the same batch, how far bf16 moves the loss and the gradient from fp32's."""
+    from .precision import resolve_precision
+
+    if resolve_precision("auto", "cpu") != "bf16":
+        raise RuntimeError("this CPU has no native bf16: bench train compares it against fp32")
+    report = {}
+    for stage, (loss_fn, params) in _training_steps().items():
+        times = {"fp32": [], "bf16": []}
+        grads, losses = {}, {}
+        for i in range(repeats + 1):  # the first round warms up and is not timed
+            for precision in ("fp32", "bf16"):
+                t0 = time.perf_counter()
+                loss, _ = loss_fn(precision)
+                grads[precision] = gradient(loss, params)
+                if i:
+                    times[precision].append(time.perf_counter() - t0)
+                losses[precision] = float(loss.detach())
+        fp32, bf16 = statistics.median(times["fp32"]), statistics.median(times["bf16"])
+        report[stage] = {"fp32_s": round(fp32, 3), "bf16_s": round(bf16, 3), "speedup": round(fp32 / bf16, 2),
+                         "loss_relative_change": round(losses["bf16"] / losses["fp32"] - 1, 4),
+                         "gradient_cosine": round(float(torch.nn.functional.cosine_similarity(grads["fp32"], grads["bf16"], 0)), 4),
+                         "gradient_norm_ratio": round(float(grads["bf16"].norm() / grads["fp32"].norm()), 3)}
+    report["threads"] = torch.get_num_threads()
+    return report
 
 
 def sample_photo(name: str):

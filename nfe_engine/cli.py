@@ -165,6 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="nfe: an ablation baseline of the paper (repeatable; see docs/model-card.md)")
     p.add_argument("--max-minutes", type=float, default=None, help="stop cleanly (checkpoint written) after this long")
     p.add_argument("--no-resume", action="store_true", help="base/nfe: start afresh even if a checkpoint exists")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",  # precision.PRECISIONS (torch-free here)
+                   help="base/nfe: the forward pass in bf16 autocast (auto: where the CPU has native bf16, about 1.5-1.8x faster a step) or fp32")
     p.add_argument("--cache", default=None, help="folder for the rendered training views (default out/<stage>_data)")
     p.add_argument("--out", required=True, help="parser: file to write (.safetensors); base/nfe: run folder")
 
@@ -181,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks")
     _common(p)
-    p.add_argument("what", choices=("render", "synth", "mesh", "edit", "invert"))
+    p.add_argument("what", choices=("render", "synth", "mesh", "edit", "invert", "train"))
     p.add_argument("--steps", type=int, default=100, help="edit: optimisation steps")
     p.add_argument("--photo", default="astronaut", help="invert: astronaut, grace_hopper or an image path")
     p.add_argument("--batch", type=int, default=8, help="synth: heads per batch")
@@ -401,7 +403,7 @@ def _cmd_train(args) -> dict:
 
         from .training.base import BaseTrainConfig, train_base
 
-        cfg = BaseTrainConfig(preset=args.preset, seed=args.seed, init=args.init)
+        cfg = BaseTrainConfig(preset=args.preset, seed=args.seed, init=args.init, precision=args.precision)
         cfg = replace(cfg, **{k: v for k, v in (("heads", args.heads), ("steps", args.steps), ("batch", args.batch), ("until", args.until),
                                                 ("mapping_lr_scale", args.mapping_lr_scale), ("lr", args.lr)) if v is not None})
         return train_base(cfg, args.out, args.cache or "out/base_data", args.device, args.max_minutes, not args.no_resume, log)
@@ -412,7 +414,7 @@ def _cmd_train(args) -> dict:
 
         if not args.base:
             raise NFEError("nfe train nfe needs --base: the frozen base generator (.safetensors or EG3D .pkl)")
-        cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation), init=args.init, parser=args.parser)
+        cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation), init=args.init, parser=args.parser, precision=args.precision)
         cfg = replace(cfg, **{k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("lr", args.lr)) if v is not None})
         return train_nfe(cfg, args.base, args.out, args.device, args.max_minutes, not args.no_resume, log)
     return _train_parser(args, log)
@@ -469,6 +471,10 @@ def _cmd_bench(args) -> dict:
         from .bench import bench_invert
 
         return bench_invert(args.model, photo=args.photo)
+    if args.what == "train":
+        from .bench import bench_train
+
+        return bench_train(repeats=args.repeats)
     if args.what == "synth":
         from .bench import bench_synth
 

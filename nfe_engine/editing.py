@@ -32,6 +32,7 @@ from .camera import Camera
 from .errors import NFEError
 from .face import Face
 from .labels import LABEL_NAMES, NUM_LABELS
+from .precision import training_autocast
 
 
 class Cancelled(NFEError):
@@ -117,19 +118,20 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
         if cancel is not None and cancel():
             raise Cancelled("edit cancelled; the face is unchanged")
         ws = ws0 + delta
-        normalised, _ = g.normalised_planes(ws)
-        out = g.render_field(g.field(normalised, stats), cam2world, intrinsics, jitter=False, generator=gen)
-        logits = F.interpolate(out["logits"], size=(size, size), mode="bilinear", align_corners=False)
-        image = g.superresolve(out["feature_image"], ws)
-        if image.shape[-1] != size:
-            image = F.interpolate(image, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
-        ce = F.cross_entropy(logits, target_t, reduction="none")  # (1, S, S)
-        terms = {
-            "ce": ce.mean(),
-            "ce_roi": ce[roi_d].mean(),
-            "mse": ((image - image0) * keep).square().mean(),
-            "lpips": lpips.distance(image * keep, reference).mean(),
-        }
+        with training_autocast(dev, engine.precision):  # the decoders and LPIPS-VGG in bf16 where native
+            normalised, _ = g.normalised_planes(ws)
+            out = g.render_field(g.field(normalised, stats), cam2world, intrinsics, jitter=False, generator=gen)
+            logits = F.interpolate(out["logits"], size=(size, size), mode="bilinear", align_corners=False)
+            image = g.superresolve(out["feature_image"], ws)
+            if image.shape[-1] != size:
+                image = F.interpolate(image, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+            ce = F.cross_entropy(logits, target_t, reduction="none")  # (1, S, S)
+            terms = {
+                "ce": ce.mean(),
+                "ce_roi": ce[roi_d].mean(),
+                "mse": ((image - image0) * keep).square().mean(),
+                "lpips": lpips.distance(image * keep, reference).mean(),
+            }
         loss = cfg.ce * terms["ce"] + cfg.ce_roi * terms["ce_roi"] + cfg.mse * terms["mse"] + cfg.lpips * terms["lpips"]
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -24,6 +24,7 @@ from .disentangle import AppearanceStats, denormalise
 from .errors import NFEError
 from .face import Face
 from .generator import TriPlaneGenerator
+from .precision import resolve_precision
 
 EMBEDDED_MODEL = Path(__file__).parent / "models" / "default.safetensors"
 RENDER_OUTPUTS = ("rgb", "rgb_raw", "labels", "logits", "depth", "opacity")
@@ -38,16 +39,6 @@ def resolve_device(device: str) -> torch.device:
             raise NFEError("--device cuda was asked for, but this PyTorch sees no CUDA GPU; use --device cpu")
         return torch.device("cuda")
     raise NFEError(f"unknown device {device!r}; accepted: cpu, cuda")
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """"auto": bf16 convolutions on CPUs with native bf16 (PSNR > 50 dB against fp32, see docs/benchmarks.md), else fp32."""
-    if precision == "auto":
-        native = device.type == "cpu" and torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
-        return "bf16" if native else "fp32"
-    if precision not in ("fp32", "bf16"):
-        raise NFEError(f"unknown precision {precision!r}; accepted: auto, fp32, bf16")
-    return precision
 
 
 def seed_latent(seed: int, z_dim: int) -> np.ndarray:

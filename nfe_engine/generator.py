@@ -17,6 +17,7 @@ from .decoders import LabelledDecoder, make_decoder
 from .disentangle import AppearanceStats, denormalise, normalise
 from .networks.backbone import Backbone
 from .networks.superresolution import Superresolution
+from .precision import full_precision
 from .rendering.rays import pixel_rays
 from .rendering.renderer import render_rays
 from .triplane import prepare_planes, sample_from_planes, sample_from_planes_reference
@@ -120,8 +121,10 @@ class TriPlaneGenerator(nn.Module):
         return self.backbone.mapping(z, c, truncation_psi, truncation_cutoff)
 
     def synthesis(self, ws: torch.Tensor, noise_mode: str = "const", reference: bool = False) -> torch.Tensor:
-        """ws: (N, num_ws, w_dim) -> planes (N, 3, 32, R, R)."""
-        raw = self.backbone.synthesis(ws, noise_mode=noise_mode, reference=reference)
+        """ws: (N, num_ws, w_dim) -> planes (N, 3, 32, R, R). Float32 but where `set_precision` says,
+        also under training's autocast: bf16 styles in the low blocks would move the planes by 0.4 %."""
+        with full_precision(ws.device):
+            raw = self.backbone.synthesis(ws, noise_mode=noise_mode, reference=reference)
         return raw.reshape(raw.shape[0], 3, PLANE_CHANNELS, raw.shape[-2], raw.shape[-1])
 
     def normalised_planes(self, ws: torch.Tensor, noise_mode: str = "const", reference: bool = False) -> tuple[torch.Tensor, AppearanceStats]:
@@ -139,7 +142,8 @@ class TriPlaneGenerator(nn.Module):
         feature_image (N, 32, r, r) with raw RGB in [-1, 1] in channels 0..2, rgb_raw (N, 3, r, r),
         depth (N, 1, r, r), opacity (N, 1, r, r) and, for a disentangled model, logits (N, 15, r, r)."""
         r = resolution or self.cfg.rendering.neural_rendering_resolution
-        origins, dirs = pixel_rays(cam2world, intrinsics, r)
+        with full_precision(cam2world.device):  # bf16 ray directions would move opacity at edges by 0.3
+            origins, dirs = pixel_rays(cam2world, intrinsics, r)
         feats, depth, opacity = render_rays(field, origins, dirs, self.cfg.rendering, jitter, generator, ray_chunk, field.reference)
         if self.cfg.rendering.white_back:
             feats = torch.cat([feats[..., :PLANE_CHANNELS] + 1 - opacity, feats[..., PLANE_CHANNELS:]], dim=-1)
@@ -157,8 +161,9 @@ class TriPlaneGenerator(nn.Module):
         return out
 
     def superresolve(self, feature_image: torch.Tensor, ws: torch.Tensor, reference: bool = False) -> torch.Tensor:
-        """feature_image (N, 32, r, r), ws (N, num_ws, w_dim) -> RGB (N, 3, R, R) in about [-1, 1]."""
-        return self.superresolution(feature_image, ws, reference)
+        """feature_image (N, 32, r, r), ws (N, num_ws, w_dim) -> RGB (N, 3, R, R) in about [-1, 1]; precision as `synthesis`."""
+        with full_precision(ws.device):
+            return self.superresolution(feature_image, ws, reference)
 
     def forward(self, ws: torch.Tensor, c: torch.Tensor, noise_mode: str = "const", jitter: bool = True, generator=None) -> dict[str, torch.Tensor]:
         """The whole pipeline for a batch rendered from cameras c (N, 25): EG3D's `synthesis` plus our extras."""

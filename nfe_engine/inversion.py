@@ -30,6 +30,7 @@ from .disentangle import AppearanceStats
 from .editing import Cancelled
 from .errors import NFEError
 from .face import Face
+from .precision import training_autocast
 
 # MediaPipe FaceMesh indices
 LEFT_EYE = (33, 133, 160, 159, 158, 144, 145, 153)
@@ -164,10 +165,11 @@ def invert(engine, image: np.ndarray, yaw: float | None = None, pitch: float | N
     done = 0
 
     def loss_of(g, ws):
-        image_out = g(ws, cam, jitter=False)["image"]
-        if image_out.shape[-1] != size:
-            image_out = F.interpolate(image_out, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
-        terms = {"lpips": lpips.distance(image_out, reference).mean(), "mse": (image_out - target).square().mean()}
+        with training_autocast(dev, engine.precision):  # the decoders and LPIPS-VGG in bf16 where native
+            image_out = g(ws, cam, jitter=False)["image"]
+            if image_out.shape[-1] != size:
+                image_out = F.interpolate(image_out, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+            terms = {"lpips": lpips.distance(image_out, reference).mean(), "mse": (image_out - target).square().mean()}
         return cfg.lpips * terms["lpips"] + cfg.mse * terms["mse"], terms
 
     def run(stage: str, steps: int, params, g, make_ws, lr):

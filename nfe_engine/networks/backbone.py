@@ -6,6 +6,7 @@ import torch
 from torch import nn
 
 from ..config import PLANE_CHANNELS, MappingConfig, SynthesisConfig
+from ..precision import full_precision
 from .layers import FullyConnectedLayer, SynthesisBlock
 
 
@@ -30,6 +31,10 @@ class MappingNetwork(nn.Module):
         self, z: torch.Tensor, c: torch.Tensor, truncation_psi: float = 1.0, truncation_cutoff: int | None = None,
         update_w_avg: bool = False,
     ) -> torch.Tensor:
+        with full_precision(z.device):  # ws float32 also under training's autocast (it costs nothing)
+            return self._forward(z, c, truncation_psi, truncation_cutoff, update_w_avg)
+
+    def _forward(self, z, c, truncation_psi, truncation_cutoff, update_w_avg) -> torch.Tensor:
         x = normalize_2nd_moment(z.to(torch.float32))
         y = normalize_2nd_moment(self.embed((c * self.cfg.c_scale).to(torch.float32)))
         x = torch.cat([x, y], dim=1)

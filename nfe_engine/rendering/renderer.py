@@ -14,6 +14,7 @@ from typing import Callable
 import torch
 
 from ..config import RenderingConfig
+from ..precision import full_precision
 from .ray_marcher import composite_depth, interval_weights, march, sample_weights
 from .sampling import importance_depths, merge_sorted, stratified_depths
 
@@ -26,17 +27,23 @@ def _render_chunk(field: Field, origins, dirs, cfg: RenderingConfig, jitter: boo
     def query(depths):
         pts = (origins.unsqueeze(-2) + depths * dirs.unsqueeze(-2)).reshape(n, -1, 3)
         sigma, feats = field(pts)
+        sigma, feats = sigma.float(), feats.float()  # the decoder may have run in bf16 (training under autocast)
         s = depths.shape[2]
         return sigma.reshape(n, r, s, 1), feats.reshape(n, r, s, feats.shape[-1])
 
     coarse = stratified_depths(n, r, cfg.ray_start, cfg.ray_end, cfg.depth_resolution, jitter, generator, origins.device)
-    sigma_c, feats_c = query(coarse)
-    if cfg.depth_resolution_importance <= 0:
-        sets = [(coarse, sigma_c, feats_c)]
-    else:
-        weights, _ = interval_weights(sigma_c, coarse)
-        fine = importance_depths(coarse, weights, cfg.depth_resolution_importance, jitter, generator)
-        sets = [(coarse, sigma_c, feats_c), (fine, *query(fine))]
+    sets = [(coarse, *query(coarse))]
+    if cfg.depth_resolution_importance > 0:
+        with full_precision(origins.device):
+            weights, _ = interval_weights(sets[0][1], coarse)
+            fine = importance_depths(coarse, weights, cfg.depth_resolution_importance, jitter, generator)
+        sets.append((fine, *query(fine)))
+    with full_precision(origins.device):  # the march in float32: bf16 would round opacity and depth
+        return _composite(sets, reference)
+
+
+def _composite(sets: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]], reference: bool):
+    """(depths, sigma, features) per sample set -> features, depth, opacity, and the depth range sampled."""
     if reference:
         depths, sigma, feats = sets[0]
         if len(sets) > 1:

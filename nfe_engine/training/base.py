@@ -29,6 +29,7 @@ from ..camera import Camera, PoseDistribution
 from ..config import preset
 from ..generator import TriPlaneGenerator
 from ..losses.lpips import LPIPS
+from ..precision import resolve_precision, training_autocast
 from ..synthetic.world import world_latent
 from .base_data import ViewSet, render_view_set
 from .loop import Deadline, all_reduce_mean, end_distributed, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run, stop_together
@@ -57,6 +58,7 @@ class BaseTrainConfig:
     # colours, shapes) is not learned. This factor on its learning rate undoes that (100 = as the rest).
     mapping_lr_scale: float = 100.0
     until: int | None = None  # stop at this step (the schedule still runs over `steps`); None: at `steps`
+    precision: str = "auto"  # the forward pass under bf16 autocast where the CPU has native bf16 (precision.py)
 
 
 def _targets(data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int, white_back: bool = False) -> dict[str, torch.Tensor]:
@@ -131,6 +133,7 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
         start, _ = load_model(cfg.init)
         check_state_dict(G, start.state_dict(), cfg.init)
         G.load_state_dict(start.state_dict())
+    G.set_precision(resolve_precision(cfg.precision, dev))  # with training_autocast below: bf16 where it is safe
     lpips = LPIPS.pretrained().to(dev) if cfg.weights.get("lpips", 0) > 0 else None
     model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, min(cfg.steps, cfg.until or cfg.steps), log,
                                                 lr_scale={"backbone.mapping.fc": cfg.mapping_lr_scale})
@@ -145,7 +148,8 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
         idx = rng.integers(0, n_views, cfg.batch)
         t = {k: v.to(dev) for k, v in _targets(data, idx, raw_size, G.cfg.rendering.white_back).items()}
         cond = _conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
-        loss, terms = model(t, lpips, cfg, cond)
+        with training_autocast(dev, cfg.precision):
+            loss, terms = model(t, lpips, cfg, cond)
         skipped += not optimiser_step(loss, opt)
         step += 1
         progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))

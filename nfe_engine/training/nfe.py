@@ -42,6 +42,7 @@ from ..generator import TriPlaneGenerator
 from ..losses.histogram import part_histogram_loss
 from ..losses.lpips import LPIPS
 from ..parsing import FaceParser
+from ..precision import full_precision, resolve_precision, training_autocast
 from .loop import Deadline, all_reduce_mean, end_distributed, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run, stop_together
 from .parser import EMBEDDED_PARSER, load_parser
 
@@ -65,6 +66,7 @@ class NFETrainConfig:
     checkpoint_every: int = 50
     init: str | None = None  # start G~ from this NeRFFaceEditing model file (e.g. the shipped default) instead of a copy of G
     parser: str | None = None  # Theta, the teacher of L_Recon's cross-entropy (a parser file or the public .pth; default: the embedded one)
+    precision: str = "auto"  # the forward pass under bf16 autocast where the CPU has native bf16 (precision.py)
 
 
 def disentangled_copy(G: TriPlaneGenerator, variant: str = "disentangled") -> TriPlaneGenerator:
@@ -130,10 +132,12 @@ def nfe_losses(G: TriPlaneGenerator, Gt: TriPlaneGenerator, parser: FaceParser, 
         else:
             logits = torch.cat([recon["logits"][k : k + 1], sim["logits"]])[torch.argsort(torch.tensor(order))]
             labels = F.interpolate(logits.detach(), size=(size, size), mode="bilinear", align_corners=False).argmax(1)
-        if "whole-image-hist" in cfg.ablations:
-            terms["sim"] = part_histogram_loss(images, torch.zeros_like(labels), k, {"background": 1.0})
-        else:
-            terms["sim"] = part_histogram_loss(images, labels, k)
+        with full_precision(images.device):  # the histograms' kernels are sharp: bf16 products skew their gradient
+            images = images.float()
+            if "whole-image-hist" in cfg.ablations:
+                terms["sim"] = part_histogram_loss(images, torch.zeros_like(labels), k, {"background": 1.0})
+            else:
+                terms["sim"] = part_histogram_loss(images, labels, k)
     total = sum(lam[name] * value for name, value in terms.items())
     return total, {name: float(value.detach()) for name, value in terms.items()}
 
@@ -174,6 +178,8 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
             raise NFEError(f"--init {cfg.init} has the {start.cfg.decoder_variant!r} decoder; this run trains {Gt.cfg.decoder_variant!r}")
         Gt.load_state_dict(start.state_dict())
     Gt = Gt.to(dev).train()
+    for net in (G, Gt):  # with training_autocast below: bf16 where it is safe
+        net.set_precision(resolve_precision(cfg.precision, dev))
     Gt.backbone.mapping.requires_grad_(False)
     lpips = LPIPS.pretrained().to(dev)
     teacher = Path(cfg.parser) if cfg.parser else EMBEDDED_PARSER
@@ -192,7 +198,8 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
         z = torch.from_numpy(rng.standard_normal((cfg.batch, z_dim))).float().to(dev)
         cams = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
         cond = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
-        loss, terms = model(parser, lpips, cfg, z, cond, cams)
+        with training_autocast(dev, cfg.precision):
+            loss, terms = model(parser, lpips, cfg, z, cond, cams)
         skipped += not optimiser_step(loss, opt)
         step += 1
         progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
