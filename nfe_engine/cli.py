@@ -21,12 +21,14 @@ class _Parser(argparse.ArgumentParser):
         raise NFEError(f"{self.prog}: {message}")
 
 
-def _common(p: argparse.ArgumentParser, model: bool = True, device: bool = True) -> None:
+def _common(p: argparse.ArgumentParser, model: bool = True, device: bool = True, seed: bool = True) -> None:
+    """The flags most commands share; `seed` only where the command draws something from it."""
     if model:
         p.add_argument("--model", default="default", help="default | init:PRESET | model.safetensors | EG3D .pkl")
     if device:
         p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    p.add_argument("--seed", type=_seed, default=0)
+    if seed:
+        p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object with outputs and figures")
 
 
@@ -85,14 +87,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="edited face file (.nfe)")
 
     p = sub.add_parser("style", help="give a face another face's appearance (its geometry stays exactly)")
-    _common(p)
+    _common(p, seed=False)
     p.add_argument("face", help="geometry: face file (.nfe)")
     p.add_argument("--appearance", required=True, help="appearance donor: face file (.nfe)")
     p.add_argument("--mix", type=_finite, default=1.0, help="0 = own look, 1 = the donor's; in between interpolates")
     p.add_argument("--out", required=True, help="face file to write (.nfe)")
 
     p = sub.add_parser("invert", help="turn a photo into a face (landmarks, alignment, pose, W/W+ optimisation, pivotal tuning)")
-    _common(p)
+    _common(p, seed=False)
     p.add_argument("photo", help="photo with one face (PNG, JPEG, ...)")
     p.add_argument("--out", required=True, help="face file (.nfe); the generator tuning is written beside it")
     p.add_argument("--yaw", type=_finite, default=None, help="camera yaw in degrees (default: estimated from the landmarks)")
@@ -106,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "no detection or alignment; the pose is --yaw/--pitch (default frontal)")
 
     p = sub.add_parser("mesh", help="extract a face's head as a mesh with UVs, baked texture and part labels")
-    _common(p)
+    _common(p, seed=False)
     p.add_argument("face", help="face file (.nfe)")
     p.add_argument("--out", required=True, help="mesh file: .glb (texture embedded), .obj (+ .mtl, .png) or .ply (vertex colours)")
     p.add_argument("--resolution", type=int, default=256, help="density grid per side")
@@ -117,10 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=_number(float, 0, low_open=True, what="a positive number"), default=1.0, help="multiply vertex positions (world units: the head is about 0.5 tall)")
 
     p = sub.add_parser("worker", help="serve JSON requests on stdin (one per line) for the Blender add-on")
-    _common(p)
+    _common(p, seed=False)
 
     p = sub.add_parser("convert", help="import an EG3D / NeRFFaceEditing network pickle safely")
-    _common(p)
+    _common(p, seed=False)
     p.add_argument("pickle", help="network pickle (.pkl), e.g. ffhq512-128.pkl")
     p.add_argument("out_dir", help="folder for the converted model (.safetensors)")
     p.add_argument("--key", default="G_ema", help="network in the pickle (default G_ema)")
@@ -171,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="parser: file to write (.safetensors); base/nfe: run folder")
 
     p = sub.add_parser("eval", help="measure a NeRFFaceEditing model against the synthetic oracle (held-out heads)")
-    _common(p, device=False)
+    _common(p, device=False, seed=False)
     p.add_argument("--base", default=None, help="its base generator (default: the embedded one for --model default)")
     p.add_argument("--cache", default="out/eval_data", help="folder for the rendered held-out views")
     p.add_argument("--out", default=None, help="also write the figures to this JSON file")
@@ -302,28 +304,20 @@ def _cmd_worker(args) -> dict:
 
 def _cmd_render(args) -> dict:
     from .engine import Engine
-    from .image_io import atomic_group, check_output, colourise_labels, write_exr, write_png
+    from .image_io import RENDER_SUFFIXES, check_output, write_render
 
-    for path, suffix in ((args.out, ".png"), (args.raw, ".png"), (args.labels, ".png"), (args.depth, ".exr")):
-        if path:
-            check_output(path, (suffix,))
+    paths = {name: path for name, path in (("rgb", args.out), ("rgb_raw", args.raw), ("labels", args.labels), ("depth", args.depth)) if path}
+    for name, path in paths.items():
+        check_output(path, (RENDER_SUFFIXES[name],))
     named = [Path(p).absolute() for p in (args.out, args.raw, args.labels) if p]
     if len(set(named)) < len(named):
         raise NFEError("--out, --raw and --labels name the same file; give each image its own")
     engine = Engine.load(args.model, args.device)
     face, appearance = _load_faces(engine, args.face, args.appearance)
     camera = _camera(args)
-    outputs = ["rgb"] + (["rgb_raw"] if args.raw else []) + (["labels"] if args.labels else []) + (["depth"] if args.depth else [])
-    result = engine.render(face, camera, size=args.size, outputs=outputs, appearance=appearance, jitter=not args.no_jitter, seed=args.seed)
-    written = {}
-    with atomic_group() as claim:  # every image or none
-        for name, path, write in (("rgb", args.out, lambda p: write_png(p, result["rgb"])),
-                                  ("raw", args.raw, lambda p: write_png(p, result["rgb_raw"])),
-                                  ("labels", args.labels, lambda p: write_png(p, colourise_labels(result["labels"]))),
-                                  ("depth", args.depth, lambda p: write_exr(p, result["depth"]))):
-            if path:
-                write(claim(path))
-                written[name] = str(path)
+    result = engine.render(face, camera, size=args.size, outputs=list(paths), appearance=appearance, jitter=not args.no_jitter, seed=args.seed)
+    flags = {"rgb_raw": "raw"}  # outputs reported under their flags' names
+    written = {flags.get(name, name): path for name, path in write_render(result, paths).items()}
     return {"outputs": written, "model_id": engine.model_id, "size": int(result["rgb"].shape[0])}
 
 

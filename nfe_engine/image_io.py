@@ -171,6 +171,21 @@ def colourise_labels(labels: np.ndarray) -> np.ndarray:
     return np.asarray(PALETTE, dtype=np.uint8)[labels]
 
 
+RENDER_SUFFIXES = {"rgb": ".png", "rgb_raw": ".png", "opacity": ".png", "labels": ".png", "depth": ".exr"}
+
+
+def write_render(result: dict[str, np.ndarray], paths: dict[str, str | os.PathLike]) -> dict[str, str]:
+    """Each output of `Engine.render` named in `paths` ({output: file}) in its format -- images as PNG,
+    labels in the palette's colours, depth as EXR -- all or none; -> {output: file written}."""
+    writers = {"labels": lambda p, x: write_png(p, colourise_labels(x)), "depth": write_exr}
+    written = {}
+    with atomic_group() as claim:
+        for name, path in paths.items():
+            writers.get(name, write_png)(claim(path), result[name])
+            written[name] = str(path)
+    return written
+
+
 def labels_from_colours(image: np.ndarray, tolerance: float = 24.0, what: str = "mask") -> np.ndarray:
     """(H, W, 3|4) palette-coloured mask (uint8, or float in [0, 1]) -> (H, W) uint8 labels.
 

@@ -124,7 +124,7 @@ class Worker:
         return result
 
     def op_render(self, job, p):
-        from .image_io import atomic_group, colourise_labels, write_exr, write_png
+        from .image_io import RENDER_SUFFIXES, write_render
 
         e = self._engine()
         face = self._face(p["face"])
@@ -139,22 +139,7 @@ class Worker:
             raise NFEError(f"render: out_dir {folder} is a file; name a folder")
         out = e.render(face, self._camera(p["camera"]), size, outputs, appearance=appearance, jitter=False)
         folder.mkdir(parents=True, exist_ok=True)
-        written = {}
-        with atomic_group() as claim:  # every image or none
-            for name in outputs:
-                if name in ("rgb", "rgb_raw", "opacity"):
-                    path = folder / f"{name}.png"
-                    write_png(claim(path), out[name])
-                elif name == "labels":
-                    path = folder / "labels.png"
-                    write_png(claim(path), colourise_labels(out["labels"]))
-                elif name == "depth":
-                    path = folder / "depth.exr"
-                    write_exr(claim(path), out["depth"])
-                else:
-                    continue
-                written[name] = str(path)
-        return {"outputs": written}
+        return {"outputs": write_render(out, {name: folder / f"{name}{RENDER_SUFFIXES[name]}" for name in outputs if name in RENDER_SUFFIXES})}
 
     def op_edit(self, job, p):
         from .image_io import check_output, read_label_mask, read_roi_mask

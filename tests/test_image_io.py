@@ -5,7 +5,7 @@ import pytest
 
 from nfe_engine.errors import NFEError
 from nfe_engine.image_io import (colourise_labels, linear_to_srgb, read_image, read_label_mask, srgb_to_linear,
-                                 write_exr, write_jpeg, write_png)
+                                 write_exr, write_jpeg, write_png, write_render)
 
 
 def test_png_8_and_16_bit_and_exr_round_trips(tmp_path):
@@ -83,3 +83,18 @@ def test_outputs_written_together_land_all_or_none_with_the_usual_permissions(tm
                          (tmp_path / "none" / "x.png", "does not exist"), (tmp_path / "x.jpg", "expected a .png")):
         with pytest.raises(NFEError, match=needle):
             check_output(path, (".png",))
+
+
+def test_render_outputs_are_written_in_their_formats_all_or_none(tmp_path):
+    rng = np.random.default_rng(1)
+    result = {"rgb": rng.random((6, 6, 3)).astype(np.float32), "labels": rng.integers(0, 15, (6, 6)).astype(np.uint8),
+              "depth": rng.random((6, 6)).astype(np.float32)}
+    paths = {"rgb": tmp_path / "rgb.png", "labels": tmp_path / "labels.png", "depth": tmp_path / "depth.exr"}
+    assert write_render(result, paths) == {k: str(v) for k, v in paths.items()}
+    assert np.array_equal(read_label_mask(paths["labels"]), result["labels"])
+    assert np.array_equal(read_image(paths["depth"])[..., 0], result["depth"])
+    for p in paths.values():
+        p.unlink()
+    with pytest.raises(KeyError):  # an output the render did not make: nothing is left behind
+        write_render(result, {"rgb": tmp_path / "rgb.png", "opacity": tmp_path / "opacity.png"})
+    assert list(tmp_path.iterdir()) == []
