@@ -1,48 +1,65 @@
 """docs/img/loss_base.png and loss_nfe.png: each shipped stage's training runs as one loss curve.
 
-Stage 1 (base): run 1 (out/train_base, 3000 steps, EG3D's mapping rate), run 2 (out/train_base2, its
-first 1200 steps, the mapping's rate raised 100x), run 3 (out/train_base3, 1700 steps) and run 4
-(out/train_base4, 2866 steps). Stage 2 (nfe): run 1 (out/train_nfe2, 800 steps) and run 2
-(out/train_nfe3, 993 steps of a 1200-step schedule from its weights) on base run 3, run 3 (out/train_nfe4, 1182 steps from
-run 2's weights) and run 4 (out/train_nfe5, 1200 steps from run 3's weights, the first taught by the Θ of 0.901) on base run 4.
-Steps are laid end to end.
-Run: .venv/bin/python scripts/plot_history.py [base|nfe|all] [OUT_DIR]
+Each run's log (log.jsonl of its run folder) is kept in docs/training_logs/<run>.jsonl; the ship
+script copies the shipped pair's there. Runs whose logs were lost with their machine (base runs 1-4,
+stage 2 runs 1-4: docs/img/loss_base.png and docs/img/loss_nfe_runs1-4.png show them) still take
+their place: their step counts are known, so later runs sit at their true step.
+
+Stage 1 (base): run 1 (train_base, 3000 steps, EG3D's mapping rate), run 2 (train_base2, its first
+1200 steps, the mapping's rate raised 100x), run 3 (train_base3, 1700 steps), run 4 (train_base4,
+2866 steps). Stage 2 (nfe): run 1 (train_nfe2, 800 steps) and run 2 (train_nfe3, 993 of 1200 steps)
+on base run 3; run 3 (train_nfe4, 1182 steps), run 4 (train_nfe5, 1200 steps, the first taught by the
+Θ of 0.901) and run 5 (train_nfe6, the first under bf16 autocast) on base run 4.
+Run: .venv/bin/python scripts/plot_history.py [base|nfe|all]
 """
 
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 from nfe_engine.training.loop import loss_curve_png
 
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+LOGS = DOCS / "training_logs"
+# (run, last step plotted (None: all), its steps where the log is lost)
 RUNS = {
-    "base": (("train_base", None), ("train_base2", 1200), ("train_base3", None), ("train_base4", None)),
-    "nfe": (("train_nfe2", None), ("train_nfe3", None), ("train_nfe4", None), ("train_nfe5", None)),
+    "base": (("train_base", None, 3000), ("train_base2", 1200, 1200), ("train_base3", None, 1700), ("train_base4", None, 2866)),
+    "nfe": (("train_nfe2", None, 800), ("train_nfe3", None, 993), ("train_nfe4", None, 1182), ("train_nfe5", None, 1200),
+            ("train_nfe6", None, None)),
 }
 
 
-def plot(stage: str, out: Path) -> int:
-    history = out / f"{stage}_history.jsonl"
-    offset = 0
-    with open(history, "w") as f:
-        for run, until in RUNS[stage]:
-            last = 0
-            for line in open(out / run / "log.jsonl"):
-                record = json.loads(line)
-                if until and record["step"] > until:
-                    break
-                last = record["step"]
-                f.write(json.dumps({**record, "step": record["step"] + offset}) + "\n")
-            offset += last
-    loss_curve_png(history, Path(__file__).resolve().parent.parent / "docs" / "img" / f"loss_{stage}.png")
-    return offset
+def plot(stage: str) -> tuple[int, list[str]]:
+    """Writes docs/img/loss_<stage>.png unless no run's log is kept; -> (steps in all, runs drawn)."""
+    offset, drawn = 0, []
+    with tempfile.TemporaryDirectory() as tmp:
+        history = Path(tmp) / f"{stage}_history.jsonl"
+        with open(history, "w") as f:
+            for run, until, known_steps in RUNS[stage]:
+                log = LOGS / f"{run}.jsonl"
+                if not log.is_file():
+                    offset += known_steps or 0
+                    continue
+                last = 0
+                for line in open(log):
+                    record = json.loads(line)
+                    if until and record["step"] > until:
+                        break
+                    last = record["step"]
+                    f.write(json.dumps({**record, "step": record["step"] + offset}) + "\n")
+                offset += last
+                drawn.append(run)
+        if drawn:
+            loss_curve_png(history, DOCS / "img" / f"loss_{stage}.png")
+    return offset, drawn
 
 
 def main() -> None:
     stage = sys.argv[1] if len(sys.argv) > 1 else "all"
-    out = Path(sys.argv[2] if len(sys.argv) > 2 else "out")
     for s in RUNS if stage == "all" else (stage,):
-        print(f"{s}: {plot(s, out)} steps")
+        steps, drawn = plot(s)
+        print(f"{s}: {steps} steps; drawn: {', '.join(drawn) or 'none (picture kept)'}")
 
 
 if __name__ == "__main__":

@@ -7,13 +7,20 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 base=${1:-out/train_base/base.safetensors}
 nfe=${2:-out/train_nfe/nfe.safetensors}
-cp "$base" nfe_engine/models/default_base.safetensors
-cp "$nfe" nfe_engine/models/default.safetensors
+# (either may already be the shipped file: a stage trained on the shipped base)
+[ "$base" -ef nfe_engine/models/default_base.safetensors ] || cp "$base" nfe_engine/models/default_base.safetensors
+[ "$nfe" -ef nfe_engine/models/default.safetensors ] || cp "$nfe" nfe_engine/models/default.safetensors
+# the runs' logs are kept with the docs (run folders do not outlive their machine): the loss curves
+mkdir -p docs/training_logs
+for run in "$base" "$nfe"; do
+    log="$(dirname "$run")/log.jsonl"
+    if [ -f "$log" ]; then cp "$log" "docs/training_logs/$(basename "$(dirname "$run")").jsonl"; fi
+done
 mkdir -p out/ship
 export OMP_NUM_THREADS=1
 (.venv/bin/nfe eval --model default --json --out docs/model_eval.json > /dev/null && .venv/bin/python scripts/make_default_model_figure.py \
     && .venv/bin/python scripts/base_diagnostics.py nfe_engine/models/default_base.safetensors docs/base_diagnostics.json \
-    && .venv/bin/python scripts/plot_history.py all out) > out/ship/eval.log 2>&1 &
+    && .venv/bin/python scripts/plot_history.py all) > out/ship/eval.log 2>&1 &
 (.venv/bin/python scripts/mesh_report.py --json docs/mesh_report.json && .venv/bin/python scripts/make_style_grid.py) > out/ship/mesh.log 2>&1 &
 (.venv/bin/python scripts/edit_report.py --part edits && .venv/bin/python scripts/edit_report.py --part paper-loss) \
     > out/ship/edits.log 2>&1 &
