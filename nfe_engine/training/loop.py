@@ -176,6 +176,9 @@ def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, beta
         for group, scale in zip(opt.param_groups, scales):  # this run's factors, not the checkpoint's
             group["lr_scale"] = scale
         log(f"resumed at step {step}")
+    if rank:  # the checkpoint holds rank 0's RNG states, and a fresh run seeded every rank alike: each draws its own
+        rng = np.random.default_rng([seed, rank, step])
+        torch.manual_seed(int(rng.integers(2**62)))
     return model, opt, rng, step, Progress(total_steps, out_dir / "log.jsonl", step, enabled=rank == 0)
 
 

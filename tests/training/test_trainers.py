@@ -14,7 +14,7 @@ from nfe_engine.errors import CheckpointError, NFEError
 from nfe_engine.generator import TriPlaneGenerator
 from nfe_engine.training.base import BaseTrainConfig, evaluate_base, train_base
 from nfe_engine.training.base_data import ViewSet, render_view_set
-from nfe_engine.training.loop import Progress, load_checkpoint, loss_curve_png, param_groups, save_checkpoint, set_cosine_lr
+from nfe_engine.training.loop import Progress, load_checkpoint, loss_curve_png, param_groups, save_checkpoint, set_cosine_lr, start_run
 from nfe_engine.training.nfe import NFETrainConfig, disentangled_copy, train_nfe
 from nfe_engine.training.parser import EMBEDDED_PARSER
 
@@ -184,3 +184,20 @@ def test_two_process_training_with_torchrun(tmp_path):
     steps = [json.loads(x)["step"] for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert steps == [2]  # logged once, by rank 0
     assert (tmp_path / "run" / "nfe.safetensors").exists()
+
+
+def test_each_rank_draws_its_own_batches_after_a_resume(tmp_path):
+    """The checkpoint holds rank 0's RNG states; a resumed rank 1 must not replay rank 0's batches."""
+    net = torch.nn.Linear(3, 2)
+    model, opt, rng, _, _ = start_run(tmp_path, "net", net, lambda n: None, 1e-3, (0.9, 0.99), 7, 0, 1, True, 10, lambda m: None)
+    rng.random(5)
+    save_checkpoint(tmp_path / "checkpoint.pt", 3, {"net": net}, {"net": opt}, rng)
+    rank0_next = rng.random(4)
+    draws = {}
+    for rank in (0, 1):
+        _, _, r, step, _ = start_run(tmp_path, "net", net, lambda n: None, 1e-3, (0.9, 0.99), 7, rank, 1, True, 10, lambda m: None)
+        assert step == 3
+        draws[rank] = (r.random(4), torch.rand(3))
+    assert np.array_equal(draws[0][0], rank0_next)  # rank 0 resumes exactly
+    assert not np.array_equal(draws[1][0], rank0_next)
+    assert not torch.equal(draws[0][1], draws[1][1])  # ray jitter too
