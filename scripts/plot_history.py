@@ -41,14 +41,15 @@ def plot(stage: str) -> tuple[int, list[str]]:
                 if not log.is_file():
                     offset += known_steps or 0
                     continue
-                last = 0
+                records = {}  # by step: a resumed sitting logs again the steps after its checkpoint, and wins
                 for line in open(log):
                     record = json.loads(line)
-                    if until and record["step"] > until:
-                        break
-                    last = record["step"]
-                    f.write(json.dumps({**record, "step": record["step"] + offset}) + "\n")
-                offset += last
+                    if "step" in record and not (until and record["step"] > until):
+                        records = {s: r for s, r in records.items() if s < record["step"]}
+                        records[record["step"]] = record
+                for step, record in records.items():
+                    f.write(json.dumps({**record, "step": step + offset}) + "\n")
+                offset += max(records, default=0)
                 drawn.append(run)
         if drawn:
             loss_curve_png(history, DOCS / "img" / f"loss_{stage}.png")
