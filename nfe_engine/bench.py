@@ -16,6 +16,7 @@ import torch
 
 from .camera import Camera
 from .engine import Engine
+from .errors import NFEError
 
 
 def _peak_rss_mb() -> float:
@@ -231,7 +232,7 @@ def bench_train(repeats: int = 3) -> dict:
     from .precision import resolve_precision
 
     if resolve_precision("auto", "cpu") != "bf16":
-        raise RuntimeError("this CPU has no native bf16: bench train compares it against fp32")
+        raise NFEError("bench train compares bf16 against fp32, but this CPU has no native bf16 (AVX512-BF16 / AMX)")
     report = {}
     for stage, (loss_fn, params) in _training_steps().items():
         times = {"fp32": [], "bf16": []}

@@ -111,7 +111,7 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
     cam2world = torch.from_numpy(camera.cam2world).to(dev)[None]
     intrinsics = torch.from_numpy(camera.intrinsics).to(dev)[None]
     lpips = engine.lpips()
-    with torch.no_grad():
+    with torch.no_grad(), training_autocast(dev, engine.precision):  # in the precision of each step's features
         reference = lpips.features(image0 * keep)  # the outside of the ROI as it was: fixed, so made once
     gen = torch.Generator(device=dev).manual_seed(cfg.seed)
     for step in range(1, cfg.steps + 1):

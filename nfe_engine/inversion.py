@@ -157,7 +157,7 @@ def invert(engine, image: np.ndarray, yaw: float | None = None, pitch: float | N
     dev = engine.device
     target = torch.from_numpy(aligned).permute(2, 0, 1)[None].to(dev) * 2 - 1
     lpips = engine.lpips()
-    with torch.no_grad():
+    with torch.no_grad(), training_autocast(dev, engine.precision):  # in the precision of each step's features
         reference = lpips.features(target)  # the photo's VGG features: fixed, so made once
     cam = torch.from_numpy(camera.label())[None].float().to(dev)
     G = engine.generator

@@ -43,7 +43,10 @@ def plot(stage: str) -> tuple[int, list[str]]:
                     continue
                 records = {}  # by step: a resumed sitting logs again the steps after its checkpoint, and wins
                 for line in open(log):
-                    record = json.loads(line)
+                    try:
+                        record = json.loads(line)
+                    except json.JSONDecodeError:  # blank, or cut short by a killed sitting
+                        continue
                     if "step" in record and not (until and record["step"] > until):
                         records = {s: r for s, r in records.items() if s < record["step"]}
                         records[record["step"]] = record
@@ -57,6 +60,10 @@ def plot(stage: str) -> tuple[int, list[str]]:
 
 
 def main() -> None:
+    listed = {run for runs in RUNS.values() for run, _, _ in runs}
+    unlisted = sorted(p.stem for p in LOGS.glob("*.jsonl") if p.stem not in listed)
+    if unlisted:
+        sys.exit(f"docs/training_logs holds {', '.join(unlisted)}, which RUNS does not place: add each to its stage in RUNS")
     stage = sys.argv[1] if len(sys.argv) > 1 else "all"
     for s in RUNS if stage == "all" else (stage,):
         steps, drawn = plot(s)

@@ -10,7 +10,8 @@ nfe=${2:-out/train_nfe/nfe.safetensors}
 # (either may already be the shipped file: a stage trained on the shipped base)
 [ "$base" -ef nfe_engine/models/default_base.safetensors ] || cp "$base" nfe_engine/models/default_base.safetensors
 [ "$nfe" -ef nfe_engine/models/default.safetensors ] || cp "$nfe" nfe_engine/models/default.safetensors
-# the runs' logs are kept with the docs (run folders do not outlive their machine): the loss curves
+# the runs' logs are kept with the docs (run folders do not outlive their machine), under the run folder's name:
+# name each run's folder once (train_base5, train_nfe7, ...) and list it in scripts/plot_history.py's RUNS
 mkdir -p docs/training_logs
 for run in "$base" "$nfe"; do
     log="$(dirname "$run")/log.jsonl"

@@ -12,7 +12,8 @@ from nfe_engine.engine import EMBEDDED_MODEL
 from nfe_engine.errors import NFEError
 from nfe_engine.precision import resolve_precision, training_autocast
 
-native_bf16 = pytest.mark.skipif(resolve_precision("auto", "cpu") != "bf16", reason="this CPU has no native bf16")
+native_bf16 = pytest.mark.skipif(resolve_precision("auto", "cpu") != "bf16" or not EMBEDDED_MODEL.is_file(),
+                                 reason="this CPU has no native bf16, or this build has no embedded model")
 
 
 def test_precision_names():

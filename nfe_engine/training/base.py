@@ -133,7 +133,8 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
         start, _ = load_model(cfg.init)
         check_state_dict(G, start.state_dict(), cfg.init)
         G.load_state_dict(start.state_dict())
-    G.set_precision(resolve_precision(cfg.precision, dev))  # with training_autocast below: bf16 where it is safe
+    cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, dev))  # recorded as it ran
+    G.set_precision(cfg.precision)  # with training_autocast below: bf16 where it is safe
     lpips = LPIPS.pretrained().to(dev) if cfg.weights.get("lpips", 0) > 0 else None
     model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, min(cfg.steps, cfg.until or cfg.steps), log,
                                                 lr_scale={"backbone.mapping.fc": cfg.mapping_lr_scale})

@@ -105,7 +105,8 @@ def nfe_losses(G: TriPlaneGenerator, Gt: TriPlaneGenerator, parser: FaceParser, 
     with torch.no_grad():
         ws = G.mapping(z, cond, cfg.truncation)
         target = G(ws, cams)
-        target_labels = parser.logits(target["image"].clamp(-1, 1) * 0.5 + 0.5)
+        with full_precision(z.device):  # Theta's labels are the cross-entropy's target: not rounded
+            target_labels = parser.logits(target["image"].clamp(-1, 1) * 0.5 + 0.5)
         r = target["rgb_raw"].shape[-1]
         target_labels = F.adaptive_avg_pool2d(target_labels, r).argmax(1)  # Theta(I) at the neural resolution
     normalised, stats = Gt.normalised_planes(ws)
@@ -185,7 +186,7 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
     teacher = Path(cfg.parser) if cfg.parser else EMBEDDED_PARSER
     parser = load_parser(teacher)
     parser.net.to(dev).requires_grad_(False)
-    config = {**asdict(cfg), "parser_digest": file_digest(teacher)}  # which Theta taught it, recorded in the model file
+    config = {**asdict(cfg), "precision": resolve_precision(cfg.precision, dev), "parser_digest": file_digest(teacher)}  # which Theta taught it, recorded in the model file
     model, opt, rng, step, progress = start_run(out_dir, "G~", Gt, lambda net, *a: nfe_losses(G, net, *a), cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
     ckpt = out_dir / "checkpoint.pt"
     deadline = Deadline(max_minutes)
