@@ -6,7 +6,7 @@
 #      from those weights (the shipped run stopped at its --max-minutes);
 #   2. stage 2 (NeRFFaceEditing) and its no-L_Sim ablation side by side, one core each, same steps,
 #      then stage 2 alone for 1200 more steps (and the ablation measured);
-#   3. stage 1, run 4 (a fresh lr-1e-3 schedule from run 3), stage 2 run 3 on it from stage 2's weights;
+#   3. stage 1, run 4 (a fresh lr-1e-3 schedule from run 3), stage 2 runs 3, 4 and 5 on it, each from the last's weights;
 #   4. ships the pair (scripts/ship_default_model.sh: copies, `nfe eval`, every figure).
 # Each run stops cleanly at its --max-minutes and resumes where it stopped when run again.
 #   scripts/train_default_model.sh [OUT_DIR]        (default out/)
@@ -36,4 +36,9 @@ OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --init "$out/train_nfe3/nfe.safe
 # stage 2, run 4: a fresh schedule from run 3's weights, taught by the retrained Theta (the shipped run: 1200 steps in two
 # sittings, 55 + 30 min; the second was the same command again, which resumes from the checkpoint)
 OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --init "$out/train_nfe4/nfe.safetensors" --steps 1200 --out "$out/train_nfe5"
-scripts/ship_default_model.sh "$base" "$out/train_nfe5/nfe.safetensors"
+# stage 2, run 5: a fresh schedule from run 4's weights under bf16 autocast, two processes (torchrun, gloo, one core
+# each: twice the samples a step). The shipped run's first 450 steps ran in one process (150 in fp32, then bf16; the
+# schedule then spanned 1800 steps), the rest as here.
+OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
+    --base "$base" --init "$out/train_nfe5/nfe.safetensors" --steps 1400 --out "$out/train_nfe6"
+scripts/ship_default_model.sh "$base" "$out/train_nfe6/nfe.safetensors"
