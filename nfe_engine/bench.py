@@ -15,7 +15,7 @@ import time
 import torch
 
 from .camera import Camera
-from .engine import Engine
+from .engine import EMBEDDED_MODEL, Engine
 from .errors import NFEError
 
 
@@ -183,7 +183,6 @@ def _training_steps(batch: int = 4):
     from .training.base import BaseTrainConfig, base_losses
     from .training.nfe import NFETrainConfig, load_base, nfe_losses
     from .training.parser import EMBEDDED_PARSER, load_parser
-    from .engine import EMBEDDED_MODEL
     from .evaluation import EMBEDDED_BASE
 
     rng = np.random.default_rng(0)

@@ -179,14 +179,15 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
             raise NFEError(f"--init {cfg.init} has the {start.cfg.decoder_variant!r} decoder; this run trains {Gt.cfg.decoder_variant!r}")
         Gt.load_state_dict(start.state_dict())
     Gt = Gt.to(dev).train()
+    cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, dev))  # recorded as it ran
     for net in (G, Gt):  # with training_autocast below: bf16 where it is safe
-        net.set_precision(resolve_precision(cfg.precision, dev))
+        net.set_precision(cfg.precision)
     Gt.backbone.mapping.requires_grad_(False)
     lpips = LPIPS.pretrained().to(dev)
     teacher = Path(cfg.parser) if cfg.parser else EMBEDDED_PARSER
     parser = load_parser(teacher)
     parser.net.to(dev).requires_grad_(False)
-    config = {**asdict(cfg), "precision": resolve_precision(cfg.precision, dev), "parser_digest": file_digest(teacher)}  # which Theta taught it, recorded in the model file
+    config = {**asdict(cfg), "parser_digest": file_digest(teacher)}  # which Theta taught it, recorded in the model file
     model, opt, rng, step, progress = start_run(out_dir, "G~", Gt, lambda net, *a: nfe_losses(G, net, *a), cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
     ckpt = out_dir / "checkpoint.pt"
     deadline = Deadline(max_minutes)
