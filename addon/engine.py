@@ -62,7 +62,7 @@ class JobOperator:
             c = client()
             if bpy.app.background:  # scripts: block until done
                 result = c.call(op, **params)
-                self.finish(context, result)
+                self._finished(context, result)
                 return {"FINISHED"}
             self._job = c.submit(op, **params)
         except EngineError as exc:
@@ -100,11 +100,17 @@ class JobOperator:
             return {"PASS_THROUGH"}
         self._end(context)
         try:
-            self.finish(context, result)
+            self._finished(context, result)
         except EngineError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         return {"FINISHED"}
+
+    def _finished(self, context, result):
+        """`finish`, then the engine's warnings (a face made by another model) for the user to see."""
+        self.finish(context, result)
+        for note in result.get("warnings", ()):
+            self.report({"WARNING"}, note)
 
     def _end(self, context):
         settings = self._settings(context)

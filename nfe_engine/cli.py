@@ -207,11 +207,18 @@ def _cmd_generate(args) -> dict:
     return {"outputs": {"face": str(args.out)}, "model_id": engine.model_id, "seed": args.seed, "truncation": args.truncation}
 
 
-def _load_faces(engine, *paths):
-    """Face files (None stays None), checked against the engine's latent shape."""
+def _load_faces(engine, *paths, warnings: list[str]):
+    """Face files (None stays None), checked against the engine's latent shape; a face made by another model
+    is warned about on stderr and in `warnings` (the command's result reports them)."""
     from .face import Face
 
-    return [engine.check_face(Face.load(path), path) if path else None for path in paths]
+    faces = [engine.check_face(Face.load(path), path) if path else None for path in paths]
+    for path, face in zip(paths, faces):
+        note = face and engine.foreign_face(face, path)
+        if note:
+            print(f"nfe: warning: {note}", file=sys.stderr)
+            warnings.append(note)
+    return faces
 
 
 def _camera(args):
@@ -235,7 +242,7 @@ def _cmd_edit(args) -> dict:
 
     check_output(args.out, (".nfe",), "edited face")
     engine = Engine.load(args.model, args.device)
-    (face,) = _load_faces(engine, args.face)
+    (face,) = _load_faces(engine, args.face, warnings=args.warnings)
     target = read_label_mask(args.mask)
     roi = read_roi_mask(args.roi) if args.roi else None
     edited = engine.edit(face, _camera(args), target, roi, steps=args.steps, seed=args.seed,
@@ -253,7 +260,7 @@ def _cmd_style(args) -> dict:
     if not 0.0 <= args.mix <= 1.0:
         raise NFEError(f"--mix must be between 0 (the face's own look) and 1 (the donor's), got {args.mix}")
     engine = Engine.load(args.model, args.device)
-    face, donor = _load_faces(engine, args.face, args.appearance)
+    face, donor = _load_faces(engine, args.face, args.appearance, warnings=args.warnings)
     styled = engine.style(face, donor, args.mix)
     styled.save(args.out)
     return {"outputs": {"face": str(args.out)}, "mix": args.mix}
@@ -289,7 +296,7 @@ def _cmd_mesh(args) -> dict:
 
     check_output(args.out, FORMATS, "mesh")
     engine = Engine.load(args.model, args.device)
-    (face,) = _load_faces(engine, args.face)
+    (face,) = _load_faces(engine, args.face, warnings=args.warnings)
     mesh = engine.mesh(face, args.resolution, args.texture_size, progress=lambda stage: print(f"mesh: {stage}", file=sys.stderr),
                        level=args.level, max_faces=args.max_faces, uv_faces=args.uv_faces, scale=args.scale)
     return {"outputs": export(mesh, args.out), "mesh": mesh.stats}
@@ -313,7 +320,7 @@ def _cmd_render(args) -> dict:
     if len(set(named)) < len(named):
         raise NFEError("--out, --raw and --labels name the same file; give each image its own")
     engine = Engine.load(args.model, args.device)
-    face, appearance = _load_faces(engine, args.face, args.appearance)
+    face, appearance = _load_faces(engine, args.face, args.appearance, warnings=args.warnings)
     camera = _camera(args)
     result = engine.render(face, camera, size=args.size, outputs=list(paths), appearance=appearance, jitter=not args.no_jitter, seed=args.seed)
     flags = {"rgb_raw": "raw"}  # outputs reported under their flags' names
@@ -486,7 +493,10 @@ COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "edit": _cmd_edit,
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        args.warnings = []  # what the command warned about on stderr, reported in its result too
         result = COMMANDS[args.command](args)
+        if args.warnings:
+            result["warnings"] = args.warnings
     except NFEError as exc:
         print(f"nfe: error: {exc}", file=sys.stderr)
         return 2

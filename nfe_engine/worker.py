@@ -55,6 +55,7 @@ class Worker:
         self.out = out
         self.lock = threading.Lock()
         self.cancelled: set[str] = set()
+        self.warnings: list[str] = []
 
     # -- events -------------------------------------------------------------------------------------
     def emit(self, event: dict) -> None:
@@ -78,7 +79,12 @@ class Worker:
     def _face(self, path: str):
         from .face import Face
 
-        return self._engine().check_face(Face.load(path), path)
+        e = self._engine()
+        face = e.check_face(Face.load(path), path)
+        note = e.foreign_face(face, path)
+        if note:
+            self.warnings.append(note)
+        return face
 
     @staticmethod
     def _camera(spec) -> Camera:
@@ -216,8 +222,11 @@ class Worker:
             self.cancelled.discard(job)
             self.emit({"id": job, "event": "error", "message": f"{op}: cancelled before it started", "cancelled": True})
             return True
+        self.warnings = []  # this job's (a face made by another model), reported in its result
         try:
             result = fn(job, request.get("params") or {})
+            if self.warnings:
+                result["warnings"] = self.warnings
             self.emit({"id": job, "event": "result", "result": result})
         except Cancelled as exc:
             self.emit({"id": job, "event": "error", "message": str(exc), "cancelled": True})

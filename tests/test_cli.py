@@ -21,7 +21,7 @@ def test_generate_then_render_writes_all_outputs(tmp_path, capsys):
             "--raw", str(tmp_path / "raw.png"), "--json"]
     assert main(args) == 0
     result = json.loads(capsys.readouterr().out)
-    assert set(result["outputs"]) == {"rgb", "labels", "depth", "raw"}
+    assert set(result["outputs"]) == {"rgb", "labels", "depth", "raw"} and "warnings" not in result
     assert read_image(tmp_path / "rgb.png").shape == (64, 64, 3)
     labels = read_image(tmp_path / "labels.png")
     palette = {tuple(c) for c in PALETTE}
@@ -82,6 +82,22 @@ def test_render_refuses_a_face_from_another_model(tmp_path, capsys):
     code = main(["render", str(face), "--model", "init:ffhq512", "--out", str(tmp_path / "x.png")])
     assert code == 2
     assert "expects (1, 14, 512)" in capsys.readouterr().err
+
+
+def test_a_face_from_another_model_of_the_same_shapes_renders_with_a_warning(tmp_path, capsys):
+    import dataclasses
+
+    from nfe_engine.face import Face
+
+    face = tmp_path / "face.nfe"
+    assert main(["generate", "--model", "init:tiny", "--out", str(face)]) == 0
+    dataclasses.replace(Face.load(face), model_id="tiny:0123abcd").save(face)  # as an earlier model file made it
+    capsys.readouterr()
+    assert main(["render", str(face), "--model", "init:tiny", "--size", "32", "--out", str(tmp_path / "x.png"), "--json"]) == 0
+    captured = capsys.readouterr()
+    (note,) = json.loads(captured.out)["warnings"]
+    assert "tiny:0123abcd" in note and "init:tiny:seed0" in note
+    assert captured.err.strip() == f"nfe: warning: {note}" and (tmp_path / "x.png").is_file()
 
 
 def test_convert_writes_a_loadable_model(tmp_path, capsys):

@@ -47,12 +47,29 @@ def test_generate_render_style(client, tmp_path):
     assert read_image(tmp_path / "a.png").shape == (32, 32, 3)
     client.send("2", "render", face=str(tmp_path / "a.nfe"), camera={"yaw": 20, "pitch": 5}, size=48, outputs=["rgb", "labels", "depth"],
                 out_dir=str(tmp_path / "r"))
-    outputs = client.until_done("2")[-1]["result"]["outputs"]
+    result = client.until_done("2")[-1]["result"]
+    outputs = result["outputs"]
     assert set(outputs) == {"rgb", "labels", "depth"} and read_image(outputs["labels"]).shape == (48, 48, 3)
+    assert "warnings" not in result
     client.send("3", "generate", seed=4, out=str(tmp_path / "b.nfe"))
     client.until_done("3")
     client.send("4", "style", face=str(tmp_path / "a.nfe"), appearance=str(tmp_path / "b.nfe"), mix=0.5, out=str(tmp_path / "s.nfe"))
     assert client.until_done("4")[-1]["event"] == "result"
+
+
+def test_a_face_from_another_model_is_rendered_with_a_warning_for_that_job_only(client, tmp_path):
+    import dataclasses
+
+    from nfe_engine.face import Face
+
+    client.send("w1", "generate", seed=5, out=str(tmp_path / "a.nfe"))
+    client.until_done("w1")
+    dataclasses.replace(Face.load(tmp_path / "a.nfe"), model_id="tiny:0123abcd").save(tmp_path / "old.nfe")
+    client.send("w2", "style", face=str(tmp_path / "a.nfe"), appearance=str(tmp_path / "old.nfe"), out=str(tmp_path / "s.nfe"))
+    (note,) = client.until_done("w2")[-1]["result"]["warnings"]
+    assert note.startswith(f"{tmp_path / 'old.nfe'} was made with model tiny:0123abcd") and (tmp_path / "s.nfe").is_file()
+    client.send("w3", "render", face=str(tmp_path / "a.nfe"), camera={"yaw": 0}, size=32, outputs=["rgb"], out_dir=str(tmp_path / "r"))
+    assert "warnings" not in client.until_done("w3")[-1]["result"]
 
 
 def test_edit_reports_progress_and_cancel_leaves_nothing(client, tmp_path):

@@ -142,4 +142,12 @@ scene = bpy.context.scene
 report["reopened"] = [(f.name, os.path.exists(f.path), os.path.dirname(f.path).endswith("faces_faces")) for f in scene.nfe_faces]
 bpy.ops.nfe.preview(face_index=0, size=32)
 report["preview_after_reopen"] = bool(bpy.data.images.get("NFE Preview Face 7"))
+
+# a face file from an earlier model file: it previews, and the engine's warning is reported (printed in background mode)
+import dataclasses  # noqa: E402
+
+from nfe_engine.face import Face  # noqa: E402
+
+dataclasses.replace(Face.load(scene.nfe_faces[0].path), model_id="tiny:0123abcd").save(scene.nfe_faces[0].path)
+report["preview_of_old_face"] = bpy.ops.nfe.preview(face_index=0, size=32) == {"FINISHED"}
 print("REPORT " + json.dumps(report))

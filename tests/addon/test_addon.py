@@ -28,7 +28,7 @@ def _session(addon_zip, tmp_path, model, *flags):
                           capture_output=True, text=True, env=env, timeout=900, check=False)
     line = next((x for x in proc.stdout.splitlines() if x.startswith("REPORT ")), None)
     assert proc.returncode == 0 and line, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return json.loads(line[len("REPORT "):])
+    return {**json.loads(line[len("REPORT "):]), "stdout": proc.stdout}
 
 
 def test_labels_travel_from_the_engine(addon_zip):
@@ -54,6 +54,7 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert r["after_kill"] == 5  # the killed worker came back for the next operation
     assert all(exists and beside for _, exists, beside in r["reopened"]) and len(r["reopened"]) == 5
     assert r["preview_after_reopen"]
+    assert r["preview_of_old_face"] and "was made with model tiny:0123abcd" in r["stdout"]  # reported as a warning
 
 
 def test_import_mesh_with_the_default_model(addon_zip, tmp_path):
