@@ -3,6 +3,7 @@
 # docs show of it (model card, meshes, style map, edits and their paper-loss variant, inversion, the Blender demo), jobs side by side:
 #   scripts/ship_default_model.sh out/train_base/base.safetensors out/train_nfe/nfe.safetensors
 # (the training commands that make them are in docs/model-card.md and scripts/train_default_model.sh).
+# Afterwards `python scripts/compare_figures.py` lists every number that moved, for the docs' prose.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 base=${1:-out/train_base/base.safetensors}
