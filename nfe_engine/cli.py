@@ -216,9 +216,14 @@ def _load_faces(engine, *paths, warnings: list[str]):
     for path, face in zip(paths, faces):
         note = face and engine.foreign_face(face, path)
         if note:
-            print(f"nfe: warning: {note}", file=sys.stderr)
-            warnings.append(note)
+            _warn(warnings, note)
     return faces
+
+
+def _warn(warnings: list[str], note: str) -> None:
+    """A warning on stderr, kept in `warnings` for the command's result."""
+    print(f"nfe: warning: {note}", file=sys.stderr)
+    warnings.append(note)
 
 
 def _camera(args):
@@ -237,6 +242,7 @@ def _camera_args(p: argparse.ArgumentParser) -> None:
 def _cmd_edit(args) -> dict:
     import numpy as np
 
+    from .editing import edit_warnings
     from .engine import Engine
     from .image_io import check_output, read_label_mask, read_roi_mask
 
@@ -249,6 +255,8 @@ def _cmd_edit(args) -> dict:
                          progress=lambda s, n, losses: print(f"edit {s}/{n} " + " ".join(f"{k} {v:.4f}" for k, v in losses.items()),
                                                              file=sys.stderr) if s % 10 == 0 or s == n else None)
     edited.save(args.out)
+    for note in edit_warnings(edited.history[-1]):
+        _warn(args.warnings, note)
     return {"outputs": {"face": str(args.out)}, "edit": edited.history[-1], "mask_pixels": int(np.prod(target.shape))}
 
 

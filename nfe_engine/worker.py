@@ -148,6 +148,7 @@ class Worker:
         return {"outputs": write_render(out, {name: folder / f"{name}{RENDER_SUFFIXES[name]}" for name in outputs if name in RENDER_SUFFIXES})}
 
     def op_edit(self, job, p):
+        from .editing import edit_warnings
         from .image_io import check_output, read_label_mask, read_roi_mask
 
         check_output(p["out"], (".nfe",), "edited face")
@@ -160,6 +161,7 @@ class Worker:
                         progress=lambda s, n, losses: self.progress(job, s / n, f"edit step {s}/{n}"),
                         cancel=lambda: job in self.cancelled)
         edited.save(p["out"])
+        self.warnings.extend(edit_warnings(edited.history[-1]))
         return {"face": p["out"], "edit": edited.history[-1]}
 
     def op_style(self, job, p):

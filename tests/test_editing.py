@@ -5,7 +5,7 @@ import pytest
 
 from nfe_engine.camera import Camera
 from nfe_engine.cli import main
-from nfe_engine.editing import Cancelled, resize_labels
+from nfe_engine.editing import Cancelled, edit_warnings, painted_iou, resize_labels
 from nfe_engine.errors import NFEError
 from nfe_engine.face import Face
 from nfe_engine.image_io import colourise_labels, write_png
@@ -44,6 +44,7 @@ def test_edit_moves_the_mask_toward_the_target_and_records_history(tiny_engine):
     assert len(losses) == 4 and losses[-1] < losses[0]
     assert edited.history[-1]["op"] == "edit" and edited.history[-1]["steps"] == 4
     assert "hair" in edited.history[-1]["labels"]
+    assert set(edited.history[-1]["iou"]) == {"hair", "lip"} and all(0 <= v <= 1 for v in edited.history[-1]["iou"].values())
     assert edited.appearance.mean.equal(face.appearance.mean) and edited.appearance.std.equal(face.appearance.std)
     assert not edited.ws.equal(face.ws)
     again = tiny_engine.edit(edited, CAM, target, steps=1, size=64)  # edits stack up in the history
@@ -69,6 +70,24 @@ def test_edit_cancel_and_bad_masks(tiny_engine):
         tiny_engine.edit(face, CAM, target, np.zeros((64, 64), bool), steps=1, size=64)
     with pytest.raises(NFEError, match="at least 1"):
         tiny_engine.edit(face, CAM, target, steps=0, size=64)
+
+
+def test_painted_iou_and_the_warning_for_what_an_edit_could_not_draw():
+    hair, nose, skin = label_index("hair"), label_index("nose"), label_index("skin")
+    before = np.full((4, 4), skin, np.uint8)
+    target = before.copy()
+    target[0, :] = hair  # 4 painted hair pixels
+    target[3, 0] = nose  # 1 painted nose pixel
+    after = before.copy()
+    after[0, :3] = hair
+    after[1, 0] = hair  # 3 of 4 drawn, one spilled: IoU 3/5; the nose not drawn: 0
+    roi = np.ones((4, 4), bool)
+    iou = painted_iou(target, before, after, roi)
+    assert iou == {"nose": 0.0, "hair": 0.6}
+    roi[1, 0] = False  # the spill is outside the region, so not counted
+    assert painted_iou(target, before, after, roi)["hair"] == 0.75
+    (note,) = edit_warnings({"op": "edit", "iou": iou})
+    assert "nose at IoU 0.00" in note and edit_warnings({"op": "edit"}) == []
 
 
 def test_resize_labels_is_nearest():
