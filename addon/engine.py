@@ -107,7 +107,8 @@ class JobOperator:
         return {"FINISHED"}
 
     def _finished(self, context, result):
-        """`finish`, then the engine's warnings (a face made by another model) for the user to see."""
+        """`finish`, then the engine's warnings for the user to see (a face made by another model, a label an
+        edit could not draw)."""
         self.finish(context, result)
         for note in result.get("warnings", ()):
             self.report({"WARNING"}, note)

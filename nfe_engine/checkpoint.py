@@ -25,10 +25,14 @@ MODEL_FORMAT = "nfe-model"
 FORMAT_VERSION = "1"
 
 
-def save_model(path: str | os.PathLike, generator: TriPlaneGenerator, source: str = "", extra: dict | None = None) -> None:
-    """Write the generator (weights + config) to `path` atomically."""
+def save_model(path: str | os.PathLike, generator: TriPlaneGenerator, source: str = "", extra: dict | None = None,
+               model_id: str = "") -> None:
+    """Write the generator (weights + config) to `path` atomically. `model_id`: the id faces made with it
+    record, where it is not the file's own (a converted pickle keeps the pickle's, so its faces stay its)."""
     tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in generator.state_dict().items()}
     meta = {"format": MODEL_FORMAT, "format_version": FORMAT_VERSION, "config": generator.cfg.to_json(), "source": source}
+    if model_id:
+        meta["model_id"] = model_id
     if extra:
         meta["extra"] = json.dumps(extra, sort_keys=True)
     with atomic_path(path) as tmp:

@@ -215,7 +215,7 @@ def _load_faces(engine, *paths, warnings: list[str]):
     faces = [engine.check_face(Face.load(path), path) if path else None for path in paths]
     for path, face in zip(paths, faces):
         note = face and engine.foreign_face(face, path)
-        if note:
+        if note and note not in warnings:  # the same file given twice is warned about once
             _warn(warnings, note)
     return faces
 
@@ -339,6 +339,7 @@ def _cmd_render(args) -> dict:
 def _cmd_convert(args) -> dict:
     from .checkpoint import save_model
     from .eg3d_pickle import import_generator
+    from .engine import model_file_id
 
     out_dir = Path(args.out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -346,7 +347,7 @@ def _cmd_convert(args) -> dict:
     generator, source = import_generator(args.pickle, key=args.key)
     out_dir.mkdir(parents=True, exist_ok=True)
     out = out_dir / (Path(args.pickle).stem + ".safetensors")
-    save_model(out, generator, source=source)
+    save_model(out, generator, source=source, model_id=model_file_id(generator, args.pickle))  # the pickle's faces stay its
     return {"outputs": {"model": str(out)}, "preset": generator.cfg.name,
             "parameters": sum(p.numel() for p in generator.parameters())}
 

@@ -140,26 +140,30 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
             progress(step, cfg.steps, {k: float(v.detach()) for k, v in terms.items()})
     roi_np = roi_t.numpy()
     changed = sorted({LABEL_NAMES[i] for i in np.unique(np.concatenate([target[roi_np], before["labels"][roi_np]]))})
-    edited = Face((ws0 + delta).detach().cpu(), face.appearance, face.model_id, face.seed, face.truncation, list(face.history), face.tuning)
+    edited = Face((ws0 + delta).detach().cpu(), face.appearance, engine.model_id, face.seed, face.truncation, list(face.history), face.tuning)
     after = engine.render(edited, camera, size, ("labels",), jitter=False)["labels"]
     op = {"op": "edit", "camera": camera.label().round(6).tolist(), "steps": cfg.steps, "roi_pixels": int(roi_np.sum()),
-          "labels": changed, "iou": painted_iou(target, before["labels"], after, roi_np)}
+          "labels": changed, "iou": painted_iou(target, before["labels"], after, roi_np), **engine.provenance(face)}
     edited.history.append(op)
     return edited
 
 
 def painted_iou(target: np.ndarray, before: np.ndarray, after: np.ndarray, roi: np.ndarray) -> dict[str, float]:
     """How far an edit drew what was painted: for each label the target gives pixels it did not have
-    before, IoU of the edited mask's label against the target's inside the region of interest.
+    before, the IoU of the pixels the edit gave that label against those the target gave it, inside the
+    region of interest (pixels that had the label before count for neither: an edit that drew nothing
+    scores 0, however much of the label was already there).
     target, before, after (S, S) uint8 labels; roi (S, S) bool -> {label name: IoU}."""
     painted = np.unique(target[roi & (target != before)])
-    t, a = target[roi], after[roi]
-    return {LABEL_NAMES[i]: round(float(((t == i) & (a == i)).sum() / max(((t == i) | (a == i)).sum(), 1)), 4) for i in painted}
+    gained_t = lambda i: roi & (target == i) & (before != i)  # noqa: E731
+    gained_a = lambda i: roi & (after == i) & (before != i)  # noqa: E731
+    return {LABEL_NAMES[i]: round(float((gained_t(i) & gained_a(i)).sum() / (gained_t(i) | gained_a(i)).sum()), 4) for i in painted}
 
 
 def edit_warnings(op: dict, below: float = 0.2) -> list[str]:
     """A warning for each painted label an edit (`op`, the history entry) drew at IoU under `below`: the
-    model may not render that label (the default model renders eight, docs/model-card.md) or that shape."""
+    model may not render that label (the default model renders no glasses or open mouth, docs/editing.md)
+    or that shape."""
     return [f"the edit drew {label} at IoU {iou:.2f} of the painted shape: this model may not render {label}, or not "
             f"that shape, at this view; the face was saved with the edit as it came out"
             for label, iou in op.get("iou", {}).items() if iou < below]

@@ -48,6 +48,11 @@ def seed_latent(seed: int, z_dim: int) -> np.ndarray:
     return np.random.RandomState(seed).randn(1, z_dim)
 
 
+def model_file_id(generator: TriPlaneGenerator, path: str | os.PathLike) -> str:
+    """The id a model file's faces record: preset and file digest ("tiny:1a2b..."), see `Engine.foreign_face`."""
+    return f"{generator.cfg.name}:{file_digest(path)}"
+
+
 class Engine:
     def __init__(self, generator: TriPlaneGenerator, model_id: str, device: torch.device, source: str = "", precision: str = "auto"):
         self.precision = resolve_precision(precision, device)
@@ -88,10 +93,11 @@ class Engine:
             from .eg3d_pickle import import_generator
 
             generator, source = import_generator(path)
+            meta = {}
         else:
             generator, meta = load_model(path)
             source = meta.get("source", "")
-        return cls(generator, f"{generator.cfg.name}:{file_digest(path)}", dev, source, precision)
+        return cls(generator, meta.get("model_id") or model_file_id(generator, path), dev, source, precision)
 
     @property
     def cfg(self):
@@ -251,9 +257,14 @@ class Engine:
         """`geometry`'s face with `appearance`'s F_app (the CAM); `mix` in [0, 1] interpolates the statistics
         from the face's own (0) to the donor's (1). The W+ latent, hence the geometry, is kept exactly."""
         stats = geometry.appearance.lerp(appearance.appearance, float(mix))
-        op = {"op": "style", "appearance_seed": appearance.seed, "mix": float(mix)}
-        return Face(geometry.ws.clone(), stats, geometry.model_id, geometry.seed, geometry.truncation, [*geometry.history, op],
+        op = {"op": "style", "appearance_seed": appearance.seed, "mix": float(mix), **self.provenance(geometry)}
+        return Face(geometry.ws.clone(), stats, self.model_id, geometry.seed, geometry.truncation, [*geometry.history, op],
                     geometry.tuning)
+
+    def provenance(self, face: Face) -> dict:
+        """For the history entry of an operation this model made on `face`: the model the face came from,
+        where it was another (the result is this model's face, and records this model's id)."""
+        return {"from_model": face.model_id} if face.model_id and face.model_id != self.model_id else {}
 
     def mesh(self, face: Face, resolution: int = 256, texture_size: int = 2048, progress=None, **options):
         """The face's head as a `mesh.extract.HeadMesh` (vertices, faces, normals, UVs, baked texture,

@@ -2,7 +2,9 @@
 
 Protocol: one JSON request per line on stdin, `{"id": str, "op": str, "params": {...}}`; JSON events per
 line on stdout: `{"id", "event": "progress", "fraction", "message"}`, `{"id", "event": "result",
-"result": {...}}` or `{"id", "event": "error", "message"}` (a message a user can act on). Large payloads
+"result": {...}}` or `{"id", "event": "error", "message"}` (a message a user can act on). A result may
+carry `"warnings": [str]`: the job was done, but the user should know (a face made by another model, a
+label an edit could not draw). Large payloads
 (face files, masks, images, meshes) travel as files whose paths the request names; outputs are written
 atomically, so a cancelled or failed job leaves none behind. `{"op": "cancel", "params": {"job": id}}`
 stops that job at its next step (edits check between optimisation steps, meshes between stages).
@@ -82,7 +84,7 @@ class Worker:
         e = self._engine()
         face = e.check_face(Face.load(path), path)
         note = e.foreign_face(face, path)
-        if note:
+        if note and note not in self.warnings:
             self.warnings.append(note)
         return face
 
@@ -224,7 +226,7 @@ class Worker:
             self.cancelled.discard(job)
             self.emit({"id": job, "event": "error", "message": f"{op}: cancelled before it started", "cancelled": True})
             return True
-        self.warnings = []  # this job's (a face made by another model), reported in its result
+        self.warnings = []  # this job's (a face made by another model, a label an edit could not draw), in its result
         try:
             result = fn(job, request.get("params") or {})
             if self.warnings:

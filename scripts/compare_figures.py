@@ -1,10 +1,12 @@
 """Every measured figure the docs show, before and after a re-ship: the JSON files under docs/ against
 the same files at a git revision, one line per changed number (what the docs' prose must follow).
 
-  python scripts/compare_figures.py [--rev HEAD] [--all] [FILE ...]   (default: the files the ship script redoes)
+  python scripts/compare_figures.py [--rev HEAD] [--all] [FILE ...]   (default: the files the ship script redoes;
+  paths relative to the repository)
 
 List items are named by their `edit`, `seed` or `name` where they have one, so a case keeps its name when
-the list is reordered. Timings (keys ending in `seconds`, `minutes`, `_s`) are left out unless --all.
+the list is reordered. Timings (keys, or keys above them, ending in `seconds`, `minutes`, `_s`) are
+left out unless --all.
 """
 
 from __future__ import annotations
@@ -29,36 +31,42 @@ def _name(item, index: int) -> str:
     return f"[{index}]"
 
 
-def flatten(value, prefix: str = "") -> dict[str, float]:
-    """Numeric leaves of a JSON value by their path (`masks.iou.nose`, `edits.cases[bigger_nose 900100].iou_30deg`)."""
+def flatten(value, prefix: str = "") -> dict[str, float | int]:
+    """Numeric leaves of a JSON value by their path (`masks.iou.nose`, `edits.cases[bigger_nose 900100].iou_30deg`);
+    integers stay integers (counts, seeds: compared exactly)."""
     if isinstance(value, bool):
         return {}
     if isinstance(value, (int, float)):
-        return {prefix: float(value)}
+        return {prefix: value}
     if isinstance(value, dict):
         out = {}
         for k, v in value.items():
             out.update(flatten(v, f"{prefix}.{k}" if prefix else str(k)))
         return out
     if isinstance(value, list):
+        names = [_name(v, i) for i, v in enumerate(value)]
         out = {}
-        for i, v in enumerate(value):
-            out.update(flatten(v, prefix + _name(v, i)))
+        for i, (v, name) in enumerate(zip(value, names)):
+            out.update(flatten(v, prefix + (name if names.count(name) == 1 else f"{name[:-1]} #{i}]")))
         return out
     return {}
 
 
-def changes(old: dict[str, float], new: dict[str, float], timings: bool = False) -> list[str]:
-    """'path: old -> new' for each number that changed (beyond rounding to 4 significant digits), appeared or went."""
+def _show(x) -> str:
+    return "-" if x is None else f"{x:,}" if isinstance(x, int) else f"{x:.4g}"
+
+
+def changes(old: dict, new: dict, timings: bool = False) -> list[str]:
+    """'path: old -> new' for each number that changed (floats: beyond 4 significant digits; integers:
+    at all), appeared or went."""
     lines = []
     for key in sorted(set(old) | set(new)):
-        if not timings and key.split(".")[-1].split("[")[0].endswith(TIMINGS):
+        if not timings and any(part.split("[")[0].endswith(TIMINGS) for part in key.split(".")):
             continue
         a, b = old.get(key), new.get(key)
-        if a is not None and b is not None and f"{a:.4g}" == f"{b:.4g}":
+        if a is not None and b is not None and _show(a) == _show(b):
             continue
-        show = lambda x: "-" if x is None else f"{x:.4g}"  # noqa: E731
-        lines.append(f"  {key}: {show(a)} -> {show(b)}")
+        lines.append(f"  {key}: {_show(a)} -> {_show(b)}")
     return lines
 
 
@@ -68,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rev", default="HEAD", help="git revision to compare against (default HEAD)")
     p.add_argument("--all", action="store_true", help="timings too")
     args = p.parse_args(argv)
+    if subprocess.run(["git", "rev-parse", "--verify", "--quiet", args.rev + "^{commit}"], cwd=ROOT, capture_output=True).returncode:
+        sys.exit(f"compare_figures: {args.rev!r} is not a git revision of {ROOT}")
     for name in args.files:
         shown = subprocess.run(["git", "show", f"{args.rev}:{name}"], cwd=ROOT, capture_output=True, text=True)
         old = json.loads(shown.stdout) if shown.returncode == 0 else {}

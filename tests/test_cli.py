@@ -112,6 +112,7 @@ def test_convert_writes_a_loadable_model(tmp_path, capsys):
     result = json.loads(capsys.readouterr().out)
     engine = Engine.load(result["outputs"]["model"])
     assert engine.cfg.name == "nfe_ffhq64" and engine.cfg.rendering.neural_rendering_resolution == 64
+    assert engine.model_id == Engine.load(tmp_path / "net.pkl").model_id  # the pickle's faces are the converted model's
 
 
 def test_bench_edit_times_a_real_edit(capsys):

@@ -1,5 +1,8 @@
 """Mask-guided editing and style transfer on the tiny preset (untrained weights: behaviour, not quality)."""
 
+import dataclasses
+import json
+
 import numpy as np
 import pytest
 
@@ -51,6 +54,15 @@ def test_edit_moves_the_mask_toward_the_target_and_records_history(tiny_engine):
     assert [h["op"] for h in again.history] == ["generate", "edit", "edit"]
 
 
+def test_edits_and_styles_of_a_face_from_another_model_are_this_models(tiny_engine):
+    face = dataclasses.replace(tiny_engine.generate(seed=3), model_id="tiny:0123abcd")
+    _, target = _target(tiny_engine, face)
+    for made in (tiny_engine.edit(face, CAM, target, steps=1, size=64), tiny_engine.style(face, face)):
+        assert made.model_id == tiny_engine.model_id and made.history[-1]["from_model"] == "tiny:0123abcd"
+        assert tiny_engine.foreign_face(made) is None
+    assert "from_model" not in tiny_engine.style(tiny_engine.generate(seed=3), face).history[-1]
+
+
 def test_edit_cancel_and_bad_masks(tiny_engine):
     face = tiny_engine.generate(seed=4)
     ws = face.ws.clone()
@@ -87,6 +99,8 @@ def test_painted_iou_and_the_warning_for_what_an_edit_could_not_draw():
     roi[1, 0] = False  # the spill is outside the region, so not counted
     assert painted_iou(target, before, after, roi)["hair"] == 0.75
     (note,) = edit_warnings({"op": "edit", "iou": iou})
+    before[1, :] = target[1, :] = hair  # hair already there beside the stroke, and the edit drew nothing: 0, not the old hair's share
+    assert painted_iou(target, before, before, np.ones((4, 4), bool)) == {"hair": 0.0, "nose": 0.0}
     assert "nose at IoU 0.00" in note and edit_warnings({"op": "edit"}) == []
 
 
@@ -97,16 +111,19 @@ def test_resize_labels_is_nearest():
     assert set(np.unique(out)) == {0, 3} and (out[:4] == 3).all() and (out[4:] == 0).all()
 
 
-def test_cli_edit_and_style(tmp_path, tiny_engine):
+def test_cli_edit_and_style(tmp_path, tiny_engine, capsys):
     assert main(["generate", "--model", "init:tiny", "--seed", "5", "--out", str(tmp_path / "a.nfe")]) == 0
     assert main(["generate", "--model", "init:tiny", "--seed", "6", "--out", str(tmp_path / "b.nfe")]) == 0
     face = Face.load(tmp_path / "a.nfe")
     _, target = _target(tiny_engine, face, Camera.orbit(10, 0))
     big = np.repeat(np.repeat(target, 3, axis=0), 3, axis=1)  # another size: resized with nearest
     write_png(tmp_path / "mask.png", colourise_labels(big))
+    capsys.readouterr()
     assert main(["edit", str(tmp_path / "a.nfe"), "--model", "init:tiny", "--mask", str(tmp_path / "mask.png"), "--yaw", "10",
-                 "--steps", "2", "--out", str(tmp_path / "edited.nfe")]) == 0
-    assert Face.load(tmp_path / "edited.nfe").history[-1]["op"] == "edit"
+                 "--steps", "2", "--out", str(tmp_path / "edited.nfe"), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["edit"] == Face.load(tmp_path / "edited.nfe").history[-1] and result["edit"]["op"] == "edit"
+    assert result.get("warnings", []) == edit_warnings(result["edit"])
     assert main(["style", str(tmp_path / "a.nfe"), "--model", "init:tiny", "--appearance", str(tmp_path / "b.nfe"), "--mix", "0.5",
                  "--out", str(tmp_path / "s.nfe")]) == 0
     assert Face.load(tmp_path / "s.nfe").history[-1]["mix"] == 0.5

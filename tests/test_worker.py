@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+from nfe_engine.editing import edit_warnings
 from nfe_engine.image_io import colourise_labels, read_image, write_png
 from nfe_engine.labels import label_index
 
@@ -85,6 +86,8 @@ def test_edit_reports_progress_and_cancel_leaves_nothing(client, tmp_path):
     client.send("e", "edit", face=str(tmp_path / "a.nfe"), mask=str(tmp_path / "mask.png"), camera={"yaw": 0}, steps=2, out=str(tmp_path / "e.nfe"))
     events = client.until_done("e")
     assert [e["event"] for e in events] == ["progress", "progress", "result"] and events[1]["fraction"] == 1.0
+    result = events[-1]["result"]
+    assert set(result["edit"]["iou"]) == {"hair"} and result.get("warnings", []) == edit_warnings(result["edit"])
     client.send("e2", "edit", face=str(tmp_path / "a.nfe"), mask=str(tmp_path / "mask.png"), camera={"yaw": 0}, steps=500, out=str(tmp_path / "e2.nfe"))
     client.send("c", "cancel", job="e2")
     events = client.until_done("e2")

@@ -3,6 +3,7 @@ Python (the bpy module), in a process of its own with its user folder in a tempo
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -54,7 +55,7 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert r["after_kill"] == 5  # the killed worker came back for the next operation
     assert all(exists and beside for _, exists, beside in r["reopened"]) and len(r["reopened"]) == 5
     assert r["preview_after_reopen"]
-    assert r["preview_of_old_face"] and "was made with model tiny:0123abcd" in r["stdout"]  # reported as a warning
+    assert r["preview_of_old_face"] and re.search(r"Warning: \S+ was made with model tiny:0123abcd", r["stdout"])  # a warning report
 
 
 def test_import_mesh_with_the_default_model(addon_zip, tmp_path):
