@@ -226,29 +226,37 @@ def gradient(loss: torch.Tensor, params: list[torch.Tensor]) -> torch.Tensor:
 
 
 def bench_train(repeats: int = 3) -> dict:
-    """A training step (forward and backward) of each stage in fp32 and under bf16 autocast, alternated in
-    one run; and, on the same batch, how far bf16 moves the loss and the gradient from fp32's."""
+    """A training step (forward and backward) of each stage in fp32, under bf16 autocast, and under bf16
+    with the coarse pass not differentiated (`--coarse-grad off`), alternated in one run; and, on the same
+    batch, how far bf16 moves the loss and the gradient from fp32's, and the frozen coarse pass from bf16's."""
     from .precision import resolve_precision
+    from .rendering.renderer import coarse_gradients
 
     if resolve_precision("auto", "cpu") != "bf16":
         raise NFEError("bench train compares bf16 against fp32, but this CPU has no native bf16 (AVX512-BF16 / AMX)")
+    arms = {"fp32": ("fp32", True), "bf16": ("bf16", True), "coarse_off": ("bf16", False)}
+    cosine = lambda a, b: round(float(torch.nn.functional.cosine_similarity(grads[a], grads[b], 0)), 4)  # noqa: E731
     report = {}
     for stage, (loss_fn, params) in _training_steps().items():
-        times = {"fp32": [], "bf16": []}
+        times = {arm: [] for arm in arms}
         grads, losses = {}, {}
         for i in range(repeats + 1):  # the first round warms up and is not timed
-            for precision in ("fp32", "bf16"):
+            for arm, (precision, coarse) in arms.items():
                 t0 = time.perf_counter()
-                loss, _ = loss_fn(precision)
-                grads[precision] = gradient(loss, params)
+                with coarse_gradients(coarse):
+                    loss, _ = loss_fn(precision)
+                    grads[arm] = gradient(loss, params)
                 if i:
-                    times[precision].append(time.perf_counter() - t0)
-                losses[precision] = float(loss.detach())
-        fp32, bf16 = statistics.median(times["fp32"]), statistics.median(times["bf16"])
+                    times[arm].append(time.perf_counter() - t0)
+                losses[arm] = float(loss.detach())
+        fp32, bf16, off = (statistics.median(times[arm]) for arm in arms)
         report[stage] = {"fp32_s": round(fp32, 3), "bf16_s": round(bf16, 3), "speedup": round(fp32 / bf16, 2),
                          "loss_relative_change": round(losses["bf16"] / losses["fp32"] - 1, 4),
-                         "gradient_cosine": round(float(torch.nn.functional.cosine_similarity(grads["fp32"], grads["bf16"], 0)), 4),
-                         "gradient_norm_ratio": round(float(grads["bf16"].norm() / grads["fp32"].norm()), 3)}
+                         "gradient_cosine": cosine("fp32", "bf16"),
+                         "gradient_norm_ratio": round(float(grads["bf16"].norm() / grads["fp32"].norm()), 3),
+                         "coarse_off_s": round(off, 3), "coarse_off_speedup_over_bf16": round(bf16 / off, 2),
+                         "coarse_off_gradient_cosine_with_bf16": cosine("bf16", "coarse_off"),
+                         "coarse_off_gradient_norm_ratio": round(float(grads["coarse_off"].norm() / grads["bf16"].norm()), 3)}
     report["threads"] = torch.get_num_threads()
     return report
 

@@ -169,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-resume", action="store_true", help="base/nfe: start afresh even if a checkpoint exists")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",  # precision.PRECISIONS (torch-free here)
                    help="base/nfe: the forward pass in bf16 autocast (auto: where the CPU has native bf16, about 1.5-1.8x faster a step) or fp32")
+    p.add_argument("--coarse-grad", choices=("on", "off"), default="on",
+                   help="base/nfe: differentiate the coarse pass of each render too (on, as EG3D) or only the importance pass "
+                        "(off: a base step about 1.2x faster, nearly the same gradient; nfe bench train)")
     p.add_argument("--cache", default=None, help="folder for the rendered training views (default out/<stage>_data)")
     p.add_argument("--out", required=True, help="parser: file to write (.safetensors); base/nfe: run folder")
 
@@ -413,7 +416,8 @@ def _cmd_train(args) -> dict:
 
         from .training.base import BaseTrainConfig, train_base
 
-        cfg = BaseTrainConfig(preset=args.preset, seed=args.seed, init=args.init, precision=args.precision)
+        cfg = BaseTrainConfig(preset=args.preset, seed=args.seed, init=args.init, precision=args.precision,
+                              coarse_grad=args.coarse_grad == "on")
         cfg = replace(cfg, **{k: v for k, v in (("heads", args.heads), ("steps", args.steps), ("batch", args.batch), ("until", args.until),
                                                 ("mapping_lr_scale", args.mapping_lr_scale), ("lr", args.lr)) if v is not None})
         return train_base(cfg, args.out, args.cache or "out/base_data", args.device, args.max_minutes, not args.no_resume, log)
@@ -424,7 +428,8 @@ def _cmd_train(args) -> dict:
 
         if not args.base:
             raise NFEError("nfe train nfe needs --base: the frozen base generator (.safetensors or EG3D .pkl)")
-        cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation), init=args.init, parser=args.parser, precision=args.precision)
+        cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation), init=args.init, parser=args.parser, precision=args.precision,
+                             coarse_grad=args.coarse_grad == "on")
         cfg = replace(cfg, **{k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("lr", args.lr)) if v is not None})
         return train_nfe(cfg, args.base, args.out, args.device, args.max_minutes, not args.no_resume, log)
     return _train_parser(args, log)

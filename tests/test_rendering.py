@@ -119,3 +119,35 @@ def test_empty_rays_give_finite_depth_gradients():
     assert depth[0, 0, 0].item() == pytest.approx(2.5) and depth[0, 1, 0].item() == float("inf")
     depth.clamp(2, 3).sum().backward()
     assert torch.isfinite(w.grad).all()
+
+
+def test_coarse_gradients_off_renders_the_same_and_differentiates_only_the_importance_pass():
+    from nfe_engine.rendering.renderer import coarse_gradients
+
+    scale = torch.tensor(1.0, requires_grad=True)
+    seen = []  # per query: does its output carry a gradient?
+
+    def field(pts):
+        r = pts.norm(dim=-1, keepdim=True)
+        raw = (0.6 - r) * 40 * scale  # a ball of radius 0.6 at the origin
+        seen.append(raw.requires_grad)
+        return raw, torch.cat([pts, r], -1) * scale
+
+    cam = Camera.orbit(10, 5)
+    o, d = pixel_rays(torch.from_numpy(cam.cam2world)[None], torch.from_numpy(cam.intrinsics)[None], 8)
+    cfg = RenderingConfig(depth_resolution=24, depth_resolution_importance=24)
+    grads = {}
+    for on in (True, False):
+        seen.clear()
+        with coarse_gradients(on):
+            feats, depth, opacity = render_rays(field, o, d, cfg, jitter=False)
+        assert seen == [on, True]  # the coarse query, then the importance query
+        (grads[on],) = torch.autograd.grad(feats.sum() + depth.sum() + opacity.sum(), scale)
+        grads[on, "out"] = (feats.detach(), depth.detach(), opacity.detach())
+    for a, b in zip(grads[True, "out"], grads[False, "out"]):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)  # the same render
+    assert grads[False] != 0 and grads[False] != grads[True]
+    seen.clear()
+    with coarse_gradients(False):  # without an importance pass the coarse one is all there is: still differentiated
+        render_rays(field, o, d, RenderingConfig(depth_resolution=24, depth_resolution_importance=0), jitter=False)
+    assert seen == [True]

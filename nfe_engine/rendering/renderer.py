@@ -5,11 +5,18 @@ here features are 32 colour channels, followed by 15 semantic logits for a disen
 `reference=True` renders exactly as EG3D's code (merge and sort every feature, midpoint-average,
 composite); the default marches density and depth only and composites features per sample set
 (see ray_marcher.py), with equal results.
+
+`coarse_gradients(False)` (training's `coarse_grad=False`) renders the same values but differentiates
+only the importance pass: the coarse samples enter the march as constants. It saves the coarse pass's
+backward (a base step 1.2x faster, its gradient at cosine 0.996 with the full one; `nfe bench train`).
+EG3D differentiates both passes.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+import contextlib
+import contextvars
+from typing import Callable, Iterator
 
 import torch
 
@@ -19,6 +26,18 @@ from .ray_marcher import composite_depth, interval_weights, march, sample_weight
 from .sampling import importance_depths, merge_sorted, stratified_depths
 
 Field = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+_COARSE_GRAD = contextvars.ContextVar("coarse_grad", default=True)
+
+
+@contextlib.contextmanager
+def coarse_gradients(enabled: bool) -> Iterator[None]:
+    """Within: whether renders differentiate the coarse (stratified) pass. Off, only the importance pass
+    carries gradients (a model without one keeps its coarse gradients: it has nothing else)."""
+    token = _COARSE_GRAD.set(bool(enabled))
+    try:
+        yield
+    finally:
+        _COARSE_GRAD.reset(token)
 
 
 def _render_chunk(field: Field, origins, dirs, cfg: RenderingConfig, jitter: bool, generator, reference: bool):
@@ -32,7 +51,9 @@ def _render_chunk(field: Field, origins, dirs, cfg: RenderingConfig, jitter: boo
         return sigma.reshape(n, r, s, 1), feats.reshape(n, r, s, feats.shape[-1])
 
     coarse = stratified_depths(n, r, cfg.ray_start, cfg.ray_end, cfg.depth_resolution, jitter, generator, origins.device)
-    sets = [(coarse, *query(coarse))]
+    frozen = cfg.depth_resolution_importance > 0 and not _COARSE_GRAD.get()
+    with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen):
+        sets = [(coarse, *query(coarse))]
     if cfg.depth_resolution_importance > 0:
         with full_precision(origins.device):
             weights, _ = interval_weights(sets[0][1], coarse)

@@ -30,6 +30,7 @@ from ..config import preset
 from ..generator import TriPlaneGenerator
 from ..losses.lpips import LPIPS
 from ..precision import resolve_precision, training_autocast
+from ..rendering.renderer import coarse_gradients
 from ..synthetic.world import world_latent
 from .base_data import ViewSet, render_view_set
 from .loop import Deadline, all_reduce_mean, end_distributed, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run, stop_together
@@ -59,6 +60,7 @@ class BaseTrainConfig:
     mapping_lr_scale: float = 100.0
     until: int | None = None  # stop at this step (the schedule still runs over `steps`); None: at `steps`
     precision: str = "auto"  # the forward pass under bf16 autocast where the CPU has native bf16 (precision.py)
+    coarse_grad: bool = True  # False: differentiate only the importance pass (rendering/renderer.py `coarse_gradients`)
 
 
 def _targets(data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int, white_back: bool = False) -> dict[str, torch.Tensor]:
@@ -149,7 +151,7 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
         idx = rng.integers(0, n_views, cfg.batch)
         t = {k: v.to(dev) for k, v in _targets(data, idx, raw_size, G.cfg.rendering.white_back).items()}
         cond = _conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
-        with training_autocast(dev, cfg.precision):
+        with training_autocast(dev, cfg.precision), coarse_gradients(cfg.coarse_grad):
             loss, terms = model(t, lpips, cfg, cond)
         skipped += not optimiser_step(loss, opt)
         step += 1

@@ -43,6 +43,7 @@ from ..losses.histogram import part_histogram_loss
 from ..losses.lpips import LPIPS
 from ..parsing import FaceParser
 from ..precision import full_precision, resolve_precision, training_autocast
+from ..rendering.renderer import coarse_gradients
 from .loop import Deadline, all_reduce_mean, end_distributed, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run, stop_together
 from .parser import EMBEDDED_PARSER, load_parser
 
@@ -67,6 +68,7 @@ class NFETrainConfig:
     init: str | None = None  # start G~ from this NeRFFaceEditing model file (e.g. the shipped default) instead of a copy of G
     parser: str | None = None  # Theta, the teacher of L_Recon's cross-entropy (a parser file or the public .pth; default: the embedded one)
     precision: str = "auto"  # the forward pass under bf16 autocast where the CPU has native bf16 (precision.py)
+    coarse_grad: bool = True  # False: differentiate only the importance pass (rendering/renderer.py `coarse_gradients`)
 
 
 def disentangled_copy(G: TriPlaneGenerator, variant: str = "disentangled") -> TriPlaneGenerator:
@@ -200,7 +202,7 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
         z = torch.from_numpy(rng.standard_normal((cfg.batch, z_dim))).float().to(dev)
         cams = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
         cond = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
-        with training_autocast(dev, cfg.precision):
+        with training_autocast(dev, cfg.precision), coarse_gradients(cfg.coarse_grad):
             loss, terms = model(parser, lpips, cfg, z, cond, cams)
         skipped += not optimiser_step(loss, opt)
         step += 1
