@@ -7,6 +7,7 @@
 #   2. stage 2 (NeRFFaceEditing) and its no-L_Sim ablation side by side, one core each, same steps,
 #      then stage 2 alone for 1200 more steps (and the ablation measured);
 #   3. stage 1, run 4 (a fresh lr-1e-3 schedule from run 3), stage 2 runs 3, 4 and 5 on it, each from the last's weights;
+#   3b. stage 1, run 5 (bf16, torchrun on two processes) and stage 2 run 6 on it, from run 5's weights;
 #   4. ships the pair (scripts/ship_default_model.sh: copies, `nfe eval`, every figure).
 # Each run stops cleanly at its --max-minutes and resumes where it stopped when run again.
 #   scripts/train_default_model.sh [OUT_DIR]        (default out/)
@@ -41,4 +42,12 @@ OMP_NUM_THREADS=1 $nfe train nfe --base "$base" --init "$out/train_nfe4/nfe.safe
 # schedule then spanned 1800 steps), the rest as here.
 OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
     --base "$base" --init "$out/train_nfe5/nfe.safetensors" --steps 1400 --out "$out/train_nfe6"
-scripts/ship_default_model.sh "$base" "$out/train_nfe6/nfe.safetensors"
+# stage 1, run 5: a fresh schedule from run 4's weights, bf16, two processes (the views rendered first, two at a time)
+.venv/bin/python -m nfe_engine.training.base_data 1000000 2000 4 128 "$out/base_data"
+OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train base \
+    --preset tiny --init "$base" --steps 2400 --lr 1e-3 --batch 4 --max-minutes 75 --cache "$out/base_data" --out "$out/train_base5"
+base="$out/train_base5/base.safetensors"
+# stage 2, run 6: a fresh schedule from run 5's weights on the new base, two processes
+OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
+    --base "$base" --init "$out/train_nfe6/nfe.safetensors" --steps 600 --max-minutes 36 --out "$out/train_nfe7"
+scripts/ship_default_model.sh "$base" "$out/train_nfe7/nfe.safetensors"
