@@ -507,9 +507,9 @@ COMMANDS = {"generate": _cmd_generate, "render": _cmd_render, "edit": _cmd_edit,
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        args.warnings = []  # what the command warned about on stderr, reported in its result too
+        args.warnings = []  # what the command warned about on stderr, reported in its JSON result too
         result = COMMANDS[args.command](args)
-        if args.warnings:
+        if args.warnings and args.json:
             result["warnings"] = args.warnings
     except NFEError as exc:
         print(f"nfe: error: {exc}", file=sys.stderr)

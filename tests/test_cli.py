@@ -98,6 +98,9 @@ def test_a_face_from_another_model_of_the_same_shapes_renders_with_a_warning(tmp
     (note,) = json.loads(captured.out)["warnings"]
     assert "tiny:0123abcd" in note and "init:tiny:seed0" in note
     assert captured.err.strip() == f"nfe: warning: {note}" and (tmp_path / "x.png").is_file()
+    assert main(["render", str(face), "--model", "init:tiny", "--size", "32", "--out", str(tmp_path / "x.png")]) == 0
+    captured = capsys.readouterr()  # without --json the warning is on stderr alone, not printed again
+    assert "warning" not in captured.out and captured.err.count("nfe: warning:") == 1
 
 
 def test_convert_writes_a_loadable_model(tmp_path, capsys):
