@@ -154,10 +154,12 @@ def painted_iou(target: np.ndarray, before: np.ndarray, after: np.ndarray, roi: 
     region of interest (pixels that had the label before count for neither: an edit that drew nothing
     scores 0, however much of the label was already there).
     target, before, after (S, S) uint8 labels; roi (S, S) bool -> {label name: IoU}."""
-    painted = np.unique(target[roi & (target != before)])
-    gained_t = lambda i: roi & (target == i) & (before != i)  # noqa: E731
-    gained_a = lambda i: roi & (after == i) & (before != i)  # noqa: E731
-    return {LABEL_NAMES[i]: round(float((gained_t(i) & gained_a(i)).sum() / (gained_t(i) | gained_a(i)).sum()), 4) for i in painted}
+    iou = {}
+    for i in np.unique(target[roi & (target != before)]):
+        new = roi & (before != i)
+        painted, drawn = new & (target == i), new & (after == i)
+        iou[LABEL_NAMES[i]] = round(float((painted & drawn).sum() / (painted | drawn).sum()), 4)
+    return iou
 
 
 def edit_warnings(op: dict, below: float = 0.2) -> list[str]:

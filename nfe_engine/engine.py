@@ -126,7 +126,7 @@ class Engine:
     def foreign_face(self, face: Face, what: str = "face") -> str | None:
         """A warning when `face` was made by another model of the same shapes (another file, e.g. an earlier
         default model): it renders, but not as it looked when it was made. None for this model's faces."""
-        if not face.model_id or face.model_id == self.model_id:
+        if not self.provenance(face):
             return None
         return (f"{what} was made with model {face.model_id}, not this model ({self.model_id}): it renders, but not as "
                 f"it looked when it was made; load the model it was made with to see it as it was")

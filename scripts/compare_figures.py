@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
         new = json.loads(path.read_text()) if path.is_file() else {}
         lines = changes(flatten(old), flatten(new), args.all)
         print(f"{name}: {len(lines)} changed" + (" (not at " + args.rev + ")" if shown.returncode else ""))
-        print("\n".join(lines)) if lines else None
+        if lines:
+            print("\n".join(lines))
     return 0
 
 
