@@ -147,12 +147,14 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.add_argument("what", choices=("parser", "base", "nfe"))
     p.add_argument("--preset", default="tiny", help="base: generator preset (tiny, ffhq512, ...)")
-    p.add_argument("--base", help="nfe: the frozen base generator (.safetensors or EG3D .pkl)")
+    p.add_argument("--base", help="nfe: the frozen base generator (.safetensors or EG3D .pkl); parser: also learn this base's "
+                   "images of its training heads, labelled by the world, so Theta reads what stage 2 shows it")
     p.add_argument("--init", help="start from this file's weights: base/nfe a model file (e.g. nfe_engine/models/default_base.safetensors), parser a parser file")
     p.add_argument("--parser", default=None, help="nfe: Theta, the teacher of the cross-entropy (a parser file or the public "
                    "79999_iter.pth; default: the embedded parser)")
     p.add_argument("--views", type=int, default=4000, help="parser: synthetic training views")
-    p.add_argument("--heads", type=int, default=None, help="base/nfe: synthetic training heads")
+    p.add_argument("--heads", type=int, default=None, help="base/nfe: synthetic training heads; parser with --base: the base's "
+                   "training heads whose images it learns (4 views each; default 1000)")
     p.add_argument("--held-out", type=int, default=200, help="parser: held-out views it is measured on")
     p.add_argument("--size", type=int, default=256, help="parser: image size")
     p.add_argument("--detail", type=int, choices=(0, 1, 2), default=None,
@@ -414,13 +416,13 @@ def _cmd_train(args) -> dict:
     if args.what == "base":
         from dataclasses import replace
 
-        from .training.base import BaseTrainConfig, train_base
+        from .training.base import TRAIN_DATA, BaseTrainConfig, train_base
 
         cfg = BaseTrainConfig(preset=args.preset, seed=args.seed, init=args.init, precision=args.precision,
                               coarse_grad=args.coarse_grad == "on")
         cfg = replace(cfg, **{k: v for k, v in (("heads", args.heads), ("steps", args.steps), ("batch", args.batch), ("until", args.until),
                                                 ("mapping_lr_scale", args.mapping_lr_scale), ("lr", args.lr)) if v is not None})
-        return train_base(cfg, args.out, args.cache or "out/base_data", args.device, args.max_minutes, not args.no_resume, log)
+        return train_base(cfg, args.out, args.cache or TRAIN_DATA, args.device, args.max_minutes, not args.no_resume, log)
     if args.what == "nfe":
         from dataclasses import replace
 
@@ -442,10 +444,28 @@ def _train_parser(args, log) -> dict:
     cache = args.cache or "out/parser_data"
     rgb, labels = cached_views(TRAIN_FIRST_SEED, args.views, args.size, cache, "train", log)
     held_out = cached_views(HELD_OUT_FIRST_SEED, args.held_out, args.size, cache, "heldout", log)
+    held_out_generator = None
+    if args.base:  # the base's images: of its training heads to learn, of the eval heads to measure
+        from dataclasses import replace
+
+        import numpy as np
+
+        from .training import base as stage1
+        from .training.parser import cached_generator_views, resized_views
+
+        train_set = replace(stage1.TRAIN_SET, heads=args.heads or 1000)
+        if not 0 < train_set.heads <= stage1.TRAIN_SET.heads:
+            raise NFEError(f"--heads {train_set.heads}: the base was trained on {stage1.TRAIN_SET.heads} heads; give 1 to that many")
+        extra = resized_views(*cached_generator_views(args.base, train_set, stage1.TRAIN_DATA, cache, log), args.size)
+        rgb, labels = np.concatenate([rgb, extra[0]]), np.concatenate([labels, extra[1]])
+        held_out_generator = cached_generator_views(args.base, stage1.EVAL_SET, stage1.EVAL_DATA, cache, log)
     cfg = ParserTrainConfig(size=args.size, seed=args.seed, init=args.init,
                             **{k: v for k, v in (("steps", args.steps), ("lr", args.lr), ("detail", args.detail)) if v is not None})
-    record = train_parser(rgb, labels, cfg, args.out, args.max_minutes, log=log, eval_data=held_out)
-    return {"outputs": {"parser": str(args.out)}, "steps": record["steps_done"], "minutes": record["minutes"], "eval": record["eval"]}
+    record = train_parser(rgb, labels, cfg, args.out, args.max_minutes, log=log, eval_data=held_out, eval_generator=held_out_generator)
+    result = {"outputs": {"parser": str(args.out)}, "steps": record["steps_done"], "minutes": record["minutes"], "eval": record["eval"]}
+    if held_out_generator is not None:
+        result["eval_generator"] = record["eval_generator"]
+    return result
 
 
 def _cmd_eval(args) -> dict:

@@ -37,6 +37,7 @@ from .loop import Deadline, all_reduce_mean, end_distributed, finish_run, init_d
 
 TRAIN_SET = ViewSet(first_seed=1_000_000, heads=2000, views=4, size=128, yaw_range=40.0)
 EVAL_SET = ViewSet(first_seed=900_000, heads=50, views=2, size=128, yaw_range=35.0)
+TRAIN_DATA, EVAL_DATA = "out/base_data", "out/eval_data"  # where the commands cache their renders by default
 
 
 @dataclass

@@ -117,8 +117,10 @@ def class_weights(labels: np.ndarray) -> torch.Tensor:
 
 
 def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, out: str | os.PathLike,
-                 max_minutes: float | None = None, log=print, eval_data: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
-    """rgb (N, H, W, 3) uint8, labels (N, H, W) -> trains, writes `out`, returns the training record."""
+                 max_minutes: float | None = None, log=print, eval_data: tuple[np.ndarray, np.ndarray] | None = None,
+                 eval_generator: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """rgb (N, H, W, 3) uint8, labels (N, H, W) -> trains, writes `out`, returns the training record
+    (`eval`: on `eval_data`, the world's held-out renders; `eval_generator`: on a base's images of held-out heads)."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     net = BiSeNet(NUM_LABELS, cfg.width, detail=cfg.detail)
@@ -152,6 +154,8 @@ def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, ou
     net.eval()
     if eval_data is not None:
         record["eval"] = evaluate_parser(FaceParser(net, input_size=cfg.size), *eval_data)
+    if eval_generator is not None:
+        record["eval_generator"] = evaluate_parser(FaceParser(net, input_size=cfg.size), *eval_generator)
     save_parser(out, net, cfg.size, {k: v for k, v in record.items() if k != "log"})
     return record
 
@@ -203,3 +207,63 @@ def cached_views(first_seed: int, count: int, size: int, cache: str | os.PathLik
                 log(f"parser: rendered {path.name}")
         files.append(path)
     return load_views_npz(files)
+
+
+@torch.no_grad()
+def generator_views(G, data: dict[str, np.ndarray], batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """G's images of the world's heads (seed s is G's latent s, mapped with the frontal camera as the
+    base was trained) at the world's cameras, paired with the world's labels of those views: what Θ must
+    read in stage 2 is G's image, blurrier than any render, so it learns that image as the world's truth.
+    data: a `base_data` view set (heads, views, ...) -> rgb (N, S, S, 3) uint8, labels (N, S, S) uint8."""
+    from ..camera import Camera
+    from ..synthetic.world import world_latent
+
+    G = G.eval()
+    heads, views = data["labels"].shape[:2]
+    size = data["labels"].shape[-1]
+    frontal = torch.from_numpy(Camera.frontal().label()).float()
+    rgb = np.empty((heads * views, size, size, 3), np.uint8)
+    for start in range(0, heads * views, batch):
+        idx = np.arange(start, min(start + batch, heads * views))
+        z = torch.from_numpy(np.stack([world_latent(int(data["seeds"][i // views])).reshape(-1) for i in idx])).float()
+        ws = G.mapping(z, frontal.expand(len(idx), -1))
+        image = G(ws, torch.from_numpy(data["cameras"][idx // views, idx % views]).float(), jitter=False)["image"]
+        if image.shape[-1] != size:
+            image = F.interpolate(image, size=(size, size), mode="area")
+        rgb[idx] = ((image.clamp(-1, 1) * 0.5 + 0.5) * 255).round().byte().permute(0, 2, 3, 1).numpy()
+    return rgb, data["labels"].reshape(heads * views, size, size)
+
+
+def resized_views(rgb: np.ndarray, labels: np.ndarray, size: int, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """Views brought to size² (rgb bilinear with antialiasing as `_batch` does, labels nearest), so views of
+    several sizes can share one training set."""
+    if rgb.shape[1] == size:
+        return rgb, labels
+    out_rgb = np.empty((len(rgb), size, size, 3), np.uint8)
+    out_labels = np.empty((len(rgb), size, size), labels.dtype)
+    for i in range(0, len(rgb), chunk):
+        x = torch.from_numpy(rgb[i : i + chunk]).permute(0, 3, 1, 2).float()
+        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+        out_rgb[i : i + chunk] = x.round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
+        y = torch.from_numpy(labels[i : i + chunk].astype(np.int64))[:, None].float()
+        out_labels[i : i + chunk] = F.interpolate(y, size=(size, size), mode="nearest")[:, 0].numpy().astype(labels.dtype)
+    return out_rgb, out_labels
+
+
+def cached_generator_views(base: str | os.PathLike, view_set, data_dir: str | os.PathLike, cache: str | os.PathLike,
+                           log=None) -> tuple[np.ndarray, np.ndarray]:
+    """`generator_views` of `view_set` (rendered by the world into `data_dir` first where missing) for the
+    model file `base`, computed once into `cache` (named by the file's digest)."""
+    from ..checkpoint import file_digest, load_model
+    from .base_data import render_view_set
+
+    path = Path(cache) / f"generator_{file_digest(base)}_{view_set.first_seed}_{view_set.heads}_v{view_set.views}_s{view_set.size}.npz"
+    if not path.exists():
+        rgb, labels = generator_views(load_model(base)[0], render_view_set(view_set, data_dir, log=log))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            np.savez(tmp, rgb=rgb, labels=labels)
+        if log:
+            log(f"parser: rendered {path.name} with {base}")
+    with np.load(path) as f:
+        return f["rgb"], f["labels"]

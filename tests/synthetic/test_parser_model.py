@@ -67,3 +67,48 @@ def test_parser_training_starts_from_a_parser_without_the_detail_decoder(tmp_pat
     save_parser(plain, BiSeNet(15, 0.5), 64)
     assert main(args) == 2
     assert "width 0.5" in capsys.readouterr().err
+
+
+def test_parser_learns_the_base_generators_images_labelled_by_the_world(tmp_path, capsys, monkeypatch):
+    """`nfe train parser --base`: the base's images of its training heads join the world's renders, each
+    paired with the world's labels of that head and camera; Theta is also measured on the base's images
+    of held-out heads."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from nfe_engine.camera import Camera
+    from nfe_engine.checkpoint import load_model
+    from nfe_engine.synthetic.world import world_latent
+    from nfe_engine.training import base as stage1
+    from nfe_engine.training.base_data import render_view_set
+    from nfe_engine.training.parser import generator_views, resized_views
+
+    base_file = "nfe_engine/models/default_base.safetensors"
+    monkeypatch.setattr(stage1, "TRAIN_DATA", str(tmp_path / "base_data"))
+    monkeypatch.setattr(stage1, "EVAL_DATA", str(tmp_path / "eval_data"))
+    monkeypatch.setattr(stage1, "EVAL_SET", replace(stage1.EVAL_SET, heads=1))
+    out = tmp_path / "parser.safetensors"
+    args = ["train", "parser", "--views", "4", "--held-out", "2", "--size", "64", "--steps", "1", "--base", base_file,
+            "--heads", "1", "--cache", str(tmp_path / "cache"), "--out", str(out), "--json"]
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["eval_generator"]["images"] == 2 and 0.0 <= result["eval_generator"]["miou"] <= 1.0
+    assert len(list((tmp_path / "cache").glob("generator_*.npz"))) == 2  # training heads and held-out heads, once each
+
+    data = render_view_set(replace(stage1.TRAIN_SET, heads=1), tmp_path / "base_data")
+    G = load_model(base_file)[0]
+    rgb, labels = generator_views(G, data)
+    assert rgb.shape == (4, 128, 128, 3) and rgb.dtype == np.uint8 and np.array_equal(labels, data["labels"][0])
+    with torch.no_grad():  # view 2 by hand: head 1000000's latent, mapped frontally, at that view's camera
+        ws = G.mapping(torch.from_numpy(world_latent(1_000_000).reshape(1, -1)).float(), torch.from_numpy(Camera.frontal().label())[None].float())
+        image = G(ws, torch.from_numpy(data["cameras"][0, 2])[None].float(), jitter=False)["image"]
+    own = ((image.clamp(-1, 1)[0].permute(1, 2, 0) * 0.5 + 0.5) * 255).round().numpy()
+    assert np.abs(own - rgb[2]).max() <= 1
+    assert np.abs(rgb[2].astype(float) - data["rgb"][0, 2]).mean() < 40  # the base's image of that view, not another's
+
+    big_rgb, big_labels = resized_views(rgb, labels, 256)
+    assert big_rgb.shape == (4, 256, 256, 3) and np.array_equal(big_labels[:, ::2, ::2], labels)
+    too_many = [a if a != "1" or args[i - 1] != "--heads" else "2001" for i, a in enumerate(args)]
+    assert main(too_many) == 2
+    assert "the base was trained on 2000 heads; give 1 to that many" in capsys.readouterr().err
