@@ -142,7 +142,7 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, min(cfg.steps, cfg.until or cfg.steps), log,
                                                 lr_scale={"backbone.mapping.fc": cfg.mapping_lr_scale})
     ckpt = out_dir / "checkpoint.pt"
-    deadline = Deadline(max_minutes)
+    deadline = Deadline(max_minutes, out_dir)
     skipped = 0  # steps with a non-finite loss or gradient
     n_views = cfg.heads * cfg.views
     t0 = time.time()

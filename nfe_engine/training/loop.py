@@ -71,7 +71,7 @@ def stop_together(deadline: "Deadline") -> bool:
     """`deadline.expired()` agreed by every process: clocks differ, and a process that left the loop
     alone would leave the others waiting in the next step's gradient all-reduce."""
     expired = deadline.expired()
-    if not dist.is_initialized() or deadline.end is None:  # no --max-minutes: every process runs to the same step
+    if not dist.is_initialized() or (deadline.end is None and deadline.stop_file is None):  # every process runs to the same step
         return expired
     return bool(_all_reduce(torch.tensor([float(expired)]), dist.ReduceOp.MAX).item())
 
@@ -250,13 +250,18 @@ def _hms(seconds: float) -> str:
 
 
 class Deadline:
-    """`--max-minutes`: `expired()` becomes true once the time is up (checked between steps)."""
+    """`--max-minutes`, or a file named STOP put in the run folder (`touch RUN/STOP`: a background run,
+    torchrun's included, stopped cleanly now, without killing it): `expired()` becomes true then
+    (checked between steps). A run removes the file when it starts, so running the command again resumes."""
 
-    def __init__(self, minutes: float | None):
+    def __init__(self, minutes: float | None, run_dir: str | os.PathLike | None = None):
         self.end = None if minutes is None else time.time() + 60 * minutes
+        self.stop_file = None if run_dir is None else Path(run_dir) / "STOP"
+        if self.stop_file is not None:
+            self.stop_file.unlink(missing_ok=True)  # one left from before would stop this run at once
 
     def expired(self) -> bool:
-        return self.end is not None and time.time() >= self.end
+        return (self.end is not None and time.time() >= self.end) or (self.stop_file is not None and self.stop_file.exists())
 
 
 def loss_curve_png(log_path: str | os.PathLike, png_path: str | os.PathLike, size: tuple[int, int] = (720, 400)) -> None:

@@ -192,7 +192,7 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
     config = {**asdict(cfg), "parser_digest": file_digest(teacher)}  # which Theta taught it, recorded in the model file
     model, opt, rng, step, progress = start_run(out_dir, "G~", Gt, lambda net, *a: nfe_losses(G, net, *a), cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
     ckpt = out_dir / "checkpoint.pt"
-    deadline = Deadline(max_minutes)
+    deadline = Deadline(max_minutes, out_dir)
     skipped = 0  # steps with a non-finite loss or gradient
     poses = PoseDistribution()
     t0 = time.time()

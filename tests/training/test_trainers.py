@@ -14,7 +14,8 @@ from nfe_engine.errors import CheckpointError, NFEError
 from nfe_engine.generator import TriPlaneGenerator
 from nfe_engine.training.base import BaseTrainConfig, evaluate_base, train_base
 from nfe_engine.training.base_data import ViewSet, render_view_set
-from nfe_engine.training.loop import Progress, load_checkpoint, loss_curve_png, param_groups, save_checkpoint, set_cosine_lr, start_run
+from nfe_engine.training.loop import (Deadline, Progress, load_checkpoint, loss_curve_png, param_groups, save_checkpoint, set_cosine_lr,
+                                      start_run, stop_together)
 from nfe_engine.training.nfe import NFETrainConfig, disentangled_copy, train_nfe
 from nfe_engine.training.parser import EMBEDDED_PARSER
 
@@ -99,13 +100,23 @@ def test_base_training_runs_resumes_and_saves(tmp_path, tiny_views):
     assert figures["views"] == 4 and 0 < figures["psnr"] < 60 and figures["depth_error"] >= 0
 
 
+def test_a_stop_file_or_the_time_limit_ends_a_run(tmp_path):
+    assert not Deadline(None, tmp_path).expired() and not Deadline(60, tmp_path).expired()
+    assert Deadline(0, None).expired()
+    deadline = Deadline(None, tmp_path)
+    (tmp_path / "STOP").touch()  # `touch RUN/STOP` while it trains
+    assert deadline.expired() and stop_together(deadline)
+
+
 def test_nfe_training_makes_a_model_with_labels(tmp_path):
     torch.manual_seed(0)
     G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False))
     save_model(tmp_path / "base.safetensors", G)
     cfg = NFETrainConfig(steps=1, checkpoint_every=1)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "STOP").touch()  # left from an earlier stop: removed, the run goes on
     result = train_nfe(cfg, tmp_path / "base.safetensors", tmp_path / "run", log=lambda m: None)
-    assert result["steps"] == 1
+    assert result["steps"] == 1 and not (tmp_path / "run" / "STOP").exists()
     engine = Engine.load(tmp_path / "run" / "nfe.safetensors")
     face = engine.generate(seed=3)
     out = engine.render(face, engine_camera(), size=32, outputs=("rgb", "labels"))
