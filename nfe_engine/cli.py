@@ -442,20 +442,18 @@ def _train_parser(args, log) -> dict:
     from .training.parser import ParserTrainConfig, cached_views, train_parser
 
     cache = args.cache or "out/parser_data"
+    train_set = _base_heads(args) if args.base else None  # checked before any rendering
+    if args.heads is not None and not args.base:
+        raise NFEError("nfe train parser: --heads counts the base's training heads whose images Theta learns; it needs --base")
     rgb, labels = cached_views(TRAIN_FIRST_SEED, args.views, args.size, cache, "train", log)
     held_out = cached_views(HELD_OUT_FIRST_SEED, args.held_out, args.size, cache, "heldout", log)
     held_out_generator = None
-    if args.base:  # the base's images: of its training heads to learn, of the eval heads to measure
-        from dataclasses import replace
-
+    if train_set is not None:  # the base's images: of its training heads to learn, of the eval heads to measure
         import numpy as np
 
         from .training import base as stage1
         from .training.parser import cached_generator_views, resized_views
 
-        train_set = replace(stage1.TRAIN_SET, heads=args.heads or 1000)
-        if not 0 < train_set.heads <= stage1.TRAIN_SET.heads:
-            raise NFEError(f"--heads {train_set.heads}: the base was trained on {stage1.TRAIN_SET.heads} heads; give 1 to that many")
         extra = resized_views(*cached_generator_views(args.base, train_set, stage1.TRAIN_DATA, cache, log), args.size)
         rgb, labels = np.concatenate([rgb, extra[0]]), np.concatenate([labels, extra[1]])
         held_out_generator = cached_generator_views(args.base, stage1.EVAL_SET, stage1.EVAL_DATA, cache, log)
@@ -466,6 +464,28 @@ def _train_parser(args, log) -> dict:
     if held_out_generator is not None:
         result["eval_generator"] = record["eval_generator"]
     return result
+
+
+def _base_heads(args):
+    """The view set of `args.base`'s training heads that `train parser --base` learns: the first
+    --heads (default 1000) of those the base file says it was trained on."""
+    from dataclasses import replace
+
+    from .checkpoint import load_model
+    from .training import base as stage1
+
+    if Path(args.base).suffix == ".pkl":
+        raise NFEError(f"{args.base}: train parser --base takes a base trained on the synthetic world (.safetensors), "
+                       "whose heads have the world's labels; an EG3D pickle has none")
+    meta = load_model(args.base)[1]
+    config = json.loads(meta.get("extra") or "{}").get("config", {})
+    if "heads" not in config:
+        raise NFEError(f"{args.base} records no synthetic training heads (not made by `nfe train base`); train parser --base needs one that does")
+    trained = replace(stage1.TRAIN_SET, heads=int(config["heads"]), views=int(config.get("views", stage1.TRAIN_SET.views)))
+    heads = 1000 if args.heads is None else args.heads
+    if not 0 < heads <= trained.heads:
+        raise NFEError(f"--heads {heads}: {args.base} was trained on {trained.heads} heads; give 1 to {trained.heads}")
+    return replace(trained, heads=heads)
 
 
 def _cmd_eval(args) -> dict:

@@ -123,6 +123,7 @@ def _conditioning(cams: torch.Tensor, rng: np.random.Generator, swap_prob: float
 def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str | os.PathLike, device: str = "cpu",
                max_minutes: float | None = None, resume: bool = True, log=print) -> dict:
     """Train (or resume) stage 1; writes checkpoint.pt, log.jsonl, loss_curve.png and base.safetensors in out_dir."""
+    started = time.time()  # a STOP file touched from now on stops the run, during the setup too
     rank, world, dev = init_distributed(device)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -142,7 +143,7 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, min(cfg.steps, cfg.until or cfg.steps), log,
                                                 lr_scale={"backbone.mapping.fc": cfg.mapping_lr_scale})
     ckpt = out_dir / "checkpoint.pt"
-    deadline = Deadline(max_minutes, out_dir)
+    deadline = Deadline(max_minutes, out_dir, started)
     skipped = 0  # steps with a non-finite loss or gradient
     n_views = cfg.heads * cfg.views
     t0 = time.time()

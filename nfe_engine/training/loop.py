@@ -68,8 +68,9 @@ def all_reduce_mean(values: dict[str, float], world: int) -> dict[str, float]:
 
 
 def stop_together(deadline: "Deadline") -> bool:
-    """`deadline.expired()` agreed by every process: clocks differ, and a process that left the loop
-    alone would leave the others waiting in the next step's gradient all-reduce."""
+    """`deadline.expired()` agreed by every process: clocks differ, a STOP file appears between two
+    processes' looks, and a process that left the loop alone would leave the others waiting in the
+    next step's gradient all-reduce."""
     expired = deadline.expired()
     if not dist.is_initialized() or (deadline.end is None and deadline.stop_file is None):  # every process runs to the same step
         return expired
@@ -252,16 +253,21 @@ def _hms(seconds: float) -> str:
 class Deadline:
     """`--max-minutes`, or a file named STOP put in the run folder (`touch RUN/STOP`: a background run,
     torchrun's included, stopped cleanly now, without killing it): `expired()` becomes true then
-    (checked between steps). A run removes the file when it starts, so running the command again resumes."""
+    (checked between steps). Only a STOP touched since `started` (the command's start, before any
+    setup) counts, so one left from an earlier stop does not stop the run that resumes."""
 
-    def __init__(self, minutes: float | None, run_dir: str | os.PathLike | None = None):
+    def __init__(self, minutes: float | None, run_dir: str | os.PathLike | None = None, started: float | None = None):
         self.end = None if minutes is None else time.time() + 60 * minutes
         self.stop_file = None if run_dir is None else Path(run_dir) / "STOP"
-        if self.stop_file is not None:
-            self.stop_file.unlink(missing_ok=True)  # one left from before would stop this run at once
+        self.started = time.time() if started is None else started
 
     def expired(self) -> bool:
-        return (self.end is not None and time.time() >= self.end) or (self.stop_file is not None and self.stop_file.exists())
+        if self.end is not None and time.time() >= self.end:
+            return True
+        try:
+            return self.stop_file is not None and self.stop_file.stat().st_mtime >= self.started
+        except FileNotFoundError:
+            return False
 
 
 def loss_curve_png(log_path: str | os.PathLike, png_path: str | os.PathLike, size: tuple[int, int] = (720, 400)) -> None:

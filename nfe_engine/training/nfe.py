@@ -161,6 +161,7 @@ def load_base(path: str | os.PathLike) -> TriPlaneGenerator:
 def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.PathLike, device: str = "cpu",
               max_minutes: float | None = None, resume: bool = True, log=print) -> dict:
     """Train (or resume) stage 2; writes checkpoint.pt, log.jsonl, loss_curve.png and nfe.safetensors in out_dir."""
+    started = time.time()  # a STOP file touched from now on stops the run, during the setup too
     unknown = [a for a in cfg.ablations if a not in ABLATIONS]
     if unknown:
         raise NFEError(f"unknown ablation {', '.join(unknown)}; accepted: {', '.join(ABLATIONS)}")
@@ -192,7 +193,7 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
     config = {**asdict(cfg), "parser_digest": file_digest(teacher)}  # which Theta taught it, recorded in the model file
     model, opt, rng, step, progress = start_run(out_dir, "G~", Gt, lambda net, *a: nfe_losses(G, net, *a), cfg.lr, cfg.betas, cfg.seed, rank, world, resume, cfg.steps, log)
     ckpt = out_dir / "checkpoint.pt"
-    deadline = Deadline(max_minutes, out_dir)
+    deadline = Deadline(max_minutes, out_dir, started)
     skipped = 0  # steps with a non-finite loss or gradient
     poses = PoseDistribution()
     t0 = time.time()

@@ -212,8 +212,9 @@ def cached_views(first_seed: int, count: int, size: int, cache: str | os.PathLik
 @torch.no_grad()
 def generator_views(G, data: dict[str, np.ndarray], batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """G's images of the world's heads (seed s is G's latent s, mapped with the frontal camera as the
-    base was trained) at the world's cameras, paired with the world's labels of those views: what Θ must
-    read in stage 2 is G's image, blurrier than any render, so it learns that image as the world's truth.
+    engine's faces and `evaluate_base` are) at the world's cameras, paired with the world's labels of
+    those views: what Θ must read in stage 2 is G's image, blurrier than any render, so it learns that
+    image as the world's truth. Images are brought to the labels' size.
     data: a `base_data` view set (heads, views, ...) -> rgb (N, S, S, 3) uint8, labels (N, S, S) uint8."""
     from ..camera import Camera
     from ..synthetic.world import world_latent
@@ -257,7 +258,8 @@ def cached_generator_views(base: str | os.PathLike, view_set, data_dir: str | os
     from ..checkpoint import file_digest, load_model
     from .base_data import render_view_set
 
-    path = Path(cache) / f"generator_{file_digest(base)}_{view_set.first_seed}_{view_set.heads}_v{view_set.views}_s{view_set.size}.npz"
+    vs = view_set
+    path = Path(cache) / f"generator_{file_digest(base)}_{vs.first_seed}_{vs.heads}_v{vs.views}_s{vs.size}_y{vs.yaw_range:g}.npz"
     if not path.exists():
         rgb, labels = generator_views(load_model(base)[0], render_view_set(view_set, data_dir, log=log))
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -76,6 +76,7 @@ def test_parser_learns_the_base_generators_images_labelled_by_the_world(tmp_path
     from dataclasses import replace
 
     import numpy as np
+    from safetensors import safe_open
 
     from nfe_engine.camera import Camera
     from nfe_engine.checkpoint import load_model
@@ -90,25 +91,36 @@ def test_parser_learns_the_base_generators_images_labelled_by_the_world(tmp_path
     monkeypatch.setattr(stage1, "EVAL_SET", replace(stage1.EVAL_SET, heads=1))
     out = tmp_path / "parser.safetensors"
     args = ["train", "parser", "--views", "4", "--held-out", "2", "--size", "64", "--steps", "1", "--base", base_file,
-            "--heads", "1", "--cache", str(tmp_path / "cache"), "--out", str(out), "--json"]
+            "--heads", "2", "--cache", str(tmp_path / "cache"), "--out", str(out), "--json"]
     assert main(args) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["eval_generator"]["images"] == 2 and 0.0 <= result["eval_generator"]["miou"] <= 1.0
     assert len(list((tmp_path / "cache").glob("generator_*.npz"))) == 2  # training heads and held-out heads, once each
+    with safe_open(str(out), framework="pt") as f:
+        assert json.loads(f.metadata()["extra"])["images"] == 4 + 2 * 4  # the world's 4 renders and the base's 8 images
 
-    data = render_view_set(replace(stage1.TRAIN_SET, heads=1), tmp_path / "base_data")
+    data = render_view_set(replace(stage1.TRAIN_SET, heads=2), tmp_path / "base_data")
     G = load_model(base_file)[0]
     rgb, labels = generator_views(G, data)
-    assert rgb.shape == (4, 128, 128, 3) and rgb.dtype == np.uint8 and np.array_equal(labels, data["labels"][0])
-    with torch.no_grad():  # view 2 by hand: head 1000000's latent, mapped frontally, at that view's camera
-        ws = G.mapping(torch.from_numpy(world_latent(1_000_000).reshape(1, -1)).float(), torch.from_numpy(Camera.frontal().label())[None].float())
-        image = G(ws, torch.from_numpy(data["cameras"][0, 2])[None].float(), jitter=False)["image"]
-    own = ((image.clamp(-1, 1)[0].permute(1, 2, 0) * 0.5 + 0.5) * 255).round().numpy()
-    assert np.abs(own - rgb[2]).max() <= 1
-    assert np.abs(rgb[2].astype(float) - data["rgb"][0, 2]).mean() < 40  # the base's image of that view, not another's
+    assert rgb.shape == (8, 128, 128, 3) and rgb.dtype == np.uint8 and np.array_equal(labels, data["labels"].reshape(8, 128, 128))
+    frontal = torch.from_numpy(Camera.frontal().label())[None].float()
+    for h, v in ((0, 2), (1, 1)):  # by hand: head h's latent, mapped frontally, at view v's camera, is image 4 h + v
+        with torch.no_grad():
+            ws = G.mapping(torch.from_numpy(world_latent(int(data["seeds"][h])).reshape(1, -1)).float(), frontal)
+            image = G(ws, torch.from_numpy(data["cameras"][h, v])[None].float(), jitter=False)["image"]
+        own = ((image.clamp(-1, 1)[0].permute(1, 2, 0) * 0.5 + 0.5) * 255).round().numpy()
+        errors = np.abs(rgb.astype(float) - own).reshape(8, -1).max(1)
+        assert errors[4 * h + v] <= 1 and np.delete(errors, 4 * h + v).min() > 1
 
     big_rgb, big_labels = resized_views(rgb, labels, 256)
-    assert big_rgb.shape == (4, 256, 256, 3) and np.array_equal(big_labels[:, ::2, ::2], labels)
-    too_many = [a if a != "1" or args[i - 1] != "--heads" else "2001" for i, a in enumerate(args)]
-    assert main(too_many) == 2
-    assert "the base was trained on 2000 heads; give 1 to that many" in capsys.readouterr().err
+    assert big_rgb.shape == (8, 256, 256, 3) and np.array_equal(big_labels[:, ::2, ::2], labels)
+    for change, message in ((("--heads", "2001"), "was trained on 2000 heads; give 1 to 2000"),
+                            (("--base", str(tmp_path / "missing.safetensors")), "does not exist"),
+                            (("--base", str(tmp_path / "ffhq.pkl")), "an EG3D pickle has none")):
+        wrong = list(args)
+        wrong[wrong.index(change[0]) + 1] = change[1]
+        assert main(wrong) == 2
+        assert message in capsys.readouterr().err
+    no_base = args[: args.index("--base")] + args[args.index("--base") + 2 :]
+    assert main(no_base) == 2
+    assert "it needs --base" in capsys.readouterr().err

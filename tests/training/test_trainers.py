@@ -2,6 +2,8 @@
 
 import dataclasses
 import json
+import os
+import time
 
 import numpy as np
 import pytest
@@ -101,11 +103,19 @@ def test_base_training_runs_resumes_and_saves(tmp_path, tiny_views):
 
 
 def test_a_stop_file_or_the_time_limit_ends_a_run(tmp_path):
-    assert not Deadline(None, tmp_path).expired() and not Deadline(60, tmp_path).expired()
-    assert Deadline(0, None).expired()
-    deadline = Deadline(None, tmp_path)
-    (tmp_path / "STOP").touch()  # `touch RUN/STOP` while it trains
-    assert deadline.expired() and stop_together(deadline)
+    import torch.distributed as dist
+
+    (tmp_path / "STOP").touch()
+    assert not Deadline(None, tmp_path, started=time.time() + 5).expired()  # touched before the run began
+    assert not Deadline(60, tmp_path / "elsewhere").expired() and Deadline(0, None).expired()
+    deadline = Deadline(None, tmp_path, started=time.time() - 5)  # touched while it trains
+    assert deadline.expired()
+    # every process takes the all-reduce, so a STOP that only some have seen yet stops them all
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'rendezvous'}", rank=0, world_size=1)
+    try:
+        assert stop_together(deadline) and not stop_together(Deadline(None, tmp_path / "elsewhere"))
+    finally:
+        dist.destroy_process_group()
 
 
 def test_nfe_training_makes_a_model_with_labels(tmp_path):
@@ -114,9 +124,10 @@ def test_nfe_training_makes_a_model_with_labels(tmp_path):
     save_model(tmp_path / "base.safetensors", G)
     cfg = NFETrainConfig(steps=1, checkpoint_every=1)
     (tmp_path / "run").mkdir()
-    (tmp_path / "run" / "STOP").touch()  # left from an earlier stop: removed, the run goes on
+    (tmp_path / "run" / "STOP").touch()
+    os.utime(tmp_path / "run" / "STOP", (time.time() - 60,) * 2)  # left from an earlier stop: the run goes on
     result = train_nfe(cfg, tmp_path / "base.safetensors", tmp_path / "run", log=lambda m: None)
-    assert result["steps"] == 1 and not (tmp_path / "run" / "STOP").exists()
+    assert result["steps"] == 1
     engine = Engine.load(tmp_path / "run" / "nfe.safetensors")
     face = engine.generate(seed=3)
     out = engine.render(face, engine_camera(), size=32, outputs=("rgb", "labels"))
