@@ -4,13 +4,15 @@ A fixed held-out set (`view_set`, default `training.base.EVAL_SET`): heads 90000
 two cameras each (yaw uniform +-35 deg, pitch N(0, 8 deg)), 128^2. Head s is the generator's seed s (same latent, truncation 1, frontal
 conditioning). Figures:
 - base: PSNR of G's super-resolved image vs the world's render, depth error on covered pixels / depth range;
-  the mIoU of the embedded parser Theta on G's images vs the world's labels (what L_Recon's CE teaches
+  the mIoU of Psi_geo's teacher Theta on G's images vs the world's labels (what L_Recon's CE teaches
   Psi_geo: its ceiling);
 - reconstruction: PSNR and LPIPS of G~(w, F_app(w)) vs G(w) at the same camera (jitter off);
 - masks: per-label IoU and mIoU of G~'s rendered labels vs the world's true labels, and vs Theta's labels
-  of G's image (`miou_vs_teacher`: how far Psi_geo has fitted what it is taught; the shipped Theta,
-  not necessarily the one a model was trained with). IoUs are over the labels the reference shows;
-- parser: Theta itself on the 200 held-out synthetic views at 256^2 that `nfe train parser` reports on;
+  of G's image (`miou_vs_teacher`: how far Psi_geo has fitted what it is taught). The teacher is the
+  shipped Θ whose digest the model's training recorded (`masks.teacher`: teacher.safetensors, adapted
+  to the embedded base's images, or parser.safetensors), else the embedded parser. IoUs are over the
+  labels the reference shows;
+- parser: the embedded parser Θ on the 200 held-out synthetic views at 256^2 that `nfe train parser` reports on;
 - disentanglement: head a rendered with the appearance of head b = a + 1: label agreement with a's own
   labels, depth change on covered pixels / depth range, PSNR vs the oracle's combine(a, b) render; the
   same PSNR for the base generator's style mixing (ws of a for the first `mix_layer` layers, then b);
@@ -28,8 +30,8 @@ import torch
 import torch.nn.functional as F
 
 from .camera import Camera
-from .checkpoint import load_model
-from .engine import Engine
+from .checkpoint import load_model, read_metadata
+from .engine import EMBEDDED_MODEL, Engine
 from .generator import TriPlaneGenerator
 from .labels import LABEL_NAMES, NUM_LABELS
 from .losses.histogram import part_histogram_loss
@@ -37,7 +39,7 @@ from .losses.lpips import LPIPS
 from .synthetic.dataset import HELD_OUT_FIRST_SEED
 from .training.base import EVAL_SET, evaluate_base
 from .training.base_data import ViewSet, render_view_set
-from .training.parser import cached_views, evaluate_parser, load_parser
+from .training.parser import EMBEDDED_PARSER, cached_views, evaluate_parser, load_parser, teacher_of
 
 EMBEDDED_BASE = Path(__file__).parent / "models" / "default_base.safetensors"
 
@@ -82,7 +84,10 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
         raise NFEError(f"{model} has no geometry decoder; nfe eval measures NeRFFaceEditing models (use --base for its base)")
     base = base or (EMBEDDED_BASE if str(model) == "default" else None)
     G: TriPlaneGenerator | None = load_model(base)[0].eval() if base else None
-    parser = load_parser() if G is not None else None
+    # Psi_geo's teacher, for the figures against it: the shipped Θ that taught this model, else the embedded parser
+    path = EMBEDDED_MODEL if str(model) == "default" else Path(model)
+    teacher = (path.suffix == ".safetensors" and teacher_of(read_metadata(path)) or EMBEDDED_PARSER) if G is not None else None
+    parser = load_parser(teacher) if teacher is not None else None
     data = render_view_set(view_set, cache, log=log)
     heads, views = data["rgb"].shape[:2]
     size = data["rgb"].shape[2]
@@ -149,7 +154,7 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
             "histogram_distance_to_source": float(np.mean(to_source)),
         },
     }
-    theta = parser or load_parser()
+    theta = load_parser()  # the embedded parser on the world's renders (docs/parsing.md)
     rgb, labels = cached_views(HELD_OUT_FIRST_SEED, parser_views, 256, parser_cache, "heldout", log)
     result["parser"] = {"views": parser_views, "size": 256, **evaluate_parser(theta, rgb, labels)}
     if G is not None:
@@ -159,6 +164,7 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
         result["base"]["parser_miou"] = float(np.mean(list(parser_iou.values())))
         result["base"]["parser_iou"] = parser_iou
         teacher_iou = _iou(conf_teacher)
+        result["masks"]["teacher"] = teacher.name
         result["masks"]["miou_vs_teacher"] = float(np.mean(list(teacher_iou.values())))
         result["masks"]["iou_vs_teacher"] = teacher_iou
         result["disentanglement"]["style_mixing_psnr_vs_oracle"] = float(np.mean(mix_psnr))

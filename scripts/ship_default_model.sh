@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Ships a trained pair as the embedded default model, then measures it and redraws every figure the
 # docs show of it (model card, meshes, style map, edits and their paper-loss variant, inversion, the Blender demo), jobs side by side:
-#   scripts/ship_default_model.sh out/train_base/base.safetensors out/train_nfe/nfe.safetensors [out/parser.safetensors]
-# (the third, optional: a new Theta, e.g. one adapted to this base's images with `nfe train parser --base`)
+#   scripts/ship_default_model.sh out/train_base/base.safetensors out/train_nfe/nfe.safetensors [out/teacher.safetensors]
+# (the third, optional: stage 2's teacher Theta where it is not the embedded parser, e.g. one adapted to this base's
+# images by `nfe train parser --base`; shipped as nfe_engine/models/teacher.safetensors, which `nfe eval` then measures against)
 # (the training commands that make them are in docs/model-card.md and scripts/train_default_model.sh).
 # Afterwards `python scripts/compare_figures.py` lists every number that moved, for the docs' prose.
 set -euo pipefail
@@ -12,15 +13,14 @@ nfe=${2:-out/train_nfe/nfe.safetensors}
 # (either may already be the shipped file: a stage trained on the shipped base)
 [ "$base" -ef nfe_engine/models/default_base.safetensors ] || cp "$base" nfe_engine/models/default_base.safetensors
 [ "$nfe" -ef nfe_engine/models/default.safetensors ] || cp "$nfe" nfe_engine/models/default.safetensors
-if [ -n "${3:-}" ] && ! [ "$3" -ef nfe_engine/models/parser.safetensors ]; then cp "$3" nfe_engine/models/parser.safetensors; fi
-# the model card says which Theta taught the shipped stage 2: say so when it is not the Theta shipped beside it
+if [ -n "${3:-}" ] && ! [ "$3" -ef nfe_engine/models/teacher.safetensors ]; then cp "$3" nfe_engine/models/teacher.safetensors; fi
+# the figures against the teacher need the Theta that taught the shipped stage 2 among the shipped files
 .venv/bin/python - <<'PY'
-import json
-from nfe_engine.checkpoint import file_digest, read_metadata
-taught = json.loads(read_metadata("nfe_engine/models/default.safetensors").get("extra") or "{}").get("config", {}).get("parser_digest")
-shipped = file_digest("nfe_engine/models/parser.safetensors")
-if taught != shipped:
-    print(f"ship: note: stage 2 was taught by Theta {taught}, the shipped Theta is {shipped}: say so in docs/model-card.md")
+from nfe_engine.checkpoint import read_metadata
+from nfe_engine.training.parser import teacher_of
+if teacher_of(read_metadata("nfe_engine/models/default.safetensors")) is None:
+    print("ship: note: no shipped Theta taught this stage 2 (give its teacher as the third argument); "
+          "nfe eval measures masks.miou_vs_teacher against the embedded parser instead")
 PY
 # the runs' logs are kept with the docs (run folders do not outlive their machine), under the run folder's name:
 # name each run's folder once (train_base5, train_nfe7, ...) and list it in scripts/plot_history.py's RUNS

@@ -94,5 +94,10 @@ def test_nfe_eval_protocol_on_two_heads(tmp_path):
     masks = result["masks"]
     assert 0.0 < masks["miou"] < 1.0 and 0.0 < masks["miou_vs_teacher"] < 1.0
     assert masks["iou"]["background"] > 0.7 and masks["iou_vs_teacher"]["background"] > 0.7
+    from nfe_engine.checkpoint import read_metadata
+    from nfe_engine.engine import EMBEDDED_MODEL
+    from nfe_engine.training.parser import teacher_of
+
+    assert masks["teacher"] == teacher_of(read_metadata(EMBEDDED_MODEL)).name  # the shipped Theta that taught it
     assert result["reconstruction"]["psnr"] > 22 and 0.0 < result["base"]["parser_miou"] < 1.0
     assert result["parser"]["views"] == 4 and result["parser"]["miou"] > 0.8  # Theta on held-out renders

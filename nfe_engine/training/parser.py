@@ -30,6 +30,8 @@ from .loop import set_cosine_lr
 
 PARSER_FORMAT = "nfe-parser"
 EMBEDDED_PARSER = Path(__file__).resolve().parent.parent / "models" / "parser.safetensors"
+# Θ adapted to the embedded base's images (`nfe train parser --base`): the default model's stage-2 teacher
+EMBEDDED_TEACHER = EMBEDDED_PARSER.with_name("teacher.safetensors")
 
 
 @dataclass
@@ -72,6 +74,15 @@ def load_parser(path: str | os.PathLike = EMBEDDED_PARSER) -> FaceParser:
     net = BiSeNet(int(meta["n_classes"]), float(meta["width"]), detail=int(level))
     net.load_state_dict(load_file(str(path)), strict=True)
     return FaceParser(net, input_size=int(meta["input_size"]))
+
+
+def teacher_of(model_meta: dict[str, str]) -> Path | None:
+    """Which shipped Θ taught a stage-2 model (the `parser_digest` its training recorded): the embedded
+    teacher or parser file, or None when neither did (or the file does not say)."""
+    from ..checkpoint import file_digest
+
+    digest = json.loads(model_meta.get("extra") or "{}").get("config", {}).get("parser_digest")
+    return next((p for p in (EMBEDDED_TEACHER, EMBEDDED_PARSER) if digest and p.is_file() and file_digest(p) == digest), None)
 
 
 def _init_from(net: BiSeNet, path: str | os.PathLike) -> None:

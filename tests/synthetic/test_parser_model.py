@@ -124,3 +124,14 @@ def test_parser_learns_the_base_generators_images_labelled_by_the_world(tmp_path
     no_base = args[: args.index("--base")] + args[args.index("--base") + 2 :]
     assert main(no_base) == 2
     assert "it needs --base" in capsys.readouterr().err
+
+
+def test_the_teacher_of_a_model_is_found_by_its_recorded_digest():
+    from nfe_engine.checkpoint import file_digest
+    from nfe_engine.training.parser import EMBEDDED_TEACHER, teacher_of
+
+    meta = lambda digest: {"extra": json.dumps({"config": {"parser_digest": digest}})}  # noqa: E731
+    assert teacher_of(meta(file_digest(EMBEDDED_PARSER))) == EMBEDDED_PARSER
+    assert teacher_of(meta("0123456789ab")) is None and teacher_of({}) is None
+    if EMBEDDED_TEACHER.is_file():
+        assert teacher_of(meta(file_digest(EMBEDDED_TEACHER))) == EMBEDDED_TEACHER
