@@ -8,7 +8,8 @@
 #      then stage 2 alone for 1200 more steps (and the ablation measured);
 #   3. stage 1, run 4 (a fresh lr-1e-3 schedule from run 3), stage 2 runs 3, 4 and 5 on it, each from the last's weights;
 #   3b. stage 1, run 5 (bf16, torchrun on two processes) and stage 2 run 6 on it, from run 5's weights;
-#   4. ships the pair (scripts/ship_default_model.sh: copies, `nfe eval`, every figure).
+#   3c. stage 2 run 7; the teacher (Theta adapted to base run 5's images); stage 2 run 8, taught by it;
+#   4. ships the pair and the teacher (scripts/ship_default_model.sh: copies, `nfe eval`, every figure).
 # Each run stops cleanly at its --max-minutes and resumes where it stopped when run again.
 #   scripts/train_default_model.sh [OUT_DIR]        (default out/)
 set -euo pipefail
@@ -50,4 +51,16 @@ base="$out/train_base5/base.safetensors"
 # stage 2, run 6: a fresh schedule from run 5's weights on the new base, two processes
 OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
     --base "$base" --init "$out/train_nfe6/nfe.safetensors" --steps 600 --max-minutes 36 --out "$out/train_nfe7"
-scripts/ship_default_model.sh "$base" "$out/train_nfe7/nfe.safetensors"
+# stage 2, run 7: a fresh schedule from run 6's weights (stopped at its --max-minutes, 1,094 steps, in two sittings: the
+# second was the same command again)
+OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
+    --base "$base" --init "$out/train_nfe7/nfe.safetensors" --steps 1200 --max-minutes 70 --out "$out/train_nfe8"
+# the teacher: the shipped parser fine-tuned on 500 world renders and the base's images of its first 1,000 training heads
+# (the world's views of those heads are read from out/base_data, rendered there where missing)
+OMP_NUM_THREADS=1 $nfe train parser --views 500 --held-out 200 --size 256 --steps 500 --lr 5e-4 \
+    --init nfe_engine/models/parser.safetensors --base "$base" --heads 1000 --out "$out/teacher.safetensors"
+# stage 2, run 8: a fresh schedule from run 7's weights, taught by that teacher
+OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
+    --base "$base" --init "$out/train_nfe8/nfe.safetensors" --parser "$out/teacher.safetensors" --steps 1100 --max-minutes 62 \
+    --out "$out/train_nfe9"
+scripts/ship_default_model.sh "$base" "$out/train_nfe9/nfe.safetensors" "$out/teacher.safetensors"
