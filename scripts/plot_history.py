@@ -27,7 +27,8 @@ RUNS = {
     "base": (("train_base", None, 3000), ("train_base2", 1200, 1200), ("train_base3", None, 1700), ("train_base4", None, 2866),
              ("train_base5", None, None)),
     "nfe": (("train_nfe2", None, 800), ("train_nfe3", None, 993), ("train_nfe4", None, 1182), ("train_nfe5", None, 1200),
-            ("train_nfe6", None, None), ("train_nfe7", None, None)),
+            ("train_nfe6", None, None), ("train_nfe7", None, None),
+            ("train_nfe8", None, None), ("train_nfe9", None, None)),
 }
 
 
