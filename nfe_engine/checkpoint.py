@@ -61,6 +61,11 @@ def build_generator(cfg: GeneratorConfig, state: dict[str, torch.Tensor], what: 
     return generator.eval().requires_grad_(False)
 
 
+def training_config(meta: dict[str, str]) -> dict:
+    """The training configuration a trainer recorded in a model file's `extra` metadata ({} if none)."""
+    return json.loads(meta.get("extra") or "{}").get("config", {})
+
+
 def read_metadata(path: str | os.PathLike) -> dict[str, str]:
     from safetensors import safe_open
 

@@ -471,14 +471,13 @@ def _base_heads(args):
     --heads (default 1000) of those the base file says it was trained on."""
     from dataclasses import replace
 
-    from .checkpoint import load_model
+    from .checkpoint import load_model, training_config
     from .training import base as stage1
 
     if Path(args.base).suffix == ".pkl":
         raise NFEError(f"{args.base}: train parser --base takes a base trained on the synthetic world (.safetensors), "
                        "whose heads have the world's labels; an EG3D pickle has none")
-    meta = load_model(args.base)[1]
-    config = json.loads(meta.get("extra") or "{}").get("config", {})
+    config = training_config(load_model(args.base)[1])
     if "heads" not in config:
         raise NFEError(f"{args.base} records no synthetic training heads (not made by `nfe train base`); train parser --base needs one that does")
     trained = replace(stage1.TRAIN_SET, heads=int(config["heads"]), views=int(config.get("views", stage1.TRAIN_SET.views)))

@@ -168,23 +168,31 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
 
 
 @torch.no_grad()
+def render_views(G: TriPlaneGenerator, data: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, torch.Tensor]:
+    """G's renders of views `idx` (flat head * views + view) of a view set, as the engine makes a head's
+    face: its latent mapped with the frontal camera, rendered at the view's camera, jitter off; `image`
+    (B, 3, S, S) in [-1, 1] brought to the set's size S."""
+    views, size = data["labels"].shape[1], data["labels"].shape[-1]
+    z = torch.from_numpy(np.stack([world_latent(int(data["seeds"][i // views])).reshape(-1) for i in idx])).float()
+    ws = G.mapping(z, torch.from_numpy(Camera.frontal().label()).float().expand(len(idx), -1))
+    out = G(ws, torch.from_numpy(data["cameras"][idx // views, idx % views]).float(), jitter=False)
+    if out["image"].shape[-1] != size:
+        out["image"] = F.interpolate(out["image"], size=(size, size), mode="area")
+    return out
+
+
 def evaluate_base(G: TriPlaneGenerator, data: dict[str, np.ndarray], batch: int = 8) -> dict:
     """PSNR (dB, SR RGB vs the world's render), raw-RGB PSNR (premultiplied target) and depth error on
     covered pixels as a fraction of the rendering depth range (ray_end - ray_start)."""
     G = G.eval()
-    frontal = torch.from_numpy(Camera.frontal().label()).float()
     heads, views = data["rgb"].shape[:2]
     raw_size = G.cfg.rendering.neural_rendering_resolution
     mse, mse_raw, depth_err, covered = [], [], 0.0, 0.0
     for start in range(0, heads * views, batch):
         idx = np.arange(start, min(start + batch, heads * views))
         t = _targets(data, idx, raw_size, G.cfg.rendering.white_back)
-        ws = G.mapping(t["z"], frontal.expand(len(idx), -1))
-        out = G(ws, t["camera"], jitter=False)
-        image = out["image"]
-        if image.shape[-1] != t["rgb"].shape[-1]:
-            image = F.interpolate(image, size=t["rgb"].shape[-2:], mode="area")
-        mse.append(((image.clamp(-1, 1) - t["rgb"]) / 2).square().mean((1, 2, 3)))
+        out = render_views(G, data, idx)
+        mse.append(((out["image"].clamp(-1, 1) - t["rgb"]) / 2).square().mean((1, 2, 3)))
         mse_raw.append(((out["rgb_raw"].clamp(-1, 1) - t["raw"]) / 2).square().mean((1, 2, 3)))
         depth_err += float(((out["depth"] - t["depth_raw"]).abs() * t["covered_raw"]).sum())
         covered += float(t["covered_raw"].sum())

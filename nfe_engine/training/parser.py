@@ -79,9 +79,9 @@ def load_parser(path: str | os.PathLike = EMBEDDED_PARSER) -> FaceParser:
 def teacher_of(model_meta: dict[str, str]) -> Path | None:
     """Which shipped Θ taught a stage-2 model (the `parser_digest` its training recorded): the embedded
     teacher or parser file, or None when neither did (or the file does not say)."""
-    from ..checkpoint import file_digest
+    from ..checkpoint import file_digest, training_config
 
-    digest = json.loads(model_meta.get("extra") or "{}").get("config", {}).get("parser_digest")
+    digest = training_config(model_meta).get("parser_digest")
     return next((p for p in (EMBEDDED_TEACHER, EMBEDDED_PARSER) if digest and p.is_file() and file_digest(p) == digest), None)
 
 
@@ -95,12 +95,18 @@ def _init_from(net: BiSeNet, path: str | os.PathLike) -> None:
         raise NFEError(f"{path} does not fit this parser: missing {missing[:3]}, unexpected {unexpected[:3]}")
 
 
+def _resize(x: torch.Tensor, y: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Images x (N, 3, H, W) float bilinearly with antialiasing, labels y (N, H, W) nearest, to size²."""
+    x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+    y = F.interpolate(y[:, None].float(), size=(size, size), mode="nearest")[:, 0].to(y.dtype)
+    return x, y
+
+
 def _batch(rgb: np.ndarray, labels: np.ndarray, idx: np.ndarray, rng: np.random.Generator, size: int):
     x = torch.from_numpy(rgb[idx]).permute(0, 3, 1, 2).float() / 255.0
     y = torch.from_numpy(labels[idx]).long()
     if x.shape[-1] != size:
-        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
-        y = F.interpolate(y[:, None].float(), size=(size, size), mode="nearest")[:, 0].long()
+        x, y = _resize(x, y, size)
     flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
     x[flip], y[flip] = x[flip].flip(-1), y[flip].flip(-1)
     # scale / shift jitter by an affine grid (labels nearest)
@@ -222,43 +228,33 @@ def cached_views(first_seed: int, count: int, size: int, cache: str | os.PathLik
 
 @torch.no_grad()
 def generator_views(G, data: dict[str, np.ndarray], batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """G's images of the world's heads (seed s is G's latent s, mapped with the frontal camera as the
-    engine's faces and `evaluate_base` are) at the world's cameras, paired with the world's labels of
-    those views: what Θ must read in stage 2 is G's image, blurrier than any render, so it learns that
-    image as the world's truth. Images are brought to the labels' size.
+    """G's images of the world's heads (`base.render_views`: each head's latent, mapped with the frontal
+    camera as the engine's faces are) at the world's cameras, paired with the world's labels of those
+    views: what Θ must read in stage 2 is G's image, blurrier than any render, so it learns that image
+    as the world's truth. Images are brought to the labels' size.
     data: a `base_data` view set (heads, views, ...) -> rgb (N, S, S, 3) uint8, labels (N, S, S) uint8."""
-    from ..camera import Camera
-    from ..synthetic.world import world_latent
+    from .base import render_views
 
     G = G.eval()
-    heads, views = data["labels"].shape[:2]
-    size = data["labels"].shape[-1]
-    frontal = torch.from_numpy(Camera.frontal().label()).float()
+    heads, views, size = data["labels"].shape[:3]
     rgb = np.empty((heads * views, size, size, 3), np.uint8)
     for start in range(0, heads * views, batch):
         idx = np.arange(start, min(start + batch, heads * views))
-        z = torch.from_numpy(np.stack([world_latent(int(data["seeds"][i // views])).reshape(-1) for i in idx])).float()
-        ws = G.mapping(z, frontal.expand(len(idx), -1))
-        image = G(ws, torch.from_numpy(data["cameras"][idx // views, idx % views]).float(), jitter=False)["image"]
-        if image.shape[-1] != size:
-            image = F.interpolate(image, size=(size, size), mode="area")
+        image = render_views(G, data, idx)["image"]
         rgb[idx] = ((image.clamp(-1, 1) * 0.5 + 0.5) * 255).round().byte().permute(0, 2, 3, 1).numpy()
     return rgb, data["labels"].reshape(heads * views, size, size)
 
 
 def resized_views(rgb: np.ndarray, labels: np.ndarray, size: int, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """Views brought to size² (rgb bilinear with antialiasing as `_batch` does, labels nearest), so views of
-    several sizes can share one training set."""
+    """Views brought to size² (as `_batch` brings them), so views of several sizes can share one training set."""
     if rgb.shape[1] == size:
         return rgb, labels
     out_rgb = np.empty((len(rgb), size, size, 3), np.uint8)
     out_labels = np.empty((len(rgb), size, size), labels.dtype)
     for i in range(0, len(rgb), chunk):
-        x = torch.from_numpy(rgb[i : i + chunk]).permute(0, 3, 1, 2).float()
-        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+        x, y = _resize(torch.from_numpy(rgb[i : i + chunk]).permute(0, 3, 1, 2).float(), torch.from_numpy(labels[i : i + chunk].astype(np.int64)), size)
         out_rgb[i : i + chunk] = x.round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
-        y = torch.from_numpy(labels[i : i + chunk].astype(np.int64))[:, None].float()
-        out_labels[i : i + chunk] = F.interpolate(y, size=(size, size), mode="nearest")[:, 0].numpy().astype(labels.dtype)
+        out_labels[i : i + chunk] = y.numpy().astype(labels.dtype)
     return out_rgb, out_labels
 
 
