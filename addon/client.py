@@ -32,6 +32,7 @@ class EngineClient:
         self.env = env
         self.proc: subprocess.Popen | None = None
         self.events: dict[str, queue.Queue] = {}
+        self.sent_to: dict[str, subprocess.Popen] = {}  # the worker each job went to: only its end fails the job
         self.ids = itertools.count(1)
         self.lock = threading.Lock()
         self.stderr_tail: list[str] = []
@@ -68,8 +69,10 @@ class EngineClient:
             q = self.events.get(str(event.get("id")))
             if q is not None:
                 q.put(event)
-        # the process ended: every job still waiting gets an error
+        # the process ended: every job still waiting on it gets an error (not those sent to a worker started since)
         for job, q in list(self.events.items()):
+            if self.sent_to.get(job) is not proc:
+                continue
             q.put({"id": job, "event": "error", "message": "the engine stopped unexpectedly"
                    + (f": {self.stderr_tail[-1]}" if self.stderr_tail else "") + " (it restarts at the next operation)"})
 
@@ -104,10 +107,12 @@ class EngineClient:
         job = f"j{next(self.ids)}"
         self.events[job] = queue.Queue()
         try:
+            self.sent_to[job] = self.proc
             self._write({"id": job, "op": op, "params": params})
         except OSError:  # it died since: start afresh once
             self.proc = None
             self.start()
+            self.sent_to[job] = self.proc
             self._write({"id": job, "op": op, "params": params})
         return job
 
@@ -126,6 +131,7 @@ class EngineClient:
                 break
         if out and out[-1]["event"] in ("result", "error"):
             self.events.pop(job, None)
+            self.sent_to.pop(job, None)
         return out
 
     def wait(self, job: str, on_progress=None, timeout: float | None = None) -> dict:
@@ -142,6 +148,7 @@ class EngineClient:
                     on_progress(event["fraction"], event["message"])
                 continue
             self.events.pop(job, None)
+            self.sent_to.pop(job, None)
             if event["event"] == "error":
                 raise EngineError(event["message"], bool(event.get("cancelled")))
             return event["result"]
