@@ -154,7 +154,7 @@ def evaluate(model: str | os.PathLike = "default", base: str | os.PathLike | Non
             "histogram_distance_to_source": float(np.mean(to_source)),
         },
     }
-    theta = load_parser()  # the embedded parser on the world's renders (docs/parsing.md)
+    theta = parser if teacher == EMBEDDED_PARSER else load_parser()  # the embedded parser on the world's renders (docs/parsing.md)
     rgb, labels = cached_views(HELD_OUT_FIRST_SEED, parser_views, 256, parser_cache, "heldout", log)
     result["parser"] = {"views": parser_views, "size": 256, **evaluate_parser(theta, rgb, labels)}
     if G is not None:

@@ -158,11 +158,10 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
         skipped += not optimiser_step(loss, opt)
         step += 1
         progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
-        if rank == 0 and step % cfg.checkpoint_every == 0:
+        if step % cfg.checkpoint_every == 0:
             save_checkpoint(ckpt, step, {"G": G}, {"G": opt}, rng, {"config": asdict(cfg)})
-    if rank == 0:
-        finish_run(out_dir, step, {"G": G}, {"G": opt}, rng, asdict(cfg), "base.safetensors", G,
-                   f"nfe train base --preset {cfg.preset}", "base")
+    finish_run(out_dir, step, {"G": G}, {"G": opt}, rng, asdict(cfg), "base.safetensors", G,
+               f"nfe train base --preset {cfg.preset}", "base")
     end_distributed()
     return {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "model": str(out_dir / "base.safetensors")}
 

@@ -1,8 +1,9 @@
 """What both training stages share: resumable checkpoints, progress with ETA, a JSONL log, a loss
 curve, a clean stop after `--max-minutes`, and multi-process runs under `torchrun`.
 
-Checkpoints hold state dicts, optimiser states, the step and the RNG states as plain tensors and
-containers, so they load with `torch.load(weights_only=True)`.
+Checkpoints hold state dicts, optimiser states, the step and every process's RNG states as plain
+tensors and containers, so they load with `torch.load(weights_only=True)` and a resumed run, one
+process or several, draws what the uninterrupted run would have drawn.
 """
 
 from __future__ import annotations
@@ -92,12 +93,21 @@ def end_distributed() -> None:
 # checkpoints
 def save_checkpoint(path: str | os.PathLike, step: int, modules: dict[str, nn.Module], optimisers: dict[str, torch.optim.Optimizer],
                     rng: np.random.Generator, extra: dict | None = None) -> None:
+    """Every process calls it at the same step: under torchrun it gathers each process's RNG states (a
+    collective), and rank 0 writes the file."""
+    own = {"torch_rng": torch.get_rng_state(), "numpy_rng": json.dumps(rng.bit_generator.state)}
+    ranks = [own]
+    if dist.is_initialized():
+        ranks = [None] * dist.get_world_size()
+        dist.all_gather_object(ranks, own)
+        if dist.get_rank():
+            return
     state = {
         "step": step,
         "modules": {k: m.state_dict() for k, m in modules.items()},
         "optimisers": {k: o.state_dict() for k, o in optimisers.items()},
-        "torch_rng": torch.get_rng_state(),
-        "numpy_rng": json.dumps(rng.bit_generator.state),
+        **own,  # rank 0's, as checkpoints before per-process states had them
+        "rank_rngs": ranks,
         "extra": json.dumps(extra or {}),
     }
     with atomic_path(path) as tmp:
@@ -167,17 +177,17 @@ def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, beta
     opt = torch.optim.Adam(param_groups(net, lr_scale), lr=lr, betas=tuple(betas))
     scales = [g["lr_scale"] for g in opt.param_groups]
     rng = np.random.default_rng([seed, rank])
-    step = 0
+    step, exact = 0, rank == 0
     if resume and (out_dir / "checkpoint.pt").exists():
         try:
-            step, _ = load_checkpoint(out_dir / "checkpoint.pt", {name: net}, {name: opt}, rng)
+            step, _, exact = load_checkpoint(out_dir / "checkpoint.pt", {name: net}, {name: opt}, rng, rank, world)
         except ValueError as exc:  # torch: the optimiser's parameter groups differ from the checkpoint's
             raise NFEError(f"{out_dir / 'checkpoint.pt'} was written with other learning-rate groups ({exc}); "
                            "start a new run (--no-resume, or another --out; --init takes its weights)") from None
         for group, scale in zip(opt.param_groups, scales):  # this run's factors, not the checkpoint's
             group["lr_scale"] = scale
         log(f"resumed at step {step}")
-    if rank:  # the checkpoint holds rank 0's RNG states, and a fresh run seeded every rank alike: each draws its own
+    if not exact:  # a checkpoint of another number of processes (or from before they kept their own): a new stream per rank
         rng = np.random.default_rng([seed, rank, step])
         torch.manual_seed(int(rng.integers(2**62)))
     return model, opt, rng, step, Progress(total_steps, out_dir / "log.jsonl", step, enabled=rank == 0)
@@ -185,10 +195,13 @@ def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, beta
 
 def finish_run(out_dir: Path, step: int, modules: dict[str, nn.Module], optimisers: dict[str, torch.optim.Optimizer],
                rng: np.random.Generator, config: dict, model_name: str, generator: nn.Module, source: str, stage: str) -> Path:
-    """End of a run (rank 0): last checkpoint, the model file, the loss curve. Returns the model's path."""
+    """End of a run: last checkpoint (every process calls it, `save_checkpoint`), then on rank 0 the model
+    file and the loss curve. Returns the model's path."""
     from ..checkpoint import save_model
 
     save_checkpoint(out_dir / "checkpoint.pt", step, modules, optimisers, rng, {"config": config})
+    if dist.is_initialized() and dist.get_rank():
+        return out_dir / model_name
     save_model(out_dir / model_name, generator.eval(), source=source, extra={"stage": stage, "steps": step, "config": config})
     if (out_dir / "log.jsonl").exists():
         loss_curve_png(out_dir / "log.jsonl", out_dir / "loss_curve.png")
@@ -196,16 +209,21 @@ def finish_run(out_dir: Path, step: int, modules: dict[str, nn.Module], optimise
 
 
 def load_checkpoint(path: str | os.PathLike, modules: dict[str, nn.Module], optimisers: dict[str, torch.optim.Optimizer],
-                    rng: np.random.Generator) -> tuple[int, dict]:
-    """Restore modules, optimisers and RNGs in place; returns (step, extra)."""
+                    rng: np.random.Generator, rank: int = 0, world: int = 1) -> tuple[int, dict, bool]:
+    """Restore modules, optimisers and RNGs in place: process `rank` of `world` takes its own RNG states
+    where the checkpoint has them for that many processes, else rank 0's. Returns (step, extra, whether
+    this process's own states were restored)."""
     state = torch.load(path, map_location="cpu", weights_only=True)
     for k, m in modules.items():
         m.load_state_dict(state["modules"][k])
     for k, o in optimisers.items():
         o.load_state_dict(state["optimisers"][k])
-    torch.set_rng_state(state["torch_rng"])
-    rng.bit_generator.state = json.loads(state["numpy_rng"])
-    return int(state["step"]), json.loads(state["extra"])
+    ranks = state.get("rank_rngs") or [{"torch_rng": state["torch_rng"], "numpy_rng": state["numpy_rng"]}]
+    exact = len(ranks) == world and rank < world
+    own = ranks[rank] if exact else ranks[0]
+    torch.set_rng_state(own["torch_rng"])
+    rng.bit_generator.state = json.loads(own["numpy_rng"])
+    return int(state["step"]), json.loads(state["extra"]), exact
 
 
 # -------------------------------------------------------------------------------------------------

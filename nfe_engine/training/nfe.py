@@ -208,10 +208,9 @@ def train_nfe(cfg: NFETrainConfig, base: str | os.PathLike, out_dir: str | os.Pa
         skipped += not optimiser_step(loss, opt)
         step += 1
         progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
-        if rank == 0 and step % cfg.checkpoint_every == 0:
+        if step % cfg.checkpoint_every == 0:
             save_checkpoint(ckpt, step, {"G~": Gt}, {"G~": opt}, rng, {"config": config})
-    if rank == 0:
-        finish_run(out_dir, step, {"G~": Gt}, {"G~": opt}, rng, config, "nfe.safetensors", Gt,
-                   f"nfe train nfe --base {Path(base).name}", "nfe")
+    finish_run(out_dir, step, {"G~": Gt}, {"G~": opt}, rng, config, "nfe.safetensors", Gt,
+               f"nfe train nfe --base {Path(base).name}", "nfe")
     end_distributed()
     return {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "model": str(out_dir / "nfe.safetensors")}

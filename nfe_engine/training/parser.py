@@ -227,21 +227,27 @@ def cached_views(first_seed: int, count: int, size: int, cache: str | os.PathLik
 
 
 @torch.no_grad()
-def generator_views(G, data: dict[str, np.ndarray], batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
+def generator_views(G, data: dict[str, np.ndarray], batch: int = 8, log=None) -> tuple[np.ndarray, np.ndarray]:
     """G's images of the world's heads (`base.render_views`: each head's latent, mapped with the frontal
     camera as the engine's faces are) at the world's cameras, paired with the world's labels of those
     views: what Θ must read in stage 2 is G's image, blurrier than any render, so it learns that image
     as the world's truth. Images are brought to the labels' size.
-    data: a `base_data` view set (heads, views, ...) -> rgb (N, S, S, 3) uint8, labels (N, S, S) uint8."""
+    data: a `base_data` view set (heads, views, ...) -> rgb (N, S, S, 3) uint8, labels (N, S, S) uint8;
+    `log` hears of every tenth of the views done (rendering 4,000 takes minutes on a CPU)."""
     from .base import render_views
 
     G = G.eval()
     heads, views, size = data["labels"].shape[:3]
-    rgb = np.empty((heads * views, size, size, 3), np.uint8)
-    for start in range(0, heads * views, batch):
-        idx = np.arange(start, min(start + batch, heads * views))
+    total = heads * views
+    rgb = np.empty((total, size, size, 3), np.uint8)
+    started, tenth = time.time(), 0
+    for start in range(0, total, batch):
+        idx = np.arange(start, min(start + batch, total))
         image = render_views(G, data, idx)["image"]
         rgb[idx] = ((image.clamp(-1, 1) * 0.5 + 0.5) * 255).round().byte().permute(0, 2, 3, 1).numpy()
+        if log and (idx[-1] + 1) * 10 // total > tenth:
+            tenth = (idx[-1] + 1) * 10 // total
+            log(f"parser: G's images {idx[-1] + 1}/{total} ({time.time() - started:.0f} s)")
     return rgb, data["labels"].reshape(heads * views, size, size)
 
 
@@ -268,7 +274,7 @@ def cached_generator_views(base: str | os.PathLike, view_set, data_dir: str | os
     vs = view_set
     path = Path(cache) / f"generator_{file_digest(base)}_{vs.first_seed}_{vs.heads}_v{vs.views}_s{vs.size}_y{vs.yaw_range:g}.npz"
     if not path.exists():
-        rgb, labels = generator_views(load_model(base)[0], render_view_set(view_set, data_dir, log=log))
+        rgb, labels = generator_views(load_model(base)[0], render_view_set(view_set, data_dir, log=log), log=log)
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:
             np.savez(tmp, rgb=rgb, labels=labels)

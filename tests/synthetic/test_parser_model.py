@@ -101,7 +101,9 @@ def test_parser_learns_the_base_generators_images_labelled_by_the_world(tmp_path
 
     data = render_view_set(replace(stage1.TRAIN_SET, heads=2), tmp_path / "base_data")
     G = load_model(base_file)[0]
-    rgb, labels = generator_views(G, data)
+    heard = []
+    rgb, labels = generator_views(G, data, batch=3, log=heard.append)
+    assert [h.split(" (")[0] for h in heard] == [f"parser: G's images {n}/8" for n in (3, 6, 8)]  # each tenth passed, once
     assert rgb.shape == (8, 128, 128, 3) and rgb.dtype == np.uint8 and np.array_equal(labels, data["labels"].reshape(8, 128, 128))
     frontal = torch.from_numpy(Camera.frontal().label())[None].float()
     for h, v in ((0, 2), (1, 1)):  # by hand: head h's latent, mapped frontally, at view v's camera, is image 4 h + v

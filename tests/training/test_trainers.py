@@ -35,8 +35,8 @@ def test_checkpoint_round_trip_restores_rng_and_optimiser(tmp_path):
     opt2 = torch.optim.Adam(net2.parameters())
     rng2 = np.random.default_rng(0)
     torch.manual_seed(123)
-    step, extra = load_checkpoint(tmp_path / "c.pt", {"net": net2}, {"net": opt2}, rng2)
-    assert step == 7 and extra == {"note": "x"}
+    step, extra, exact = load_checkpoint(tmp_path / "c.pt", {"net": net2}, {"net": opt2}, rng2)
+    assert step == 7 and extra == {"note": "x"} and exact
     assert torch.equal(net.weight, net2.weight)
     assert opt2.state_dict()["state"][0]["step"] == 1
     np.testing.assert_array_equal(rng2.random(3), expected)
@@ -208,8 +208,44 @@ def test_two_process_training_with_torchrun(tmp_path):
     assert (tmp_path / "run" / "nfe.safetensors").exists()
 
 
+RESUME_SCRIPT = """
+import json, sys
+from pathlib import Path
+import torch
+from nfe_engine.training.loop import end_distributed, init_distributed, save_checkpoint, start_run
+rank, world, _ = init_distributed("cpu")
+out, net = Path(sys.argv[1]), torch.nn.Linear(3, 2)
+begin = lambda: start_run(out, "net", net, lambda n: None, 1e-3, (0.9, 0.99), 7, rank, world, True, 10, lambda m: None)
+_, opt, rng, _, _ = begin()
+rng.random(5), torch.rand(5)
+save_checkpoint(out / "checkpoint.pt", 3, {"net": net}, {"net": opt}, rng)
+expected = [rng.random(3).tolist(), torch.rand(3).tolist()]
+_, _, rng, step, _ = begin()
+print(json.dumps({"rank": rank, "step": step, "expected": expected, "got": [rng.random(3).tolist(), torch.rand(3).tolist()]}), flush=True)
+end_distributed()
+"""
+
+
+def test_every_process_resumes_its_own_random_streams(tmp_path):
+    """Under torchrun each process's RNG states go into the checkpoint (gathered to rank 0), so a resumed
+    run of as many processes draws exactly what each process would have drawn next."""
+    import os
+    import subprocess
+    import sys
+
+    (tmp_path / "resume.py").write_text(RESUME_SCRIPT)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", str(tmp_path / "resume.py"), str(tmp_path)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = {r["rank"]: r for r in map(json.loads, (x for x in proc.stdout.splitlines() if x.startswith("{")))}
+    assert sorted(runs) == [0, 1] and all(r["step"] == 3 and r["got"] == r["expected"] for r in runs.values())
+    assert runs[0]["expected"][0] != runs[1]["expected"][0] and runs[0]["expected"][1] != runs[1]["expected"][1]
+    assert len(torch.load(tmp_path / "checkpoint.pt", weights_only=True)["rank_rngs"]) == 2
+
+
 def test_each_rank_draws_its_own_batches_after_a_resume(tmp_path):
-    """The checkpoint holds rank 0's RNG states; a resumed rank 1 must not replay rank 0's batches."""
+    """A checkpoint without this process's RNG states (another number of processes, or one from before
+    they were kept) gives rank 0 its states back; a resumed rank 1 must not replay rank 0's batches."""
     net = torch.nn.Linear(3, 2)
     model, opt, rng, _, _ = start_run(tmp_path, "net", net, lambda n: None, 1e-3, (0.9, 0.99), 7, 0, 1, True, 10, lambda m: None)
     rng.random(5)
