@@ -96,6 +96,8 @@ def save_checkpoint(path: str | os.PathLike, step: int, modules: dict[str, nn.Mo
     """Every process calls it at the same step: under torchrun it gathers each process's RNG states (a
     collective), and rank 0 writes the file."""
     own = {"torch_rng": torch.get_rng_state(), "numpy_rng": json.dumps(rng.bit_generator.state)}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():  # ray jitter on a GPU draws from its own generator
+        own["cuda_rng"] = torch.cuda.get_rng_state()
     ranks = [own]
     if dist.is_initialized():
         ranks = [None] * dist.get_world_size()
@@ -177,7 +179,7 @@ def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, beta
     opt = torch.optim.Adam(param_groups(net, lr_scale), lr=lr, betas=tuple(betas))
     scales = [g["lr_scale"] for g in opt.param_groups]
     rng = np.random.default_rng([seed, rank])
-    step, exact = 0, rank == 0
+    step, exact = 0, False
     if resume and (out_dir / "checkpoint.pt").exists():
         try:
             step, _, exact = load_checkpoint(out_dir / "checkpoint.pt", {name: net}, {name: opt}, rng, rank, world)
@@ -187,7 +189,7 @@ def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, beta
         for group, scale in zip(opt.param_groups, scales):  # this run's factors, not the checkpoint's
             group["lr_scale"] = scale
         log(f"resumed at step {step}")
-    if not exact:  # a checkpoint of another number of processes (or from before they kept their own): a new stream per rank
+    if rank and not exact:  # a fresh run seeded every rank alike, or a checkpoint without this rank's states: its own stream
         rng = np.random.default_rng([seed, rank, step])
         torch.manual_seed(int(rng.integers(2**62)))
     return model, opt, rng, step, Progress(total_steps, out_dir / "log.jsonl", step, enabled=rank == 0)
@@ -222,6 +224,8 @@ def load_checkpoint(path: str | os.PathLike, modules: dict[str, nn.Module], opti
     exact = len(ranks) == world and rank < world
     own = ranks[rank] if exact else ranks[0]
     torch.set_rng_state(own["torch_rng"])
+    if "cuda_rng" in own and torch.cuda.is_available():
+        torch.cuda.set_rng_state(own["cuda_rng"])
     rng.bit_generator.state = json.loads(own["numpy_rng"])
     return int(state["step"]), json.loads(state["extra"]), exact
 

@@ -219,6 +219,7 @@ begin = lambda: start_run(out, "net", net, lambda n: None, 1e-3, (0.9, 0.99), 7,
 _, opt, rng, _, _ = begin()
 rng.random(5), torch.rand(5)
 save_checkpoint(out / "checkpoint.pt", 3, {"net": net}, {"net": opt}, rng)
+torch.distributed.barrier()  # rank 0 has written it
 expected = [rng.random(3).tolist(), torch.rand(3).tolist()]
 _, _, rng, step, _ = begin()
 print(json.dumps({"rank": rank, "step": step, "expected": expected, "got": [rng.random(3).tolist(), torch.rand(3).tolist()]}), flush=True)
