@@ -15,8 +15,10 @@ I0 is the face's render before the edit, r the region of interest: the pixels wh
 dilated by `dilate` pixels, unless given. The appearance statistics F_app stay the face's own (frozen):
 the edit changes geometry only. The offset is the paper's dw+ in W+, one per layer; the official code
 shares one offset by all layers (`per_layer=False`), which moves a lock of hair less (measured in
-docs/editing.md). As that code: the offset starts at N(0, 0.01^2), Adam lr 0.02, about 100 steps;
-progress callback and cancellation between steps.
+docs/editing.md). As that code the offset starts at N(0, 0.01^2) and takes about 100 steps, but of Adam
+at lr 0.05 (that code: 0.02) with the MSE weighted 20 (was 10): in 100 steps lr 0.02 leaves an opened
+mouth half drawn, and the heavier MSE keeps the outside of the ROI as it was under the larger steps
+(docs/editing.md). Progress callback and cancellation between steps.
 """
 
 from __future__ import annotations
@@ -42,13 +44,13 @@ class Cancelled(NFEError):
 @dataclass
 class EditConfig:
     steps: int = 100
-    lr: float = 0.02
+    lr: float = 0.05  # the official code: 0.02 (docs/editing.md)
     init_std: float = 0.01  # the offset starts at N(0, 0.01^2), as the official editing code
     per_layer: bool = True  # one offset per layer of W+ (the paper's dw+); False: one shared by all (the official code)
     ce: float = 1.0
     ce_roi: float = 1.0  # cross-entropy averaged over the ROI alone (0: the paper's loss)
     lpips: float = 1.0
-    mse: float = 10.0
+    mse: float = 20.0  # 10 before lr 0.05 (docs/editing.md)
     dilate: int = 3  # pixels the label change is grown by to make the region of interest
     size: int | None = None  # image size the losses are taken at (default: the model's output)
     seed: int = 0  # draws the offset's start and the rays' jitter

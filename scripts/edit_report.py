@@ -6,9 +6,11 @@ docs/img/edits.png (per edit: source, its mask, the painted target, the edited m
 from the edit camera and 30 deg to each side); part "photos" writes docs/photo_inversion.json and
 docs/img/inversion.png (the astronaut and Grace Hopper photos: aligned crop, inverted face at the
 estimated pose and 30 deg to each side); part "paper-loss" writes docs/edit_eval_paper_loss.json:
-the same edits with the paper's loss and the official code's shared offset (no ROI cross-entropy,
-one offset for all W+ layers), to compare with the defaults. The parts run as separate processes.
-Run: .venv/bin/python scripts/edit_report.py [--part edits|photos|paper-loss|all] [--model default] [--quick]
+the same edits with the paper's loss and the official code's shared offset and step size (no ROI
+cross-entropy, one offset for all W+ layers, Adam lr 0.02), to compare with the defaults; part "step-size" writes
+docs/edit_eval_step_size.json: the edits under the step sizes and loss weights `STEP_SIZES` names (how the
+defaults lr 0.05, MSE 20 were chosen). The parts run as separate processes.
+Run: .venv/bin/python scripts/edit_report.py [--part edits|photos|paper-loss|step-size|all] [--model default] [--quick]
 """
 
 import argparse
@@ -27,6 +29,10 @@ from nfe_engine.image_io import colourise_labels, write_png
 
 ROOT = Path(__file__).resolve().parent.parent
 GAP = 4
+# name -> EditConfig fields: the defaults before (the official code's lr), larger steps, heavier MSE, heavier ROI term
+STEP_SIZES = {"lr 0.02, mse 10": {"lr": 0.02, "mse": 10.0}, "lr 0.035, mse 10": {"lr": 0.035, "mse": 10.0},
+              "lr 0.05, mse 10": {"lr": 0.05, "mse": 10.0}, "lr 0.1, mse 10": {"lr": 0.1, "mse": 10.0},
+              "lr 0.05, mse 20 (default)": {"lr": 0.05, "mse": 20.0}, "lr 0.02, mse 10, ce_roi 3": {"lr": 0.02, "mse": 10.0, "ce_roi": 3.0}}
 
 
 def _row(cells: list[np.ndarray]) -> np.ndarray:
@@ -53,7 +59,7 @@ def main() -> None:
     ap.add_argument("--model", default="default")
     ap.add_argument("--quick", action="store_true", help="few steps: checks the script, not the figures")
     ap.add_argument("--out", default=str(ROOT / "docs"))
-    ap.add_argument("--part", choices=("edits", "photos", "paper-loss", "all"), default="all")
+    ap.add_argument("--part", choices=("edits", "photos", "paper-loss", "step-size", "all"), default="all")
     args = ap.parse_args()
     out = Path(args.out)
     (out / "img").mkdir(parents=True, exist_ok=True)
@@ -66,9 +72,15 @@ def main() -> None:
     if args.part in ("photos", "all"):
         _photos(engine, out, inv, {"model": args.model, "command": command})
     if args.part == "paper-loss":
-        edits, _ = evaluate_edits(engine, steps=edit_steps, log=print, ce_roi=0.0, per_layer=False)
+        edits, _ = evaluate_edits(engine, steps=edit_steps, log=print, ce_roi=0.0, per_layer=False, lr=0.02)
         (out / "edit_eval_paper_loss.json").write_text(json.dumps({"model": args.model, "command": command, "edits": edits}, indent=1) + "\n")
         print(json.dumps(edits["mean"], indent=1))
+    if args.part == "step-size":
+        report = {"model": args.model, "command": command, "configs": {}}
+        for name, options in STEP_SIZES.items():
+            edits, _ = evaluate_edits(engine, steps=edit_steps, log=print, **options)
+            report["configs"][name] = {c["edit"]: {k: c[k] for k in ("iou_edited_view", "iou_30deg", "psnr_outside_roi")} for c in edits["cases"]}
+            (out / "edit_eval_step_size.json").write_text(json.dumps(report, indent=1) + "\n")
 
 
 def _edits(engine, out: Path, edit_steps: int, inv: dict, report: dict) -> None:
