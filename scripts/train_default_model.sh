@@ -8,7 +8,7 @@
 #      then stage 2 alone for 1200 more steps (and the ablation measured);
 #   3. stage 1, run 4 (a fresh lr-1e-3 schedule from run 3), stage 2 runs 3, 4 and 5 on it, each from the last's weights;
 #   3b. stage 1, run 5 (bf16, torchrun on two processes) and stage 2 run 6 on it, from run 5's weights;
-#   3c. stage 2 run 7; the teacher (Theta adapted to base run 5's images); stage 2 run 8, taught by it;
+#   3c. stage 2 run 7; the teacher (Theta adapted to base run 5's images); stage 2 runs 8 and 9, taught by it;
 #   4. ships the pair and the teacher (scripts/ship_default_model.sh: copies, `nfe eval`, every figure).
 # Each run stops cleanly at its --max-minutes and resumes where it stopped when run again.
 #   scripts/train_default_model.sh [OUT_DIR]        (default out/)
@@ -63,4 +63,8 @@ OMP_NUM_THREADS=1 $nfe train parser --views 500 --held-out 200 --size 256 --step
 OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
     --base "$base" --init "$out/train_nfe8/nfe.safetensors" --parser "$out/teacher.safetensors" --steps 1100 --max-minutes 62 \
     --out "$out/train_nfe9"
-scripts/ship_default_model.sh "$base" "$out/train_nfe9/nfe.safetensors" "$out/teacher.safetensors"
+# stage 2, run 9: a fresh schedule from run 8's weights, the same teacher (the shipped run: 1,200 steps in two sittings)
+OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
+    --base "$base" --init "$out/train_nfe9/nfe.safetensors" --parser "$out/teacher.safetensors" --steps 1200 \
+    --out "$out/train_nfe10"
+scripts/ship_default_model.sh "$base" "$out/train_nfe10/nfe.safetensors" "$out/teacher.safetensors"

@@ -43,7 +43,7 @@ def test_masks_and_reconstruction_keep_their_quality(engine):
             ref = base(face.ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"].clamp(-1, 1)
         ref = ref[0].permute(1, 2, 0).numpy() * 0.5 + 0.5
         psnrs.append(-10 * np.log10(np.mean((out["rgb"] - ref) ** 2)))
-    # measured on these four: background 0.81, skin 0.66, hair 0.50, nose 0.66; 26.7 dB (25.9 over the held-out set)
+    # measured on these four: background 0.80, skin 0.66, hair 0.49, nose 0.69; 26.3 dB (26.1 over the held-out set)
     assert np.mean(ious["background"]) > 0.7 and np.mean(ious["skin"]) > 0.5 and np.mean(ious["hair"]) > 0.35
     assert np.mean(ious["nose"]) > 0.45  # a part taught by the teacher (docs/parsing.md), not only the large ones
     assert np.mean(psnrs) > 24  # G~ reproduces the frozen G
