@@ -108,8 +108,7 @@ def save_checkpoint(path: str | os.PathLike, step: int, modules: dict[str, nn.Mo
         "step": step,
         "modules": {k: m.state_dict() for k, m in modules.items()},
         "optimisers": {k: o.state_dict() for k, o in optimisers.items()},
-        **own,  # rank 0's, as checkpoints before per-process states had them
-        "rank_rngs": ranks,
+        "rank_rngs": ranks,  # each process's; rank 0's first
         "extra": json.dumps(extra or {}),
     }
     with atomic_path(path) as tmp:
@@ -220,6 +219,7 @@ def load_checkpoint(path: str | os.PathLike, modules: dict[str, nn.Module], opti
         m.load_state_dict(state["modules"][k])
     for k, o in optimisers.items():
         o.load_state_dict(state["optimisers"][k])
+    # checkpoints from before per-process states kept rank 0's alone, at the top level
     ranks = state.get("rank_rngs") or [{"torch_rng": state["torch_rng"], "numpy_rng": state["numpy_rng"]}]
     exact = len(ranks) == world and rank < world
     own = ranks[rank] if exact else ranks[0]

@@ -222,7 +222,8 @@ save_checkpoint(out / "checkpoint.pt", 3, {"net": net}, {"net": opt}, rng)
 torch.distributed.barrier()  # rank 0 has written it
 expected = [rng.random(3).tolist(), torch.rand(3).tolist()]
 _, _, rng, step, _ = begin()
-print(json.dumps({"rank": rank, "step": step, "expected": expected, "got": [rng.random(3).tolist(), torch.rand(3).tolist()]}), flush=True)
+got = [rng.random(3).tolist(), torch.rand(3).tolist()]
+(out / f"rank{rank}.json").write_text(json.dumps({"rank": rank, "step": step, "expected": expected, "got": got}))
 end_distributed()
 """
 
@@ -238,7 +239,7 @@ def test_every_process_resumes_its_own_random_streams(tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", str(tmp_path / "resume.py"), str(tmp_path)]
     proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    runs = {r["rank"]: r for r in map(json.loads, (x for x in proc.stdout.splitlines() if x.startswith("{")))}
+    runs = {r["rank"]: r for r in (json.loads(p.read_text()) for p in tmp_path.glob("rank*.json"))}  # a file each: printed lines interleave
     assert sorted(runs) == [0, 1] and all(r["step"] == 3 and r["got"] == r["expected"] for r in runs.values())
     assert runs[0]["expected"][0] != runs[1]["expected"][0] and runs[0]["expected"][1] != runs[1]["expected"][1]
     assert len(torch.load(tmp_path / "checkpoint.pt", weights_only=True)["rank_rngs"]) == 2
