@@ -26,12 +26,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from .camera import Camera
 from .editing import EditConfig, dilate_mask
 from .engine import Engine
 from .evaluation import image_psnr
-from .labels import label_index
+from .labels import NUM_LABELS, label_index
 from .synthetic.world import SyntheticWorld
 
 # edit name -> the label whose region the edit changes
@@ -87,6 +88,17 @@ def paint_target(model_mask: np.ndarray, before: np.ndarray, after: np.ndarray, 
     target = model_mask.copy()
     target[painted] = after[painted]
     return target
+
+
+def fraction_grid_iou(target: np.ndarray, label: int, resolution: int) -> float | None:
+    """The IoU of `label` against `target` (S, S) of a mask rendered at `resolution` x `resolution` rays that
+    gives each ray its cell's label fractions exactly, once enlarged as the engine enlarges logits
+    (bilinear): how far the ray grid alone blurs a painted shape. A reference, not a bound: logits are
+    not fractions, and an optimised edit can set a boundary inside a cell. None where neither has the label."""
+    onehot = F.one_hot(torch.from_numpy(target.astype(np.int64)), NUM_LABELS).permute(2, 0, 1)[None].float()
+    cells = F.interpolate(onehot, size=(resolution, resolution), mode="area")
+    drawn = F.interpolate(cells, size=target.shape, mode="bilinear", align_corners=False).argmax(1)[0].numpy()
+    return _iou(drawn == label, target == label)
 
 
 def _find_head(world: SyntheticWorld, edit: str, camera: Camera, size: int, start: int, min_pixels: int):

@@ -9,8 +9,10 @@ estimated pose and 30 deg to each side); part "paper-loss" writes docs/edit_eval
 the same edits with the paper's loss and the official code's shared offset and step size (no ROI
 cross-entropy, one offset for all W+ layers, Adam lr 0.02), to compare with the defaults; part "step-size" writes
 docs/edit_eval_step_size.json: the edits under the step sizes and loss weights `STEP_SIZES` names (how the
-defaults lr 0.05, MSE 20 were chosen). The parts run as separate processes.
-Run: .venv/bin/python scripts/edit_report.py [--part edits|photos|paper-loss|step-size|all] [--model default] [--quick]
+defaults lr 0.05, MSE 20 were chosen); part "limits" writes docs/edit_eval_limits.json: per edit, the IoU
+against the target of a mask that renders each ray of the neural grid (and of one twice as fine) its
+cell's label fractions (`edit_eval.fraction_grid_iou`), beside the edits' IoU after twice the default steps. The parts run as separate processes.
+Run: .venv/bin/python scripts/edit_report.py [--part edits|photos|paper-loss|step-size|limits|all] [--model default] [--quick]
 """
 
 import argparse
@@ -22,10 +24,11 @@ import numpy as np
 
 from nfe_engine.bench import sample_photo
 from nfe_engine.camera import Camera
-from nfe_engine.edit_eval import evaluate_edits, evaluate_inversion
+from nfe_engine.edit_eval import evaluate_edits, evaluate_inversion, fraction_grid_iou
 from nfe_engine.engine import Engine
 from nfe_engine.evaluation import image_psnr
 from nfe_engine.image_io import colourise_labels, write_png
+from nfe_engine.labels import label_index
 
 ROOT = Path(__file__).resolve().parent.parent
 GAP = 4
@@ -59,7 +62,7 @@ def main() -> None:
     ap.add_argument("--model", default="default")
     ap.add_argument("--quick", action="store_true", help="few steps: checks the script, not the figures")
     ap.add_argument("--out", default=str(ROOT / "docs"))
-    ap.add_argument("--part", choices=("edits", "photos", "paper-loss", "step-size", "all"), default="all")
+    ap.add_argument("--part", choices=("edits", "photos", "paper-loss", "step-size", "limits", "all"), default="all")
     args = ap.parse_args()
     out = Path(args.out)
     (out / "img").mkdir(parents=True, exist_ok=True)
@@ -81,6 +84,19 @@ def main() -> None:
             edits, _ = evaluate_edits(engine, steps=edit_steps, log=print, **options)
             report["configs"][name] = {c["edit"]: {k: c[k] for k in ("iou_edited_view", "iou_30deg", "psnr_outside_roi")} for c in edits["cases"]}
             (out / "edit_eval_step_size.json").write_text(json.dumps(report, indent=1) + "\n")
+    if args.part == "limits":
+        _limits(engine, out, 2 * edit_steps, {"model": args.model, "command": command})
+
+
+def _limits(engine, out: Path, edit_steps: int, report: dict) -> None:
+    r = engine.cfg.rendering.neural_rendering_resolution
+    edits, cases = evaluate_edits(engine, steps=edit_steps, log=print)
+    report["neural_resolution"], report["steps"] = r, edit_steps
+    report["edits"] = {c.edit: {"fraction_grid_iou": fraction_grid_iou(c.target, label_index(c.label), r),
+                                "fraction_grid_iou_twice": fraction_grid_iou(c.target, label_index(c.label), 2 * r),
+                                **{k: c.figures[k] for k in ("iou_edited_view", "iou_30deg", "psnr_outside_roi")}} for c in cases}
+    (out / "edit_eval_limits.json").write_text(json.dumps(report, indent=1) + "\n")
+    print(json.dumps(report["edits"], indent=1))
 
 
 def _edits(engine, out: Path, edit_steps: int, inv: dict, report: dict) -> None:

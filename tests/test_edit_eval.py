@@ -4,7 +4,7 @@ not the figures."""
 import numpy as np
 
 from nfe_engine.camera import Camera
-from nfe_engine.edit_eval import EDIT_LABELS, evaluate_edits, evaluate_inversion
+from nfe_engine.edit_eval import EDIT_LABELS, evaluate_edits, evaluate_inversion, fraction_grid_iou
 from nfe_engine.labels import label_index
 from nfe_engine.synthetic.world import SyntheticWorld
 
@@ -62,3 +62,16 @@ def test_a_grown_or_moved_part_is_painted_whole_where_the_edited_head_has_it():
     hair = np.array([[L("hair"), L("skin"), L("skin"), L("skin"), L("skin")]])
     longer = np.array([[L("hair"), L("hair"), L("skin"), L("skin"), L("skin")]])
     assert paint_target(model, hair, longer, "hair_longer").tolist() == [[L("skin"), L("hair"), L("nose"), L("skin"), L("nose")]]
+
+
+def test_fraction_grid_iou_is_how_far_a_coarse_ray_grid_blurs_a_shape():
+    target = np.zeros((64, 64), np.uint8)
+    target[16:48, 8:40] = 3  # a block on cell borders of a 16 x 16 grid: drawn but for its corner pixels
+    assert 0.99 < fraction_grid_iou(target, 3, 16) < 1.0
+    line = np.zeros((64, 64), np.uint8)
+    line[30, 10:50] = 3  # one pixel thick: a quarter of each cell it crosses, which the grid cannot draw
+    assert fraction_grid_iou(line, 3, 16) == 0.0
+    assert fraction_grid_iou(line, 3, 64) == 1.0  # a ray per pixel draws it
+    line[31] = line[30]  # two pixels thick: whole cells of a 32 x 32 grid, half cells of a 16 x 16 one
+    assert fraction_grid_iou(line, 3, 32) == 1.0 and fraction_grid_iou(line, 3, 16) < 1.0
+    assert fraction_grid_iou(target, 5, 16) is None  # neither has the label
