@@ -12,7 +12,9 @@ and a small painted change (a lock of hair, a nose) barely moves (measured in do
 ROI term gives the painted pixels the weight of the whole image.
 
 I0 is the face's render before the edit, r the region of interest: the pixels whose label changes,
-dilated by `dilate` pixels, unless given. The appearance statistics F_app stay the face's own (frozen):
+dilated by `dilate` pixels, unless given. The change is found at the target's own size (a mask painted
+on a 256-pixel view and shrunk to the model's 128 would otherwise differ at every edge), and outside r
+the target is the face's own mask. The appearance statistics F_app stay the face's own (frozen):
 the edit changes geometry only. The offset is the paper's dw+ in W+, one per layer; the official code
 shares one offset by all layers (`per_layer=False`), which moves a lock of hair less (measured in
 docs/editing.md). As that code the offset starts at N(0, 0.01^2) and takes about 100 steps, but of Adam
@@ -64,6 +66,14 @@ def dilate_mask(mask: torch.Tensor, pixels: int) -> torch.Tensor:
     return F.max_pool2d(mask[None, None].float(), k, stride=1, padding=pixels)[0, 0] > 0
 
 
+def resize_region(mask: np.ndarray, size: int) -> torch.Tensor:
+    """(H, W) bool -> (size, size) bool: a pixel is in the region where any pixel it covers is (a thin
+    stroke survives shrinking; enlarging repeats pixels)."""
+    if mask.shape == (size, size):
+        return torch.from_numpy(mask)
+    return F.adaptive_max_pool2d(torch.from_numpy(mask)[None, None].float(), size)[0, 0] > 0
+
+
 def resize_labels(labels: np.ndarray, size: int) -> np.ndarray:
     """(H, W) labels of any size -> (size, size), nearest neighbour (labels are never blended)."""
     if labels.ndim != 2:
@@ -86,19 +96,23 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
     if target.dtype != np.uint8 or target.max(initial=0) >= NUM_LABELS:
         raise NFEError(f"target mask labels must be 0..{NUM_LABELS - 1} (uint8); got values up to {int(target.max())}")
     for name, mask in (("target mask", target), ("region of interest", roi)):
-        if mask is not None and mask.ndim == 2 and mask.shape[0] != mask.shape[1]:
+        if mask is not None and mask.ndim != 2:
+            raise NFEError(f"the {name} must be a single-channel (H, W) image, got shape {mask.shape}")
+        if mask is not None and mask.shape[0] != mask.shape[1]:
             raise NFEError(f"the {name} must be square, as the camera's view is; got {mask.shape[1]}x{mask.shape[0]} pixels")
     size = cfg.size or engine.cfg.image_resolution
-    target = resize_labels(target, size)
     before = engine.render(face, camera, size, ("rgb", "labels"), jitter=False)
-    if roi is None:
-        roi_t = dilate_mask(torch.from_numpy(target != before["labels"]), cfg.dilate)
+    if roi is None:  # what was painted: the mask against the face's own at the mask's size (resampling moves edges)
+        own = before["labels"] if target.shape[0] == size else engine.render(face, camera, target.shape[0], ("labels",), jitter=False)["labels"]
+        roi_t = dilate_mask(resize_region(target != own, size), cfg.dilate)
     else:
-        roi_t = torch.from_numpy(resize_labels(roi.astype(np.uint8), size) > 0)
+        roi_t = resize_region(roi.astype(bool), size)
     if not roi_t.any():
         if roi is not None:
             raise NFEError("the region of interest is empty: paint white where the face may change")
         raise NFEError("the target mask equals the face's current mask at this camera: nothing to edit")
+    # outside the region the target is the face's own mask at the edit's size, however the painted mask was resampled
+    target = np.where(roi_t.numpy(), resize_labels(target, size), before["labels"]).astype(np.uint8)
     dev = engine.device
     keep = (~roi_t).float().to(dev)[None, None]
     target_t = torch.from_numpy(target.astype(np.int64)).to(dev)[None]

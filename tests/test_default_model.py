@@ -8,6 +8,7 @@ import torch
 from nfe_engine.camera import Camera
 from nfe_engine.checkpoint import load_model
 from nfe_engine.engine import EMBEDDED_MODEL, Engine
+from nfe_engine.errors import NFEError
 from nfe_engine.evaluation import EMBEDDED_BASE
 from nfe_engine.labels import label_index
 from nfe_engine.synthetic.world import SyntheticWorld
@@ -24,6 +25,18 @@ def test_default_model_is_small_and_disentangled(engine):
     assert engine.generator.disentangled
     total = sum(p.stat().st_size for p in EMBEDDED_MODEL.parent.glob("*.safetensors"))
     assert total < 25 * 2**20
+
+
+def test_a_mask_painted_at_another_size_changes_only_what_was_painted(engine):
+    face, cam = engine.generate(seed=900_001), Camera.orbit(20, 0)
+    own = engine.render(face, cam, 256, ("labels",), jitter=False)["labels"]  # the add-on's preview size, not the model's 128
+    with pytest.raises(NFEError, match="nothing to edit"):  # shrunk to 128, its edges would not be the 128 render's
+        engine.edit(face, cam, own, steps=1)
+    painted = own.copy()
+    painted[40:72, 96:160] = label_index("hair")
+    edited = engine.edit(face, cam, painted, steps=1)
+    # the stroke (16 x 32 at 128 px) grown by 3 px, and no edge the resampling moved
+    assert 0 < edited.history[-1]["roi_pixels"] <= (16 + 6) * (32 + 6)
 
 
 def test_masks_and_reconstruction_keep_their_quality(engine):

@@ -76,6 +76,8 @@ def test_edit_cancel_and_bad_masks(tiny_engine):
         tiny_engine.edit(face, CAM, np.full((64, 64), 20, np.uint8), steps=1, size=64)
     with pytest.raises(NFEError, match="single-channel"):
         resize_labels(np.zeros((4, 4, 3), np.uint8), 8)
+    with pytest.raises(NFEError, match="single-channel"):
+        tiny_engine.edit(face, CAM, np.zeros((64, 64, 3), np.uint8), steps=1, size=64)
     with pytest.raises(NFEError, match="must be square"):
         tiny_engine.edit(face, CAM, target[:, :48], steps=1, size=64)
     with pytest.raises(NFEError, match="region of interest is empty"):
