@@ -18,17 +18,26 @@ def _before_save(filepath, *_):
         storage.adopt_unsaved_faces(scene, filepath if isinstance(filepath, str) else bpy.data.filepath)
 
 
+@persistent
+def _after_load(*_):
+    for scene in bpy.data.scenes:  # a file saved while a job ran: no job runs in this session
+        properties.reset_job_state(scene)
+
+
 def register():
     for cls in _CLASSES:
         bpy.utils.register_class(cls)
     properties.register_props()
     bpy.app.handlers.save_pre.append(_before_save)
+    bpy.app.handlers.load_post.append(_after_load)
 
 
 def unregister():
     engine.shutdown()
     if _before_save in bpy.app.handlers.save_pre:
         bpy.app.handlers.save_pre.remove(_before_save)
+    if _after_load in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_after_load)
     properties.unregister_props()
     for cls in reversed(_CLASSES):
         bpy.utils.unregister_class(cls)

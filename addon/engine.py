@@ -70,6 +70,7 @@ class JobOperator:
             return {"CANCELLED"}
         settings.busy, settings.progress, settings.status = True, 0.0, f"{op}..."
         context.scene["nfe_job"] = self._job
+        context.scene["nfe_cancel_requested"] = False  # a Cancel pressed while no job ran is not this job's
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
         wm.modal_handler_add(self)

@@ -9,10 +9,10 @@ import os
 import bpy
 from bpy.props import FloatProperty, IntProperty, StringProperty
 
-from . import engine, scene_build, storage
+from . import engine, properties, scene_build, storage
 from .cameras import engine_camera
 from .client import EngineError
-from .preferences import install_commands, prefs, run_install_step, venv_python
+from .preferences import install_commands, install_log_tail, prefs, run_install_step, venv_python
 
 
 def _face(context, index: int):
@@ -28,6 +28,9 @@ def _camera(context, item):
     if cam is None or cam.type != "CAMERA":
         raise EngineError("the scene has no active camera: add one and make it active (Ctrl+Numpad 0)")
     r, d = context.scene.render, cam.data
+    if d.type != "PERSP":
+        raise EngineError(f"the active camera {cam.name} is {d.type.lower()}; the engine renders perspective cameras "
+                          "(Camera properties > Lens > Type: Perspective)")
     head = item.mesh_object.matrix_world if item.mesh_object else None
     return engine_camera([list(row) for row in cam.matrix_world], d.lens, d.sensor_width, d.sensor_height, d.sensor_fit,
                          r.resolution_x, r.resolution_y, r.pixel_aspect_x, r.pixel_aspect_y, d.shift_x, d.shift_y,
@@ -69,7 +72,7 @@ class NFE_OT_generate(engine.JobOperator, bpy.types.Operator):
     bl_idname = "nfe.generate"
     bl_label = "Generate"
     seed: IntProperty(name="Seed", default=-1, description="-1: the panel's seed")
-    truncation: FloatProperty(name="Truncation", default=-1.0, description="-1: the panel's truncation")
+    truncation: FloatProperty(name="Truncation", default=-1.0, min=-1.0, max=2.0, description="-1: the panel's truncation; 0 .. 2 (1: none)")
 
     def request(self, context):
         s = context.scene.nfe
@@ -154,8 +157,12 @@ class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
         image = item.mask_image
         saved = image.filepath_raw, image.file_format
         image.filepath_raw, image.file_format = mask_path, "PNG"
-        image.save()
-        image.filepath_raw, image.file_format = saved
+        try:
+            image.save()
+        except RuntimeError as exc:  # e.g. its pixels are gone with the file it was loaded from
+            raise EngineError(f"cannot save the painted mask {image.name} for the edit ({exc}); paint a mask again (Paint Mask)") from None
+        finally:
+            image.filepath_raw, image.file_format = saved
         base, _ = os.path.splitext(item.path)
         self._out = f"{base.rsplit('@', 1)[0]}@{len(json.loads(item.history or '[]')) + 1}.nfe"
         steps = self.steps or context.scene.nfe.edit_steps
@@ -177,7 +184,7 @@ class NFE_OT_style_transfer(engine.JobOperator, bpy.types.Operator):
     bl_label = "Style Transfer"
     face_index: IntProperty(default=-1)
     donor_index: IntProperty(default=-1, description="-1: the panel's donor")
-    mix: FloatProperty(default=-1.0, description="-1: the panel's mix")
+    mix: FloatProperty(default=-1.0, min=-1.0, max=1.0, description="-1: the panel's mix; 0 (own look) .. 1 (the donor's)")
 
     def request(self, context):
         item = _face(context, self.face_index)
@@ -260,6 +267,7 @@ class NFE_OT_restart_engine(bpy.types.Operator):
     bl_label = "Restart Engine"
 
     def execute(self, context):
+        properties.reset_job_state(context.scene)  # a job the old process ran is gone with it
         try:
             engine.shutdown()
             engine.client().start()
@@ -282,6 +290,7 @@ class NFE_OT_install_engine(bpy.types.Operator):
         if not source or not os.path.exists(os.path.join(source, "pyproject.toml")):
             raise EngineError("set the engine source: the NeRFFaceEditing project folder (with pyproject.toml)")
         venv = storage.user_dir("engine-venv")
+        self._log = os.path.join(storage.job_dir("install"), "step.log")
         return install_commands(source, venv), venv
 
     def execute(self, context):
@@ -292,10 +301,8 @@ class NFE_OT_install_engine(bpy.types.Operator):
             return {"CANCELLED"}
         if bpy.app.background:
             for cmd in steps:
-                proc = run_install_step(cmd)
-                out, _ = proc.communicate()
-                if proc.returncode:
-                    self.report({"ERROR"}, f"{' '.join(cmd[:4])} failed: {out.strip()[-300:]}")
+                if run_install_step(cmd, self._log).wait():
+                    self.report({"ERROR"}, f"{' '.join(cmd[:4])} failed: {install_log_tail(self._log)}")
                     return {"CANCELLED"}
             prefs().python = venv_python(venv)
             return {"FINISHED"}
@@ -317,13 +324,13 @@ class NFE_OT_install_engine(bpy.types.Operator):
         if self._proc is not None and self._proc.poll() is None:
             return {"PASS_THROUGH"}
         if self._proc is not None and self._proc.returncode:
-            return self._done(context, f"install step failed: {self._proc.stdout.read()[-300:]}", {"CANCELLED"})
+            return self._done(context, f"install step failed: {install_log_tail(self._log)}", {"CANCELLED"})
         if not self._queue:
             prefs().python = venv_python(self._venv)
             return self._done(context, None, {"FINISHED"})
         cmd = self._queue.pop(0)
         s.busy, s.progress, s.status = True, (self._total - len(self._queue) - 1) / self._total, " ".join(cmd[2:5])
-        self._proc = run_install_step(cmd)
+        self._proc = run_install_step(cmd, self._log)
         return {"PASS_THROUGH"}
 
     def _done(self, context, error, status):

@@ -80,5 +80,16 @@ def install_commands(source: str, venv: str) -> list[list[str]]:
     return [*steps, [python, "-m", "nfe_engine", "weights", "fetch"]]
 
 
-def run_install_step(cmd: list[str]) -> subprocess.Popen:
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+def run_install_step(cmd: list[str], log_path: str) -> subprocess.Popen:
+    """Start one install step with its output going to `log_path` (a pipe nobody reads until the step
+    ends would fill, and pip would wait on it for ever); `install_log_tail` reads it back."""
+    with open(log_path, "w") as log:
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True)
+
+
+def install_log_tail(log_path: str, chars: int = 300) -> str:
+    try:
+        with open(log_path, errors="replace") as f:
+            return f.read()[-chars:].strip()
+    except OSError:
+        return ""

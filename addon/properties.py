@@ -34,6 +34,14 @@ class NFE_Settings(bpy.types.PropertyGroup):
 CLASSES = (NFE_FaceItem, NFE_Settings)
 
 
+def reset_job_state(scene) -> None:
+    """No job runs: what a saved .blend (saved while one ran) or a restarted engine still says of one."""
+    s = scene.nfe
+    s.busy, s.progress, s.status = False, 0.0, ""
+    for key in ("nfe_job", "nfe_cancel_requested"):
+        scene.pop(key, None)
+
+
 def register_props() -> None:
     bpy.types.Scene.nfe_faces = CollectionProperty(type=NFE_FaceItem)
     bpy.types.Scene.nfe_active = IntProperty(name="Active face", default=0)

@@ -30,6 +30,7 @@ def set_camera_background(camera_obj, image) -> None:
     bg = cam.background_images[0] if len(cam.background_images) else cam.background_images.new()
     bg.image = image
     bg.alpha = 1.0
+    bg.frame_method = "FIT"  # the engine renders the centred square of the frame (cameras.engine_camera), not all of it stretched
 
 
 def label_palette() -> bpy.types.Palette:

@@ -9,6 +9,7 @@ import shutil
 
 import bpy
 
+TUNING_SUFFIX = ".tuning.safetensors"  # nfe_engine/face.py: a face's tuning file is its own file name + this
 
 def user_dir(*parts: str) -> str:
     path = os.path.join(bpy.utils.extension_path_user(__package__, path="", create=True), *parts)
@@ -43,6 +44,9 @@ def adopt_unsaved_faces(scene, blend_path: str) -> None:
     for item in scene.nfe_faces:
         if item.path and os.path.exists(item.path) and os.path.dirname(os.path.abspath(item.path)) != os.path.abspath(target):
             dest = os.path.join(target, os.path.basename(item.path))
+            # an inverted photo's generator tuning travels with it (the face file names it <face file>.tuning.safetensors)
+            if os.path.exists(item.path + TUNING_SUFFIX):
+                shutil.copy2(item.path + TUNING_SUFFIX, dest + TUNING_SUFFIX)
             shutil.copy2(item.path, dest)
             item.path = dest
         if item.thumbnail is not None and not item.thumbnail.packed_file:

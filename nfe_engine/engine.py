@@ -143,6 +143,10 @@ class Engine:
             if unknown:
                 raise NFEError(f"the face's generator tuning names weights this model lacks ({', '.join(sorted(unknown)[:3])}); "
                                f"use the model it was made with ({face.model_id})")
+            wrong = [n for n, d in face.tuning.items() if d.shape != state[n].shape]
+            if wrong:
+                raise NFEError(f"the face's generator tuning does not fit this model: {wrong[0]} is {tuple(face.tuning[wrong[0]].shape)}, "
+                               f"the model's {tuple(state[wrong[0]].shape)}; use the model it was made with ({face.model_id})")
             with torch.no_grad():
                 for name, delta in face.tuning.items():
                     state[name].add_(delta.to(state[name]))
@@ -173,8 +177,8 @@ class Engine:
 
     def generate(self, seed: int = 0, truncation: float = 1.0, truncation_cutoff: int | None = 14, camera: Camera | None = None) -> Face:
         """The face of `seed`: EG3D's latent for that seed, mapped with the frontal camera (or `camera`)."""
-        if not np.isfinite(truncation):
-            raise NFEError(f"truncation must be a finite number (0: the average face, 1: none), got {truncation}")
+        if not 0.0 <= truncation <= 2.0:  # (NaN fails too)
+            raise NFEError(f"truncation must be between 0 (the average face) and 2 (1: none), got {truncation}")
         z = torch.from_numpy(seed_latent(seed, self.cfg.mapping.z_dim)).float()
         ws = self.mapping(z, camera, truncation, truncation_cutoff)
         op = {"op": "generate", "seed": seed, "truncation": truncation}
@@ -256,6 +260,8 @@ class Engine:
     def style(self, geometry: Face, appearance: Face, mix: float = 1.0) -> Face:
         """`geometry`'s face with `appearance`'s F_app (the CAM); `mix` in [0, 1] interpolates the statistics
         from the face's own (0) to the donor's (1). The W+ latent, hence the geometry, is kept exactly."""
+        if not 0.0 <= mix <= 1.0:  # (NaN fails too)
+            raise NFEError(f"mix must be between 0 (the face's own look) and 1 (the donor's), got {mix}")
         stats = geometry.appearance.lerp(appearance.appearance, float(mix))
         op = {"op": "style", "appearance_seed": appearance.seed, "mix": float(mix), **self.provenance(geometry)}
         return Face(geometry.ws.clone(), stats, self.model_id, geometry.seed, geometry.truncation, [*geometry.history, op],

@@ -25,6 +25,8 @@ from .labels import PALETTE
 def check_output(path: str | os.PathLike, suffixes: tuple[str, ...] | None = None, what: str = "output") -> Path:
     """`path` as a Path if a file can be written there (commands check before their work, not after):
     its folder exists, it is not a folder itself, and its suffix is one of `suffixes` where given."""
+    if not isinstance(path, (str, os.PathLike)) or not str(path):
+        raise NFEError(f"the {what} must be a file name, got {path!r:.100}")
     path = Path(path)
     if suffixes is not None and path.suffix.lower() not in suffixes:
         raise NFEError(f"{path}: expected a {' or '.join(suffixes)} file name for the {what}")

@@ -109,9 +109,11 @@ class Worker:
         return {"protocol": PROTOCOL_VERSION, "model_id": e.model_id if e else None, "model": self.model}
 
     def op_load(self, job, p):
-        self.model, self.device = p.get("model", self.model), p.get("device", self.device)
-        self.engine = None
-        e = self._engine()
+        from .engine import Engine
+
+        model, device = p.get("model", self.model), p.get("device", self.device)
+        e = Engine.load(model, device)  # a model that fails to load leaves the one loaded before in place
+        self.model, self.device, self.engine = model, device, e
         return {"model_id": e.model_id, "image_resolution": e.cfg.image_resolution, "labels": e.generator.disentangled}
 
     def op_generate(self, job, p):
@@ -145,9 +147,12 @@ class Worker:
         folder = Path(p["out_dir"])
         if folder.exists() and not folder.is_dir():
             raise NFEError(f"render: out_dir {folder} is a file; name a folder")
+        unwritable = [o for o in outputs if o not in RENDER_SUFFIXES]
+        if unwritable:
+            raise NFEError(f"render: {', '.join(unwritable)} cannot be written to a file; accepted outputs: {', '.join(RENDER_SUFFIXES)}")
         out = e.render(face, self._camera(p["camera"]), size, outputs, appearance=appearance, jitter=False)
         folder.mkdir(parents=True, exist_ok=True)
-        return {"outputs": write_render(out, {name: folder / f"{name}{RENDER_SUFFIXES[name]}" for name in outputs if name in RENDER_SUFFIXES})}
+        return {"outputs": write_render(out, {name: folder / f"{name}{RENDER_SUFFIXES[name]}" for name in outputs})}
 
     def op_edit(self, job, p):
         from .editing import edit_warnings
@@ -269,9 +274,13 @@ def serve(model: str = "default", device: str = "cpu", stdin=sys.stdin, stdout=s
                                  f'{{"id", "op", "params": {{...}}}} ({exc})'})
                     continue
                 if request.get("op") == "cancel":
-                    target = str((request.get("params") or {}).get("job", ""))
-                    worker.cancelled.add(target)
-                    worker.emit({"id": request.get("id"), "event": "result", "result": {"cancelling": target}})
+                    target = (request.get("params") or {}).get("job")
+                    if target is None or str(target) == "":
+                        worker.emit({"id": request.get("id"), "event": "error",
+                                     "message": 'cancel names the job to stop: {"op": "cancel", "params": {"job": id}}'})
+                        continue
+                    worker.cancelled.add(str(target))
+                    worker.emit({"id": request.get("id"), "event": "result", "result": {"cancelling": str(target)}})
                     continue
                 requests.put(request)
         finally:  # end of input, or a reader that failed: the loop ends either way, it never waits forever

@@ -62,6 +62,10 @@ def test_invert_with_tuning_round_trips(tiny_engine, hopper, tmp_path):
     untuned = Face(again.ws, again.appearance, again.model_id)
     b = tiny_engine.render(untuned, cam, 64, ("rgb",), jitter=False)["rgb"]
     assert np.abs(a - b).max() > 1e-4  # the tuning changes the generator for this face only
+    name = next(iter(again.tuning))
+    misfit = Face(again.ws, again.appearance, again.model_id, tuning={**again.tuning, name: again.tuning[name][..., :1]})
+    with pytest.raises(NFEError, match=f"tuning does not fit this model: {name} is"):  # a file of another model's shapes
+        tiny_engine.render(misfit, cam, 32)
     (tmp_path / "hopper.nfe.tuning.safetensors").unlink()
     with pytest.raises(NFEError, match="missing"):
         Face.load(tmp_path / "hopper.nfe")

@@ -108,6 +108,23 @@ def test_errors_keep_the_worker_serving(client, tmp_path):
     assert "colour" in message or "palette" in message
     client.send("p", "ping")
     assert client.until_done("p")[-1]["result"]["protocol"] == 1
+    client.send("l", "load", model=str(tmp_path / "missing.safetensors"))  # a failed load keeps the model that was loaded
+    assert client.until_done("l")[-1]["event"] == "error"
+    client.send("p2", "ping")
+    assert client.until_done("p2")[-1]["result"]["model"] == "init:tiny"
+    client.send("r2", "render", face=str(tmp_path / "a.nfe"), camera={"yaw": 0}, size=32, outputs=["rgb"], out_dir=str(tmp_path / "r2"))
+    assert client.until_done("r2")[-1]["event"] == "result"
+    client.send("m", "style", face=str(tmp_path / "a.nfe"), appearance=str(tmp_path / "a.nfe"), mix=7, out=str(tmp_path / "m.nfe"))
+    assert "mix must be between 0" in client.until_done("m")[-1]["message"]
+    client.send("t", "generate", seed=1, truncation=50, out=str(tmp_path / "t.nfe"))
+    assert "truncation must be between 0" in client.until_done("t")[-1]["message"]
+    client.send("o", "generate", seed=1, out=5)
+    assert client.until_done("o")[-1]["message"] == "the face must be a file name, got 5"
+    client.send("lg", "render", face=str(tmp_path / "a.nfe"), camera={"yaw": 0}, outputs=["rgb", "logits"], out_dir=str(tmp_path / "lg"))
+    assert "logits cannot be written to a file" in client.until_done("lg")[-1]["message"]
+    client.send("c0", "cancel")
+    assert "cancel names the job to stop" in client.until_done("c0")[-1]["message"]
+    assert not any((tmp_path / name).exists() for name in ("m.nfe", "t.nfe", "lg"))
 
 
 def test_malformed_requests_are_answered_and_end_of_input_ends_the_worker(tmp_path):

@@ -9,6 +9,7 @@ a `label` property (PLY), a `<name>_labels.png` label texture and `<name>_vertex
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -28,7 +29,8 @@ def _png_bytes(image: np.ndarray) -> bytes:
         return path.read_bytes()
 
 
-def _textured(mesh: HeadMesh, image_bytes: bytes | None) -> trimesh.Trimesh:
+def _textured(mesh: HeadMesh, image_bytes: bytes | None, name: str) -> trimesh.Trimesh:
+    """The mesh with its texture as material `name` (an OBJ's texture file is named after it)."""
     tm = trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_normals=mesh.normals, process=False)
     if mesh.uvs is not None and image_bytes is not None:
         import io
@@ -36,7 +38,7 @@ def _textured(mesh: HeadMesh, image_bytes: bytes | None) -> trimesh.Trimesh:
         from PIL import Image
 
         image = Image.open(io.BytesIO(image_bytes))
-        material = trimesh.visual.material.PBRMaterial(name="face", baseColorTexture=image, metallicFactor=0.0, roughnessFactor=0.6)
+        material = trimesh.visual.material.PBRMaterial(name=name, baseColorTexture=image, metallicFactor=0.0, roughnessFactor=0.6)
         tm.visual = trimesh.visual.TextureVisuals(uv=mesh.uvs, material=material)
     else:
         tm.visual.vertex_colors = np.concatenate([np.round(mesh.vertex_colours * 255), np.full((len(mesh.vertices), 1), 255)], 1).astype(np.uint8)
@@ -67,7 +69,8 @@ def _export(mesh: HeadMesh, path: Path, suffix: str, claim) -> list[str]:
         label_path = path.with_name(path.stem + "_labels.png")
         write_png(claim(label_path), colourise_labels(mesh.label_texture))
         written.append(str(label_path))
-    tm = _textured(mesh, texture_bytes)
+    # the texture is named after the mesh, as its other companions are: meshes written side by side keep their own
+    tm = _textured(mesh, texture_bytes, re.sub(r"[^A-Za-z0-9_.-]", "_", path.stem))
     if suffix == ".glb":
         tm.vertex_attributes["_LABEL"] = mesh.vertex_labels.astype(np.float32)
         claim(path).write_bytes(tm.export(file_type="glb", include_normals=True))

@@ -33,6 +33,14 @@ bpy.ops.nfe.generate(seed=7, truncation=0.7)
 bpy.ops.nfe.preview(size=64)
 report["faces"] = [f.name for f in scene.nfe_faces]
 report["preview"] = bool(bpy.data.images.get("NFE Preview Face 7"))
+report["background_fit"] = cam_data.background_images[0].frame_method
+cam_data.type = "ORTHO"  # the engine renders perspective cameras: a message, nothing rendered
+try:
+    bpy.ops.nfe.preview(size=64)
+    report["ortho"] = "accepted"
+except RuntimeError as exc:
+    report["ortho"] = str(exc)
+cam_data.type = "PERSP"
 bpy.ops.nfe.paint_mask(size=64)
 face = scene.nfe_faces[0]
 mask = face.mask_image
@@ -136,12 +144,18 @@ bpy.ops.nfe.generate(seed=9)
 report["after_kill"] = len(scene.nfe_faces)
 
 blend = os.path.join(work, "faces.blend")
+scene.nfe.busy = True  # as when the file is saved while a job runs (Ctrl+S reaches Blender during one)
 bpy.ops.wm.save_as_mainfile(filepath=blend)
 bpy.ops.wm.open_mainfile(filepath=blend)
 scene = bpy.context.scene
+report["busy_after_reopen"] = scene.nfe.busy
 report["reopened"] = [(f.name, os.path.exists(f.path), os.path.dirname(f.path).endswith("faces_faces")) for f in scene.nfe_faces]
 bpy.ops.nfe.preview(face_index=0, size=32)
 report["preview_after_reopen"] = bool(bpy.data.images.get("NFE Preview Face 7"))
+inverted = next(i for i, f in enumerate(scene.nfe_faces) if f.name == report["inverted"])
+bpy.ops.nfe.preview(face_index=inverted, size=32)  # its generator tuning came along beside the .blend
+report["inverted_preview_after_reopen"] = os.path.exists(scene.nfe_faces[inverted].path + ".tuning.safetensors") and bool(
+    bpy.data.images.get(f"NFE Preview {report['inverted']}"))
 
 # a face file from an earlier model file: it previews, and the engine's warning is reported (printed in background mode)
 import dataclasses  # noqa: E402

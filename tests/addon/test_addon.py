@@ -48,12 +48,14 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
                               "preview", "restart_engine", "style_transfer"]
     assert r["inverted"] == "grace_hopper"
     assert "no face" in r["failed_job"] and r["failed_job_unchanged"]  # a failed job changes nothing
-    assert r["faces"] == ["Face 7"] and r["preview"]
+    assert r["faces"] == ["Face 7"] and r["preview"] and r["background_fit"] == "FIT"
+    assert "engine renders perspective cameras" in r["ortho"]
     assert r["edited"] and r["history"] == ["generate", "edit"]
     assert "not label colours" in r["bad_mask"] and r["bad_mask_unchanged"]
     assert r["faces_after_style"] == ["Face 7", "grace_hopper", "Face 8", "Face 7 x Face 8"]
     assert r["after_kill"] == 5  # the killed worker came back for the next operation
     assert all(exists and beside for _, exists, beside in r["reopened"]) and len(r["reopened"]) == 5
+    assert r["inverted_preview_after_reopen"] and not r["busy_after_reopen"]
     assert r["preview_after_reopen"]
     assert r["preview_of_old_face"] and re.search(r"Warning: \S+ was made with model tiny:0123abcd", r["stdout"])  # a warning report
 

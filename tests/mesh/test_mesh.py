@@ -129,8 +129,10 @@ def test_export_glb_obj_ply(tmp_path):
     geom = next(iter(scene.geometry.values()))
     assert len(geom.faces) == len(m.faces) and geom.visual.uv is not None
     written = export(m, tmp_path / "head.obj")
-    assert {p.split("/")[-1] for p in written} >= {"head.obj", "head.mtl", "head_labels.png"}
-    assert any(p.endswith(".png") and "labels" not in p for p in written)
+    assert {p.split("/")[-1] for p in written} >= {"head.obj", "head.mtl", "head.png", "head_labels.png"}
+    export(m, tmp_path / "other head.obj")  # beside it: its own texture, not head.obj's overwritten
+    assert "map_Kd head.png" in (tmp_path / "head.mtl").read_text()
+    assert "map_Kd other_head.png" in (tmp_path / "other head.mtl").read_text() and (tmp_path / "other_head.png").is_file()
     export(m, tmp_path / "head.ply")
     ply = (tmp_path / "head.ply").read_bytes()
     assert b"property uchar label" in ply.split(b"end_header")[0]
