@@ -37,11 +37,16 @@ def _camera(context, item):
                          [list(row) for row in head] if head is not None else None)
 
 
+def _job_dir(kind: str, item) -> str:
+    """The folder of a job on `item`, named after its face file (unique, unlike face names across scenes)."""
+    return storage.job_dir(f"{kind}_{os.path.splitext(os.path.basename(item.path))[0]}")
+
+
 def _render_request(context, index: int, size: int, kind: str, output: str):
     """(face item, ("render", params)) for one output of the active face from the active camera."""
     item = _face(context, index)
     params = {"face": item.path, "camera": _camera(context, item), "size": size or context.scene.nfe.preview_size,
-              "outputs": [output], "out_dir": storage.job_dir(f"{kind}_{item.name}")}
+              "outputs": [output], "out_dir": _job_dir(kind, item)}
     return item, ("render", params)
 
 
@@ -152,7 +157,7 @@ class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
         if item.mask_image is None or not item.mask_camera:
             raise EngineError("paint a mask first (Paint Mask renders it from the active camera)")
         self._index = list(context.scene.nfe_faces).index(item)
-        job = storage.job_dir(f"edit_{item.name}")
+        job = _job_dir("edit", item)
         mask_path = os.path.join(job, "painted.png")
         image = item.mask_image
         saved = image.filepath_raw, image.file_format
@@ -239,7 +244,7 @@ class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
         item = _face(context, self.face_index)
         self._index = list(context.scene.nfe_faces).index(item)
         s = context.scene.nfe
-        self._glb = os.path.join(storage.job_dir(f"mesh_{item.name}"), "head.glb")
+        self._glb = os.path.join(_job_dir("mesh", item), "head.glb")
         return "mesh", {"face": item.path, "out": self._glb, "resolution": self.resolution or s.mesh_resolution,
                         "texture_size": self.texture_size or s.texture_size}
 
@@ -290,7 +295,7 @@ class NFE_OT_install_engine(bpy.types.Operator):
         if not source or not os.path.exists(os.path.join(source, "pyproject.toml")):
             raise EngineError("set the engine source: the NeRFFaceEditing project folder (with pyproject.toml)")
         venv = storage.user_dir("engine-venv")
-        self._log = os.path.join(storage.job_dir("install"), "step.log")
+        self._log = os.path.join(storage.user_dir("install"), "step.log")
         return install_commands(source, venv), venv
 
     def execute(self, context):

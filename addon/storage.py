@@ -27,12 +27,25 @@ def faces_dir(blend_path: str | None = None) -> str:
     return folder
 
 
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
 def job_dir(name: str) -> str:
-    return user_dir("jobs", re.sub(r"[^A-Za-z0-9_.-]", "_", name))
+    """A job's working files (renders, masks, meshes), with the project's faces: one .blend's jobs are not another's."""
+    path = os.path.join(faces_dir(), "jobs", _safe(name))
+    os.makedirs(path, exist_ok=True)
+    return path
 
 
 def face_path(name: str) -> str:
-    return os.path.join(faces_dir(), re.sub(r"[^A-Za-z0-9_.-]", "_", name) + ".nfe")
+    """A new face file's path: named after the face, and a file of its own (another scene, or another
+    unsaved session, may have a face of that name)."""
+    base = os.path.join(faces_dir(), _safe(name))
+    path, n = base + ".nfe", 2
+    while os.path.exists(path) or os.path.exists(path[:-4] + "_thumb.png"):
+        path, n = f"{base}_{n}.nfe", n + 1
+    return path
 
 
 def adopt_unsaved_faces(scene, blend_path: str) -> None:

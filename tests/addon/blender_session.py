@@ -34,6 +34,11 @@ bpy.ops.nfe.preview(size=64)
 report["faces"] = [f.name for f in scene.nfe_faces]
 report["preview"] = bool(bpy.data.images.get("NFE Preview Face 7"))
 report["background_fit"] = cam_data.background_images[0].frame_method
+other = bpy.data.scenes.new("Other scene")  # its own "Face 7": a file of its own, not the first scene's overwritten
+with bpy.context.temp_override(scene=other):
+    bpy.ops.nfe.generate(seed=7, truncation=0.7)
+report["other_scene_face"] = [f.name for f in other.nfe_faces], other.nfe_faces[0].path != scene.nfe_faces[0].path
+bpy.data.scenes.remove(other)
 cam_data.type = "ORTHO"  # the engine renders perspective cameras: a message, nothing rendered
 try:
     bpy.ops.nfe.preview(size=64)
