@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="mesh file: .glb (texture embedded), .obj (+ .mtl, .png) or .ply (vertex colours)")
     p.add_argument("--resolution", type=int, default=256, help="density grid per side")
     p.add_argument("--texture-size", type=int, default=2048, help="texture size in pixels (0: no UVs, vertex colours only)")
-    p.add_argument("--level", type=float, default=None, help="raw density of the surface (default: read off the face's renders; EG3D's models: 10)")
+    p.add_argument("--level", type=_finite, default=None, help="raw density of the surface (default: read off the face's renders; EG3D's models: 10)")
     p.add_argument("--max-faces", type=int, default=None, help="decimate the untextured mesh to this many faces")
     p.add_argument("--uv-faces", type=int, default=20000, help="faces of the textured mesh (decimated before unwrapping)")
     p.add_argument("--scale", type=_number(float, 0, low_open=True, what="a positive number"), default=1.0, help="multiply vertex positions (world units: the head is about 0.5 tall)")

@@ -8,8 +8,9 @@ label an edit could not draw). Large payloads
 (face files, masks, images, meshes) travel as files whose paths the request names; outputs are written
 atomically, so a cancelled or failed job leaves none behind. `{"op": "cancel", "params": {"job": id}}`
 stops that job at its next step (edits check between optimisation steps, meshes between stages).
-Requests run one at a time in order; cancel and shutdown are handled as soon as they arrive. The
-model stays loaded between requests (`load` changes it).
+Requests run one at a time in order; cancel is handled as soon as it arrives, shutdown once the
+running job ends (the add-on's client waits 5 s for it, then ends the process). The model stays loaded between requests (`load`
+changes it; a model that fails to load leaves the one before in place).
 
 Ops: ping, load {model, device}, generate {seed, truncation, out, thumbnail?, thumbnail_size?},
 render {face, camera, size?, outputs?, appearance?, out_dir}, edit {face, mask, camera, steps?, roi?, out},
