@@ -67,4 +67,11 @@ OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc
 OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
     --base "$base" --init "$out/train_nfe9/nfe.safetensors" --parser "$out/teacher.safetensors" --steps 1200 \
     --out "$out/train_nfe10"
-scripts/ship_default_model.sh "$base" "$out/train_nfe10/nfe.safetensors" "$out/teacher.safetensors"
+# teacher v2: all 4,000 world renders and the base's images of all 2,000 training heads, from the first teacher
+OMP_NUM_THREADS=2 $nfe train parser --views 4000 --held-out 200 --size 256 --steps 1000 --lr 5e-4 \
+    --init "$out/teacher.safetensors" --base "$base" --heads 2000 --out "$out/teacher2.safetensors"
+# stage 2, run 10: a fresh schedule from run 9's weights, taught by teacher v2
+OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
+    --base "$base" --init "$out/train_nfe10/nfe.safetensors" --parser "$out/teacher2.safetensors" --steps 1100 \
+    --out "$out/train_nfe11"
+scripts/ship_default_model.sh "$base" "$out/train_nfe11/nfe.safetensors" "$out/teacher2.safetensors"
