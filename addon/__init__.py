@@ -21,7 +21,8 @@ def _before_save(filepath, *_):
 @persistent
 def _after_load(*_):
     for scene in bpy.data.scenes:  # a file saved while a job ran: no job runs in this session
-        properties.reset_job_state(scene)
+        if scene.library is None:  # a scene linked from another file is read-only
+            properties.reset_job_state(scene)
 
 
 def register():

@@ -17,6 +17,8 @@ import subprocess
 import threading
 import time
 
+_JOB_IDS = itertools.count(1)
+
 
 class EngineError(Exception):
     """The engine reported an error (its message is meant for the user) or could not be started."""
@@ -33,7 +35,7 @@ class EngineClient:
         self.proc: subprocess.Popen | None = None
         self.events: dict[str, queue.Queue] = {}
         self.sent_to: dict[str, subprocess.Popen] = {}  # the worker each job went to: only its end fails the job
-        self.ids = itertools.count(1)
+        self.ids = _JOB_IDS  # shared by every client: a job of a stopped client is never confused with a new one's
         self.lock = threading.Lock()
         self.stderr_tail: list[str] = []
 

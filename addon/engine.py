@@ -40,6 +40,7 @@ class JobOperator:
     (op, params) or None, and `finish(context, result)`; errors are reported and change nothing."""
 
     _job: str | None = None
+    _client: EngineClient | None = None
     _timer = None
 
     def _settings(self, context):
@@ -65,6 +66,7 @@ class JobOperator:
                 self._finished(context, result)
                 return {"FINISHED"}
             self._job = c.submit(op, **params)
+            self._client = c  # polled until the job ends: a restarted engine's new client does not know this job
         except EngineError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -81,11 +83,11 @@ class JobOperator:
         settings = self._settings(context)
         if event.type == "ESC" or context.scene.get("nfe_cancel_requested"):
             context.scene["nfe_cancel_requested"] = False
-            client().cancel(self._job)
+            self._client.cancel(self._job)
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
         try:
-            events = client().poll(self._job)
+            events = self._client.poll(self._job)
             for e in events:
                 if e["event"] == "progress":
                     settings.progress, settings.status = e["fraction"], e["message"]

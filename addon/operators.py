@@ -39,7 +39,19 @@ def _camera(context, item):
 
 def _job_dir(kind: str, item) -> str:
     """The folder of a job on `item`, named after its face file (unique, unlike face names across scenes)."""
-    return storage.job_dir(f"{kind}_{os.path.splitext(os.path.basename(item.path))[0]}")
+    return storage.job_dir(f"{kind}_{_file_name(item)}")
+
+
+def _file_name(item) -> str:
+    """The face file's name without the folder and `.nfe` ("Face_7@2"): unique in the project, unlike face names."""
+    return os.path.splitext(os.path.basename(item.path))[0]
+
+
+def _lineage(item) -> str:
+    """The name of the face file its edits descend from ("Face_7" for Face_7@2.nfe): the datablocks of a face's
+    images (thumbnail, preview, mask) are named after it, so that they follow the face through its edits and a
+    face of the same name in another scene has its own."""
+    return _file_name(item).rsplit("@", 1)[0]
 
 
 def _render_request(context, index: int, size: int, kind: str, output: str):
@@ -57,7 +69,7 @@ def _new_face(context, name: str, result: dict, history_op: dict | None = None):
     item.seed = int(result.get("seed") if result.get("seed") is not None else -1)
     item.history = json.dumps([history_op] if history_op else [])
     if result.get("thumbnail"):
-        item.thumbnail = scene_build.load_image(result["thumbnail"], f"NFE {name}")
+        item.thumbnail = scene_build.load_image(result["thumbnail"], f"NFE {_lineage(item)}")
         item.thumbnail.preview_ensure()
     context.scene.nfe_active = len(context.scene.nfe_faces) - 1
     return item
@@ -101,11 +113,11 @@ class NFE_OT_preview(engine.JobOperator, bpy.types.Operator):
 
     def request(self, context):
         item, request = _render_request(context, self.face_index, self.size, "preview", "rgb")
-        self._item_name = item.name
+        self._image_name = f"NFE Preview {_lineage(item)}"
         return request
 
     def finish(self, context, result):
-        image = scene_build.load_image(result["outputs"]["rgb"], f"NFE Preview {self._item_name}")
+        image = scene_build.load_image(result["outputs"]["rgb"], self._image_name)
         if context.scene.camera is not None:
             scene_build.set_camera_background(context.scene.camera, image)
 
@@ -126,7 +138,7 @@ class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
 
     def finish(self, context, result):
         item = context.scene.nfe_faces[self._index]
-        image = scene_build.load_image(result["outputs"]["labels"], f"NFE Mask {item.name}")
+        image = scene_build.load_image(result["outputs"]["labels"], f"NFE Mask {_lineage(item)}")
         image.colorspace_settings.name = "Non-Color"  # palette values are painted and read back as they are
         item.mask_image = image
         item.mask_camera = json.dumps(self._camera)
@@ -168,8 +180,7 @@ class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
             raise EngineError(f"cannot save the painted mask {image.name} for the edit ({exc}); paint a mask again (Paint Mask)") from None
         finally:
             image.filepath_raw, image.file_format = saved
-        base, _ = os.path.splitext(item.path)
-        self._out = f"{base.rsplit('@', 1)[0]}@{len(json.loads(item.history or '[]')) + 1}.nfe"
+        self._out = storage.edit_path(item.path, len(json.loads(item.history or "[]")) + 1)
         steps = self.steps or context.scene.nfe.edit_steps
         return "edit", {"face": item.path, "mask": mask_path, "camera": json.loads(item.mask_camera), "steps": steps, "out": self._out}
 
@@ -272,7 +283,8 @@ class NFE_OT_restart_engine(bpy.types.Operator):
     bl_label = "Restart Engine"
 
     def execute(self, context):
-        properties.reset_job_state(context.scene)  # a job the old process ran is gone with it
+        for scene in bpy.data.scenes:  # a job the old process ran is gone with it (its operator ends on the old client's error)
+            properties.reset_job_state(scene)
         try:
             engine.shutdown()
             engine.client().start()

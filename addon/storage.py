@@ -27,13 +27,14 @@ def faces_dir(blend_path: str | None = None) -> str:
     return folder
 
 
-def _safe(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+def _safe(name: str, keep: str = "") -> str:
+    return re.sub(rf"[^A-Za-z0-9_.{keep}-]", "_", name)
 
 
 def job_dir(name: str) -> str:
-    """A job's working files (renders, masks, meshes), with the project's faces: one .blend's jobs are not another's."""
-    path = os.path.join(faces_dir(), "jobs", _safe(name))
+    """A job's working files (renders, masks, meshes), with the project's faces: one .blend's jobs are not another's.
+    `name` may carry a face file's name ("mask_Face_7@2": '@' is kept, so that it is not Face_7_2's)."""
+    path = os.path.join(faces_dir(), "jobs", _safe(name, keep="@"))
     os.makedirs(path, exist_ok=True)
     return path
 
@@ -41,7 +42,17 @@ def job_dir(name: str) -> str:
 def face_path(name: str) -> str:
     """A new face file's path: named after the face, and a file of its own (another scene, or another
     unsaved session, may have a face of that name)."""
-    base = os.path.join(faces_dir(), _safe(name))
+    return _unused(os.path.join(faces_dir(), _safe(name)))
+
+
+def edit_path(face: str, n: int) -> str:
+    """The file of the n-th operation on the face file `face` ("Face_7@3.nfe" beside "Face_7@2.nfe"), never one
+    that exists (a scene copied with its faces, an undone edit: their files stay another face's)."""
+    return _unused(f"{os.path.splitext(face)[0].rsplit('@', 1)[0]}@{n}")
+
+
+def _unused(base: str) -> str:
+    """base + ".nfe", or base_2.nfe, base_3.nfe, ...: the first path no file (nor its thumbnail) has."""
     path, n = base + ".nfe", 2
     while os.path.exists(path) or os.path.exists(path[:-4] + "_thumb.png"):
         path, n = f"{base}_{n}.nfe", n + 1

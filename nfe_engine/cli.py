@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("edit", help="edit a face's geometry to match a painted label mask seen from a camera")
     _common(p)
     p.add_argument("face", help="face file (.nfe)")
-    p.add_argument("--mask", required=True, help="target label mask in palette colours (PNG, any size)")
+    p.add_argument("--mask", required=True, help="target label mask in palette colours (PNG, square, 8 to 4096 pixels a side)")
     p.add_argument("--roi", help="region of interest (white = may change); default: the changed labels, dilated")
     _camera_args(p)
     p.add_argument("--steps", type=_steps, default=100)

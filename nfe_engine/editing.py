@@ -13,8 +13,8 @@ ROI term gives the painted pixels the weight of the whole image.
 
 I0 is the face's render before the edit, r the region of interest: the pixels whose label changes,
 dilated by `dilate` pixels, unless given. The change is found at the target's own size (a mask painted
-on a 256-pixel view and shrunk to the model's 128 would otherwise differ at every edge), and outside r
-the target is the face's own mask. The appearance statistics F_app stay the face's own (frozen):
+on a 256-pixel view and shrunk to the model's 128 would otherwise differ at every edge) and carried to
+the edit's grid so that no painted pixel is lost (`paint_at_size`); outside r the target is the face's own mask. The appearance statistics F_app stay the face's own (frozen):
 the edit changes geometry only. The offset is the paper's dw+ in W+, one per layer; the official code
 shares one offset by all layers (`per_layer=False`), which moves a lock of hair less (measured in
 docs/editing.md). As that code the offset starts at N(0, 0.01^2) and takes about 100 steps, but of Adam
@@ -66,6 +66,20 @@ def dilate_mask(mask: torch.Tensor, pixels: int) -> torch.Tensor:
     return F.max_pool2d(mask[None, None].float(), k, stride=1, padding=pixels)[0, 0] > 0
 
 
+def paint_at_size(target: np.ndarray, painted: np.ndarray, own: np.ndarray) -> tuple[np.ndarray, torch.Tensor]:
+    """What was painted, on the edit's grid: `own` (S, S), the face's mask at the edit's size, where each pixel
+    any painted pixel of `target` (M, M) falls in takes the label painted most there (a one-pixel stroke
+    survives shrinking, which nearest-neighbour resampling would drop on every other row).
+    painted (M, M) bool: where target differs from the face's mask at size M -> (labels (S, S) uint8, those pixels (S, S) bool)."""
+    size = own.shape[0]
+    onehot = F.one_hot(torch.from_numpy(target.astype(np.int64)), NUM_LABELS).permute(2, 0, 1).float()
+    share = F.adaptive_avg_pool2d((onehot * torch.from_numpy(painted)[None])[None], size)[0]  # (15, S, S)
+    cells = share.sum(0) > 0
+    out = own.copy()
+    out[cells.numpy()] = share.argmax(0).to(torch.uint8).numpy()[cells.numpy()]
+    return out, cells
+
+
 def resize_region(mask: np.ndarray, size: int) -> torch.Tensor:
     """(H, W) bool -> (size, size) bool: a pixel is in the region where any pixel it covers is (a thin
     stroke survives shrinking; enlarging repeats pixels)."""
@@ -100,19 +114,22 @@ def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.nd
             raise NFEError(f"the {name} must be a single-channel (H, W) image, got shape {mask.shape}")
         if mask is not None and mask.shape[0] != mask.shape[1]:
             raise NFEError(f"the {name} must be square, as the camera's view is; got {mask.shape[1]}x{mask.shape[0]} pixels")
+    if not 8 <= target.shape[0] <= 4096:
+        raise NFEError(f"the target mask must be 8 to 4096 pixels a side, got {target.shape[0]}")
     size = cfg.size or engine.cfg.image_resolution
     before = engine.render(face, camera, size, ("rgb", "labels"), jitter=False)
-    if roi is None:  # what was painted: the mask against the face's own at the mask's size (resampling moves edges)
-        own = before["labels"] if target.shape[0] == size else engine.render(face, camera, target.shape[0], ("labels",), jitter=False)["labels"]
-        roi_t = dilate_mask(resize_region(target != own, size), cfg.dilate)
+    # what was painted: the mask against the face's own at the mask's size (resampling would move every edge)
+    own = before["labels"] if target.shape[0] == size else engine.render(face, camera, target.shape[0], ("labels",), jitter=False)["labels"]
+    painted, painted_cells = paint_at_size(target, target != own, before["labels"])
+    if roi is None:
+        roi_t = dilate_mask(painted_cells, cfg.dilate)
     else:
-        roi_t = resize_region(roi.astype(bool), size)
+        roi_t = resize_region(np.asarray(roi) > 0.5, size)
     if not roi_t.any():
         if roi is not None:
             raise NFEError("the region of interest is empty: paint white where the face may change")
         raise NFEError("the target mask equals the face's current mask at this camera: nothing to edit")
-    # outside the region the target is the face's own mask at the edit's size, however the painted mask was resampled
-    target = np.where(roi_t.numpy(), resize_labels(target, size), before["labels"]).astype(np.uint8)
+    target = np.where(roi_t.numpy(), painted, before["labels"]).astype(np.uint8)  # outside the region: the face's own
     dev = engine.device
     keep = (~roi_t).float().to(dev)[None, None]
     target_t = torch.from_numpy(target.astype(np.int64)).to(dev)[None]

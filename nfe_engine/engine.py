@@ -291,7 +291,7 @@ class Engine:
     def edit(self, face: Face, camera: Camera, target: np.ndarray, roi: np.ndarray | None = None, steps: int = 100,
              progress=None, cancel=None, **options) -> Face:
         """Mask-guided edit (see `editing.py`): a new face whose label mask at `camera` is `target`
-        ((H, W) uint8 labels, any size); `roi` (H, W) bool limits the change (default: where the labels
+        ((H, W) uint8 labels, square, 8 to 4096 pixels a side); `roi` (H, W) bool limits the change (default: where the labels
         change, dilated). `progress(step, total, losses)` is called after each step; `cancel()` returning
         True stops between steps with `editing.Cancelled` and leaves `face` as it was."""
         from .editing import EditConfig, edit_face

@@ -135,6 +135,7 @@ class Worker:
         return result
 
     def op_render(self, job, p):
+        from .engine import RENDER_OUTPUTS
         from .image_io import RENDER_SUFFIXES, write_render
 
         e = self._engine()
@@ -148,7 +149,7 @@ class Worker:
         folder = Path(p["out_dir"])
         if folder.exists() and not folder.is_dir():
             raise NFEError(f"render: out_dir {folder} is a file; name a folder")
-        unwritable = [o for o in outputs if o not in RENDER_SUFFIXES]
+        unwritable = [o for o in outputs if o in RENDER_OUTPUTS and o not in RENDER_SUFFIXES]  # unknown ones: render says so
         if unwritable:
             raise NFEError(f"render: {', '.join(unwritable)} cannot be written to a file; accepted outputs: {', '.join(RENDER_SUFFIXES)}")
         out = e.render(face, self._camera(p["camera"]), size, outputs, appearance=appearance, jitter=False)

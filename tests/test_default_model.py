@@ -37,6 +37,10 @@ def test_a_mask_painted_at_another_size_changes_only_what_was_painted(engine):
     edited = engine.edit(face, cam, painted, steps=1)
     # the stroke (16 x 32 at 128 px) grown by 3 px, and no edge the resampling moved
     assert 0 < edited.history[-1]["roi_pixels"] <= (16 + 6) * (32 + 6)
+    thin = own.copy()
+    thin[41, 96:160] = label_index("glasses")  # one pixel thick on an odd row: nearest-neighbour shrinking would drop it
+    edited = engine.edit(face, cam, thin, steps=1)
+    assert "glasses" in edited.history[-1]["iou"] and edited.history[-1]["roi_pixels"] <= (1 + 6) * (32 + 6)
 
 
 def test_masks_and_reconstruction_keep_their_quality(engine):

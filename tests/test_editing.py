@@ -76,8 +76,10 @@ def test_edit_cancel_and_bad_masks(tiny_engine):
         tiny_engine.edit(face, CAM, np.full((64, 64), 20, np.uint8), steps=1, size=64)
     with pytest.raises(NFEError, match="single-channel"):
         resize_labels(np.zeros((4, 4, 3), np.uint8), 8)
-    with pytest.raises(NFEError, match="single-channel"):
-        tiny_engine.edit(face, CAM, np.zeros((64, 64, 3), np.uint8), steps=1, size=64)
+    with pytest.raises(NFEError, match="single-channel"):  # (the edit's own check, before any resizing)
+        tiny_engine.edit(face, CAM, np.zeros((48, 48, 3), np.uint8), steps=1, size=64)
+    with pytest.raises(NFEError, match="8 to 4096 pixels"):
+        tiny_engine.edit(face, CAM, np.zeros((4, 4), np.uint8), steps=1, size=64)
     with pytest.raises(NFEError, match="must be square"):
         tiny_engine.edit(face, CAM, target[:, :48], steps=1, size=64)
     with pytest.raises(NFEError, match="region of interest is empty"):

@@ -32,12 +32,13 @@ cam.rotation_euler = (1.5707963, 0.0, 0.0)
 bpy.ops.nfe.generate(seed=7, truncation=0.7)
 bpy.ops.nfe.preview(size=64)
 report["faces"] = [f.name for f in scene.nfe_faces]
-report["preview"] = bool(bpy.data.images.get("NFE Preview Face 7"))
+report["preview"] = bool(bpy.data.images.get("NFE Preview Face_7"))  # named after the face file
 report["background_fit"] = cam_data.background_images[0].frame_method
 other = bpy.data.scenes.new("Other scene")  # its own "Face 7": a file of its own, not the first scene's overwritten
 with bpy.context.temp_override(scene=other):
     bpy.ops.nfe.generate(seed=7, truncation=0.7)
-report["other_scene_face"] = [f.name for f in other.nfe_faces], other.nfe_faces[0].path != scene.nfe_faces[0].path
+report["other_scene_face"] = ([f.name for f in other.nfe_faces], other.nfe_faces[0].path != scene.nfe_faces[0].path,
+                             scene.nfe_faces[0].thumbnail is not None and scene.nfe_faces[0].thumbnail != other.nfe_faces[0].thumbnail)
 bpy.data.scenes.remove(other)
 cam_data.type = "ORTHO"  # the engine renders perspective cameras: a message, nothing rendered
 try:
@@ -156,7 +157,7 @@ scene = bpy.context.scene
 report["busy_after_reopen"] = scene.nfe.busy
 report["reopened"] = [(f.name, os.path.exists(f.path), os.path.dirname(f.path).endswith("faces_faces")) for f in scene.nfe_faces]
 bpy.ops.nfe.preview(face_index=0, size=32)
-report["preview_after_reopen"] = bool(bpy.data.images.get("NFE Preview Face 7"))
+report["preview_after_reopen"] = bool(bpy.data.images.get("NFE Preview Face_7"))
 inverted = next(i for i, f in enumerate(scene.nfe_faces) if f.name == report["inverted"])
 bpy.ops.nfe.preview(face_index=inverted, size=32)  # its generator tuning came along beside the .blend
 report["inverted_preview_after_reopen"] = os.path.exists(scene.nfe_faces[inverted].path + ".tuning.safetensors") and bool(

@@ -50,7 +50,7 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert "no face" in r["failed_job"] and r["failed_job_unchanged"]  # a failed job changes nothing
     assert r["faces"] == ["Face 7"] and r["preview"] and r["background_fit"] == "FIT"
     assert "engine renders perspective cameras" in r["ortho"]
-    assert r["other_scene_face"] == [["Face 7"], True]
+    assert r["other_scene_face"] == [["Face 7"], True, True]  # its own file and thumbnail; the first scene's kept
     assert r["edited"] and r["history"] == ["generate", "edit"]
     assert "not label colours" in r["bad_mask"] and r["bad_mask_unchanged"]
     assert r["faces_after_style"] == ["Face 7", "grace_hopper", "Face 8", "Face 7 x Face 8"]
