@@ -11,6 +11,7 @@ import bpy
 
 TUNING_SUFFIX = ".tuning.safetensors"  # nfe_engine/face.py: a face's tuning file is its own file name + this
 
+
 def user_dir(*parts: str) -> str:
     path = os.path.join(bpy.utils.extension_path_user(__package__, path="", create=True), *parts)
     os.makedirs(path, exist_ok=True)

@@ -88,16 +88,6 @@ def resize_region(mask: np.ndarray, size: int) -> torch.Tensor:
     return F.adaptive_max_pool2d(torch.from_numpy(mask)[None, None].float(), size)[0, 0] > 0
 
 
-def resize_labels(labels: np.ndarray, size: int) -> np.ndarray:
-    """(H, W) labels of any size -> (size, size), nearest neighbour (labels are never blended)."""
-    if labels.ndim != 2:
-        raise NFEError(f"a label mask must be a single-channel (H, W) image, got shape {labels.shape}")
-    if labels.shape == (size, size):
-        return labels
-    t = torch.from_numpy(labels.astype(np.int64))[None, None].float()
-    return F.interpolate(t, size=(size, size), mode="nearest")[0, 0].to(torch.uint8).numpy()
-
-
 def edit_face(engine, face: Face, camera: Camera, target: np.ndarray, roi: np.ndarray | None = None, cfg: EditConfig | None = None,
               progress: Callable[[int, int, dict], None] | None = None, cancel: Callable[[], bool] | None = None) -> Face:
     """A new Face whose Psi_geo mask at `camera` is `target` (H, W) uint8 labels; `roi` (H, W) bool optional."""

@@ -8,7 +8,7 @@ import pytest
 
 from nfe_engine.camera import Camera
 from nfe_engine.cli import main
-from nfe_engine.editing import Cancelled, edit_warnings, painted_iou, resize_labels
+from nfe_engine.editing import Cancelled, edit_warnings, painted_iou
 from nfe_engine.errors import NFEError
 from nfe_engine.face import Face
 from nfe_engine.image_io import colourise_labels, write_png
@@ -74,8 +74,6 @@ def test_edit_cancel_and_bad_masks(tiny_engine):
         tiny_engine.edit(face, CAM, before, steps=1, size=64)
     with pytest.raises(NFEError, match="0..14"):
         tiny_engine.edit(face, CAM, np.full((64, 64), 20, np.uint8), steps=1, size=64)
-    with pytest.raises(NFEError, match="single-channel"):
-        resize_labels(np.zeros((4, 4, 3), np.uint8), 8)
     with pytest.raises(NFEError, match="single-channel"):  # (the edit's own check, before any resizing)
         tiny_engine.edit(face, CAM, np.zeros((48, 48, 3), np.uint8), steps=1, size=64)
     with pytest.raises(NFEError, match="8 to 4096 pixels"):
@@ -106,13 +104,6 @@ def test_painted_iou_and_the_warning_for_what_an_edit_could_not_draw():
     before[1, :] = target[1, :] = hair  # hair already there beside the stroke, and the edit drew nothing: 0, not the old hair's share
     assert painted_iou(target, before, before, np.ones((4, 4), bool)) == {"hair": 0.0, "nose": 0.0}
     assert "nose at IoU 0.00" in note and edit_warnings({"op": "edit"}) == []
-
-
-def test_resize_labels_is_nearest():
-    labels = np.zeros((4, 4), np.uint8)
-    labels[:2] = 3
-    out = resize_labels(labels, 8)
-    assert set(np.unique(out)) == {0, 3} and (out[:4] == 3).all() and (out[4:] == 0).all()
 
 
 def test_cli_edit_and_style(tmp_path, tiny_engine, capsys):
