@@ -14,8 +14,10 @@ _CLASSES = (*properties.CLASSES, preferences.NFE_Preferences, *operators.CLASSES
 
 @persistent
 def _before_save(filepath, *_):
+    moved = {}
     for scene in bpy.data.scenes:
-        storage.adopt_unsaved_faces(scene, filepath if isinstance(filepath, str) else bpy.data.filepath)
+        storage.adopt_unsaved_faces(scene, filepath if isinstance(filepath, str) else bpy.data.filepath, moved)
+    storage.pack_images()
 
 
 @persistent

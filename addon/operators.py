@@ -69,7 +69,7 @@ def _new_face(context, name: str, result: dict, history_op: dict | None = None):
     item.seed = int(result.get("seed") if result.get("seed") is not None else -1)
     item.history = json.dumps([history_op] if history_op else [])
     if result.get("thumbnail"):
-        item.thumbnail = scene_build.load_image(result["thumbnail"], f"NFE {_lineage(item)}")
+        item.thumbnail = scene_build.load_image(result["thumbnail"], f"{storage.IMAGE_PREFIX}{_lineage(item)}")
         item.thumbnail.preview_ensure()
     context.scene.nfe_active = len(context.scene.nfe_faces) - 1
     return item
@@ -113,7 +113,7 @@ class NFE_OT_preview(engine.JobOperator, bpy.types.Operator):
 
     def request(self, context):
         item, request = _render_request(context, self.face_index, self.size, "preview", "rgb")
-        self._image_name = f"NFE Preview {_lineage(item)}"
+        self._image_name = f"{storage.IMAGE_PREFIX}Preview {_lineage(item)}"
         return request
 
     def finish(self, context, result):
@@ -138,7 +138,7 @@ class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
 
     def finish(self, context, result):
         item = context.scene.nfe_faces[self._index]
-        image = scene_build.load_image(result["outputs"]["labels"], f"NFE Mask {_lineage(item)}")
+        image = scene_build.load_image(result["outputs"]["labels"], f"{storage.IMAGE_PREFIX}Mask {_lineage(item)}")
         image.colorspace_settings.name = "Non-Color"  # palette values are painted and read back as they are
         item.mask_image = image
         item.mask_camera = json.dumps(self._camera)
@@ -172,14 +172,15 @@ class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
         job = _job_dir("edit", item)
         mask_path = os.path.join(job, "painted.png")
         image = item.mask_image
+        if image.packed_file is not None:  # packed by a save: from now on the painted file is its pixels (pack_images)
+            image.unpack(method="REMOVE")
         saved = image.filepath_raw, image.file_format
         image.filepath_raw, image.file_format = mask_path, "PNG"
         try:
-            image.save()
+            image.save()  # the image is that file from now on: a save of the .blend packs the painted pixels, not the render
         except RuntimeError as exc:  # e.g. its pixels are gone with the file it was loaded from
-            raise EngineError(f"cannot save the painted mask {image.name} for the edit ({exc}); paint a mask again (Paint Mask)") from None
-        finally:
             image.filepath_raw, image.file_format = saved
+            raise EngineError(f"cannot save the painted mask {image.name} for the edit ({exc}); paint a mask again (Paint Mask)") from None
         self._out = storage.edit_path(item.path, len(json.loads(item.history or "[]")) + 1)
         steps = self.steps or context.scene.nfe.edit_steps
         return "edit", {"face": item.path, "mask": mask_path, "camera": json.loads(item.mask_camera), "steps": steps, "out": self._out}

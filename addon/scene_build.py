@@ -15,6 +15,8 @@ def load_image(path: str, name: str) -> bpy.types.Image:
     """Load (or reload in place) an image file under a fixed datablock name."""
     image = bpy.data.images.get(name)
     if image is not None and bpy.path.abspath(image.filepath) == path:
+        if image.packed_file is not None:  # packed at a save: its pixels are the old file's, the new ones are on disk
+            image.unpack(method="REMOVE")
         image.reload()
         return image
     if image is not None:

@@ -10,6 +10,7 @@ import shutil
 import bpy
 
 TUNING_SUFFIX = ".tuning.safetensors"  # nfe_engine/face.py: a face's tuning file is its own file name + this
+IMAGE_PREFIX = "NFE "  # the names of the image datablocks the add-on makes (pack_images keeps them in the .blend)
 
 
 def user_dir(*parts: str) -> str:
@@ -60,19 +61,37 @@ def _unused(base: str) -> str:
     return path
 
 
-def adopt_unsaved_faces(scene, blend_path: str) -> None:
+def adopt_unsaved_faces(scene, blend_path: str, moved: dict[str, str]) -> None:
     """Before a save to `blend_path`, copy face files kept elsewhere (the user folder, or beside the
-    .blend's old name) into the folder beside it, so the .blend and its faces travel together."""
+    .blend's old name) into the folder beside it, so the .blend and its faces travel together. A file
+    already there keeps its bytes (another project saved under that name before): the copy takes a
+    name of its own. `moved` (old path -> copy) is shared by the scenes of one save, so a face file two
+    scenes hold is copied once."""
     if not blend_path:
         return
     target = faces_dir(blend_path)
     for item in scene.nfe_faces:
-        if item.path and os.path.exists(item.path) and os.path.dirname(os.path.abspath(item.path)) != os.path.abspath(target):
-            dest = os.path.join(target, os.path.basename(item.path))
+        if not item.path or not os.path.exists(item.path):
+            continue
+        source = os.path.abspath(item.path)
+        if os.path.dirname(source) == os.path.abspath(target):
+            continue
+        if source not in moved:
+            dest = _unused(os.path.join(target, os.path.splitext(os.path.basename(source))[0]))
             # an inverted photo's generator tuning travels with it (the face file names it <face file>.tuning.safetensors)
-            if os.path.exists(item.path + TUNING_SUFFIX):
-                shutil.copy2(item.path + TUNING_SUFFIX, dest + TUNING_SUFFIX)
-            shutil.copy2(item.path, dest)
-            item.path = dest
-        if item.thumbnail is not None and not item.thumbnail.packed_file:
-            item.thumbnail.pack()  # thumbnails travel inside the .blend
+            if os.path.exists(source + TUNING_SUFFIX):
+                shutil.copy2(source + TUNING_SUFFIX, dest + TUNING_SUFFIX)
+            shutil.copy2(source, dest)
+            moved[source] = dest
+        item.path = moved[source]
+
+
+def pack_images() -> None:
+    """Before a save: the add-on's images (thumbnails, previews, painted masks) travel inside the .blend. A
+    painted mask's strokes live only in memory until then, and the jobs' files stay in the old folder."""
+    for image in bpy.data.images:
+        if image.name.startswith(IMAGE_PREFIX) and image.source == "FILE" and (image.packed_file is None or image.is_dirty):
+            try:
+                image.pack()
+            except RuntimeError:  # its file is gone and it holds no pixels: nothing to keep
+                pass

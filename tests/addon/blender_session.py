@@ -150,14 +150,30 @@ bpy.ops.nfe.generate(seed=9)
 report["after_kill"] = len(scene.nfe_faces)
 
 blend = os.path.join(work, "faces.blend")
+os.makedirs(os.path.join(work, "faces_faces"))
+taken = os.path.join(work, "faces_faces", "Face_9.nfe")  # a file of another project once saved under this name
+with open(taken, "wb") as f:
+    f.write(b"another project's face")
+mask = scene.nfe_faces[0].mask_image  # the last edit saved its painted pixels; one more stroke only in memory
+px = list(mask.pixels)
+px[4:7] = hair
+mask.pixels[:] = px
 scene.nfe.busy = True  # as when the file is saved while a job runs (Ctrl+S reaches Blender during one)
 bpy.ops.wm.save_as_mainfile(filepath=blend)
 bpy.ops.wm.open_mainfile(filepath=blend)
 scene = bpy.context.scene
+with open(taken, "rb") as f:
+    report["taken_file_kept"] = f.read() == b"another project's face"
+report["face_9_path"] = os.path.basename(scene.nfe_faces[-1].path)
+mask = scene.nfe_faces[0].mask_image
+report["mask_after_reopen"] = [mask.packed_file is not None, [round(v, 2) for v in mask.pixels[0:3]], [round(v, 2) for v in mask.pixels[4:7]]]
 report["busy_after_reopen"] = scene.nfe.busy
 report["reopened"] = [(f.name, os.path.exists(f.path), os.path.dirname(f.path).endswith("faces_faces")) for f in scene.nfe_faces]
 bpy.ops.nfe.preview(face_index=0, size=32)
 report["preview_after_reopen"] = bool(bpy.data.images.get("NFE Preview Face_7"))
+bpy.ops.wm.save_mainfile()  # packs the new preview; a preview after it shows the new render, not the packed one
+bpy.ops.nfe.preview(face_index=0, size=48)
+report["preview_size_after_save"] = list(bpy.data.images["NFE Preview Face_7"].size)
 inverted = next(i for i, f in enumerate(scene.nfe_faces) if f.name == report["inverted"])
 bpy.ops.nfe.preview(face_index=inverted, size=32)  # its generator tuning came along beside the .blend
 report["inverted_preview_after_reopen"] = os.path.exists(scene.nfe_faces[inverted].path + ".tuning.safetensors") and bool(

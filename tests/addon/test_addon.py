@@ -57,7 +57,10 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert r["after_kill"] == 5  # the killed worker came back for the next operation
     assert all(exists and beside for _, exists, beside in r["reopened"]) and len(r["reopened"]) == 5
     assert r["inverted_preview_after_reopen"] and not r["busy_after_reopen"]
-    assert r["preview_after_reopen"]
+    assert r["preview_after_reopen"] and r["preview_size_after_save"] == [48, 48]
+    assert r["taken_file_kept"] and r["face_9_path"] == "Face_9_2.nfe"  # Save As never overwrites a file beside the .blend
+    # the painted mask travels inside the .blend: the pixels the edit saved and a stroke painted after it
+    assert r["mask_after_reopen"] == [True, [0.5, 0.1, 0.9], [round(v, 2) for v in (51 / 255, 204 / 255, 51 / 255)]]
     assert r["preview_of_old_face"] and re.search(r"Warning: \S+ was made with model tiny:0123abcd", r["stdout"])  # a warning report
 
 
