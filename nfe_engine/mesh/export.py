@@ -8,6 +8,7 @@ a `label` property (PLY), a `<name>_labels.png` label texture and `<name>_vertex
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import tempfile
@@ -45,6 +46,14 @@ def _textured(mesh: HeadMesh, image_bytes: bytes | None, name: str) -> trimesh.T
     return tm
 
 
+def _companion_stem(stem: str) -> str:
+    """The name of the files an OBJ names inside itself (`mtllib`, `map_Kd`): readers split those lines at
+    spaces, so a name with other characters than [A-Za-z0-9_.-] is spelled with '_' and a digest of the
+    real name ("my head" -> "my_head_1b9d3c"), so it is not the companion of a mesh really named my_head."""
+    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", stem)
+    return stem if safe == stem else f"{safe}_{hashlib.sha1(stem.encode()).hexdigest()[:6]}"
+
+
 def export(mesh: HeadMesh, path: str | os.PathLike) -> list[str]:
     """Write `path` (.glb, .obj or .ply) and its companions, all or none; returns every path written."""
     path = check_output(path, FORMATS, "mesh")
@@ -69,15 +78,16 @@ def _export(mesh: HeadMesh, path: Path, suffix: str, claim) -> list[str]:
         label_path = path.with_name(path.stem + "_labels.png")
         write_png(claim(label_path), colourise_labels(mesh.label_texture))
         written.append(str(label_path))
-    # the texture is named after the mesh, as its other companions are: meshes written side by side keep their own
-    tm = _textured(mesh, texture_bytes, re.sub(r"[^A-Za-z0-9_.-]", "_", path.stem))
+    # the texture (and an OBJ's material file) is named after the mesh: meshes written side by side keep their own
+    companion = _companion_stem(path.stem)
+    tm = _textured(mesh, texture_bytes, companion)
     if suffix == ".glb":
         tm.vertex_attributes["_LABEL"] = mesh.vertex_labels.astype(np.float32)
         claim(path).write_bytes(tm.export(file_type="glb", include_normals=True))
         return [str(path), *written]
     # OBJ + MTL + PNG: trimesh names the companions
     files = trimesh.exchange.obj.export_obj(tm, include_normals=True, include_texture=True, return_texture=True,
-                                            mtl_name=path.stem + ".mtl")
+                                            mtl_name=companion + ".mtl")
     text, extras = files if isinstance(files, tuple) else (files, {})
     for name, data in extras.items():
         target = path.with_name(name)

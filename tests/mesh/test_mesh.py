@@ -131,8 +131,14 @@ def test_export_glb_obj_ply(tmp_path):
     written = export(m, tmp_path / "head.obj")
     assert {p.split("/")[-1] for p in written} >= {"head.obj", "head.mtl", "head.png", "head_labels.png"}
     export(m, tmp_path / "other head.obj")  # beside it: its own texture, not head.obj's overwritten
+    export(m, tmp_path / "other_head.obj")  # nor the one of a name spelled alike
     assert "map_Kd head.png" in (tmp_path / "head.mtl").read_text()
-    assert "map_Kd other_head.png" in (tmp_path / "other head.mtl").read_text() and (tmp_path / "other_head.png").is_file()
+    spaced = (tmp_path / "other head.obj").read_text()
+    mtl = next(line.split()[1] for line in spaced.splitlines() if line.startswith("mtllib"))
+    assert mtl != "other_head.mtl" and " " not in mtl  # OBJ readers split mtllib at spaces
+    assert "map_Kd other_head.png" in (tmp_path / "other_head.mtl").read_text()
+    png = next(line.split()[1] for line in (tmp_path / mtl).read_text().splitlines() if line.startswith("map_Kd"))
+    assert png != "other_head.png" and (tmp_path / png).is_file()
     export(m, tmp_path / "head.ply")
     ply = (tmp_path / "head.ply").read_bytes()
     assert b"property uchar label" in ply.split(b"end_header")[0]
