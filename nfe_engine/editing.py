@@ -72,8 +72,10 @@ def paint_at_size(target: np.ndarray, painted: np.ndarray, own: np.ndarray) -> t
     survives shrinking, which nearest-neighbour resampling would drop on every other row).
     painted (M, M) bool: where target differs from the face's mask at size M -> (labels (S, S) uint8, those pixels (S, S) bool)."""
     size = own.shape[0]
-    onehot = F.one_hot(torch.from_numpy(target.astype(np.int64)), NUM_LABELS).permute(2, 0, 1).float()
-    share = F.adaptive_avg_pool2d((onehot * torch.from_numpy(painted)[None])[None], size)[0]  # (15, S, S)
+    share = torch.zeros(NUM_LABELS, size, size)  # each label's painted share of each cell, one label at a time (a
+    for label in np.unique(target[painted]):      # one-hot of a 4096-px mask would be 1 GB)
+        hit = torch.from_numpy((target == label) & painted).float()
+        share[label] = F.adaptive_avg_pool2d(hit[None, None], size)[0, 0]
     cells = share.sum(0) > 0
     out = own.copy()
     out[cells.numpy()] = share.argmax(0).to(torch.uint8).numpy()[cells.numpy()]

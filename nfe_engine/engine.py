@@ -236,12 +236,10 @@ class Engine:
                 result["rgb"] = _to_hwc(_resize(image, size) * 0.5 + 0.5)
             if "rgb_raw" in outputs:
                 result["rgb_raw"] = _to_hwc(out["rgb_raw"] * 0.5 + 0.5)
-            if {"labels", "logits"} & set(outputs):
-                logits = _resize(out["logits"], size)
-                if "logits" in outputs:
-                    result["logits"] = logits[0].cpu().numpy()
-                if "labels" in outputs:
-                    result["labels"] = logits[0].argmax(0).to(torch.uint8).cpu().numpy()
+            if "logits" in outputs:
+                result["logits"] = _resize(out["logits"], size)[0].cpu().numpy()
+            if "labels" in outputs:
+                result["labels"] = resized_argmax(out["logits"], size).cpu().numpy()
             for name in ("depth", "opacity"):
                 if name in outputs:
                     result[name] = _resize(out[name], size)[0, 0].cpu().numpy()
@@ -303,6 +301,27 @@ def _resize(x: torch.Tensor, size: int) -> torch.Tensor:
     if x.shape[-1] == size:
         return x
     return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=size < x.shape[-1])
+
+
+def resized_argmax(logits: torch.Tensor, size: int, band: int = 256) -> torch.Tensor:
+    """(1, C, r, r) logits -> (size, size) uint8: the argmax of `_resize(logits, size)`, made a band of rows at a
+    time when enlarging, so a 4096-px mask never holds the (C, size, size) buffer (1 GB for 15 labels).
+    Bilinear enlarging is separable: the columns first (C, r, size), then each band's rows, with the
+    sample positions of `F.interpolate(align_corners=False)`."""
+    r = logits.shape[-1]
+    if size <= r:
+        return _resize(logits, size)[0].argmax(0).to(torch.uint8)
+    cols = F.interpolate(logits, size=(r, size), mode="bilinear", align_corners=False)[0]  # (C, r, size)
+    src = ((torch.arange(size, device=logits.device, dtype=torch.float64) + 0.5) * (r / size) - 0.5).clamp(min=0)
+    low = src.floor().long().clamp(max=r - 1)
+    high = (low + 1).clamp(max=r - 1)
+    frac = (src - low).to(cols.dtype)
+    out = torch.empty(size, size, dtype=torch.uint8, device=logits.device)
+    for y in range(0, size, band):
+        rows = slice(y, y + band)
+        w = frac[rows][None, :, None]
+        out[rows] = (cols[:, low[rows]] * (1 - w) + cols[:, high[rows]] * w).argmax(0).to(torch.uint8)
+    return out
 
 
 def _to_hwc(x: torch.Tensor) -> np.ndarray:

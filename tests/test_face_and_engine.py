@@ -157,3 +157,16 @@ def test_untrained_weights_are_seeded_and_leave_the_global_rng_alone():
     assert torch.equal(before, after)
     b = Engine.load("init:tiny", init_seed=3)
     assert all(torch.equal(x, y) for x, y in zip(a.generator.state_dict().values(), b.generator.state_dict().values()))
+
+
+def test_labels_enlarged_a_band_at_a_time_are_the_argmax_of_the_enlarged_logits():
+    import torch
+
+    from nfe_engine.engine import _resize, resized_argmax
+
+    torch.manual_seed(0)
+    for r, size in ((32, 128), (32, 301), (64, 257), (32, 32), (128, 64)):
+        logits = torch.randn(1, 15, r, r)
+        expected = _resize(logits, size)[0].argmax(0).to(torch.uint8)
+        same = (resized_argmax(logits, size, band=50) == expected).float().mean().item()
+        assert same > 0.9999  # the rest: near-ties that float rounding decides (a few pixels in 66,049)
