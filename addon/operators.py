@@ -54,6 +54,31 @@ def _lineage(item) -> str:
     return _file_name(item).rsplit("@", 1)[0]
 
 
+def _image_name(item, kind: str = "") -> str:
+    """The datablock name of a face's image: its thumbnail ("NFE Face_7"), "Preview" or "Mask" ("NFE Mask Face_7")."""
+    return f"{storage.IMAGE_PREFIX}{kind + ' ' if kind else ''}{_lineage(item)}"
+
+
+def _refresh_images(op, context, item) -> None:
+    """After an edit: the face's thumbnail, and its preview where it has one, show the edited face. Short renders
+    run in place (the mesh's re-import is the job that may follow); one that fails is a warning, the edit stands."""
+    preview = bpy.data.images.get(_image_name(item, "Preview"))
+    try:
+        renders = [("thumbnail", {"yaw": 0.0, "pitch": 0.0}, item.thumbnail.size[0] or 128)] if item.thumbnail else []
+        if preview is not None and context.scene.camera is not None:
+            renders.append(("preview", _camera(context, item), preview.size[0] or context.scene.nfe.preview_size))
+        for kind, camera, size in renders:
+            out = engine.client().call("render", face=item.path, camera=camera, size=size, outputs=["rgb"], out_dir=_job_dir(kind, item))
+            image = scene_build.load_image(out["outputs"]["rgb"], _image_name(item, "" if kind == "thumbnail" else "Preview"))
+            if kind == "thumbnail":
+                item.thumbnail = image
+                image.preview_ensure()
+            else:
+                scene_build.set_camera_background(context.scene.camera, image)
+    except EngineError as exc:
+        op.report({"WARNING"}, f"the edit is done; its thumbnail or preview still shows the face before it ({exc})")
+
+
 def _render_request(context, index: int, size: int, kind: str, output: str):
     """(face item, ("render", params)) for one output of the active face from the active camera."""
     item = _face(context, index)
@@ -69,7 +94,7 @@ def _new_face(context, name: str, result: dict, history_op: dict | None = None):
     item.seed = int(result.get("seed") if result.get("seed") is not None else -1)
     item.history = json.dumps([history_op] if history_op else [])
     if result.get("thumbnail"):
-        item.thumbnail = scene_build.load_image(result["thumbnail"], f"{storage.IMAGE_PREFIX}{_lineage(item)}")
+        item.thumbnail = scene_build.load_image(result["thumbnail"], _image_name(item))
         item.thumbnail.preview_ensure()
     context.scene.nfe_active = len(context.scene.nfe_faces) - 1
     return item
@@ -113,7 +138,7 @@ class NFE_OT_preview(engine.JobOperator, bpy.types.Operator):
 
     def request(self, context):
         item, request = _render_request(context, self.face_index, self.size, "preview", "rgb")
-        self._image_name = f"{storage.IMAGE_PREFIX}Preview {_lineage(item)}"
+        self._image_name = _image_name(item, "Preview")
         return request
 
     def finish(self, context, result):
@@ -138,7 +163,7 @@ class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
 
     def finish(self, context, result):
         item = context.scene.nfe_faces[self._index]
-        image = scene_build.load_image(result["outputs"]["labels"], f"{storage.IMAGE_PREFIX}Mask {_lineage(item)}")
+        image = scene_build.load_image(result["outputs"]["labels"], _image_name(item, "Mask"))
         image.colorspace_settings.name = "Non-Color"  # palette values are painted and read back as they are
         item.mask_image = image
         item.mask_camera = json.dumps(self._camera)
@@ -190,6 +215,7 @@ class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
         item.path = result["face"]
         history = json.loads(item.history or "[]")
         item.history = json.dumps([*history, result["edit"]])
+        _refresh_images(self, context, item)
         if item.mesh_object is not None:
             bpy.ops.nfe.import_mesh(face_index=self._index)
 

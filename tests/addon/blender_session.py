@@ -62,6 +62,9 @@ old_path = face.path
 bpy.ops.nfe.apply_edit(steps=2)
 report["edited"] = face.path != old_path and os.path.exists(face.path)
 report["history"] = [h["op"] for h in json.loads(face.history)]
+# the thumbnail and the preview show the edited face: rendered from its new file
+report["refreshed"] = [os.path.basename(os.path.dirname(bpy.path.abspath(im.filepath))) for im in
+                       (face.thumbnail, bpy.data.images["NFE Preview Face_7"], cam_data.background_images[0].image)]
 
 # a foreign colour in the mask: a message, nothing changed
 px[0:3] = (0.5, 0.1, 0.9)

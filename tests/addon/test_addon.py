@@ -52,6 +52,7 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert "engine renders perspective cameras" in r["ortho"]
     assert r["other_scene_face"] == [["Face 7"], True, True]  # its own file and thumbnail; the first scene's kept
     assert r["edited"] and r["history"] == ["generate", "edit"]
+    assert r["refreshed"] == ["thumbnail_Face_7@2", "preview_Face_7@2", "preview_Face_7@2"]
     assert "not label colours" in r["bad_mask"] and r["bad_mask_unchanged"]
     assert r["faces_after_style"] == ["Face 7", "grace_hopper", "Face 8", "Face 7 x Face 8"]
     assert r["after_kill"] == 5  # the killed worker came back for the next operation
