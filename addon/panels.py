@@ -5,6 +5,7 @@ from __future__ import annotations
 import bpy
 
 from . import engine
+from .preferences import prefs
 
 
 class NFE_UL_faces(bpy.types.UIList):
@@ -27,6 +28,9 @@ class NFE_PT_face(bpy.types.Panel):
         s = context.scene.nfe
         box = layout.box()
         box.label(text=f"Engine: {engine.status_text()}")
+        p = prefs()  # the model and device the next operation runs with (a change restarts the engine then)
+        box.prop(p, "model")
+        box.prop(p, "device")
         row = box.row()
         row.operator("nfe.restart_engine", icon="FILE_REFRESH")
         if s.busy:

@@ -19,6 +19,26 @@ prefs.python = sys.executable
 prefs.model = model
 report["operators"] = sorted(name for name in dir(bpy.ops.nfe) if not name.startswith("_"))
 
+
+class _Layout:  # records what the panel draws (headless Blender draws no UI)
+    def __init__(self):
+        self.drawn = []
+
+    def __getattr__(self, name):
+        def call(*args, **kwargs):
+            if name in ("prop", "operator"):
+                self.drawn.append(args[1] if name == "prop" else args[0])
+            return self
+        return call
+
+
+def panel_drawn():
+    from importlib import import_module
+
+    panel = type("Panel", (), {"layout": _Layout()})()
+    import_module(pkg + ".panels").NFE_PT_face.draw(panel, bpy.context)
+    return panel.layout.drawn
+
 scene = bpy.context.scene
 scene.render.resolution_x = scene.render.resolution_y = 64
 cam_data = bpy.data.cameras.new("Cam")
@@ -32,6 +52,7 @@ cam.rotation_euler = (1.5707963, 0.0, 0.0)
 bpy.ops.nfe.generate(seed=7, truncation=0.7)
 bpy.ops.nfe.preview(size=64)
 report["faces"] = [f.name for f in scene.nfe_faces]
+report["panel"] = panel_drawn()
 report["preview"] = bool(bpy.data.images.get("NFE Preview Face_7"))  # named after the face file
 report["background_fit"] = cam_data.background_images[0].frame_method
 other = bpy.data.scenes.new("Other scene")  # its own "Face 7": a file of its own, not the first scene's overwritten

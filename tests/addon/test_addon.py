@@ -49,6 +49,7 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert r["inverted"] == "grace_hopper"
     assert "no face" in r["failed_job"] and r["failed_job_unchanged"]  # a failed job changes nothing
     assert r["faces"] == ["Face 7"] and r["preview"] and r["background_fit"] == "FIT"
+    assert r["panel"][:3] == ["model", "device", "nfe.restart_engine"] and "nfe.apply_edit" in r["panel"]  # the engine's model and device
     assert "engine renders perspective cameras" in r["ortho"]
     assert r["other_scene_face"] == [["Face 7"], True, True]  # its own file and thumbnail; the first scene's kept
     assert r["edited"] and r["history"] == ["generate", "edit"]
