@@ -292,6 +292,37 @@ class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
         item.mesh_object = scene_build.import_head(self._glb, labels, item.name, replace=item.mesh_object)
 
 
+class NFE_OT_remove_face(bpy.types.Operator):
+    """Remove the face from the faces list (its files and its mesh object stay; Undo brings it back)"""
+
+    bl_idname = "nfe.remove_face"
+    bl_label = "Remove Face"
+    bl_options = {"REGISTER", "UNDO"}
+    face_index: IntProperty(default=-1)
+
+    def execute(self, context):
+        scene = context.scene
+        if scene.nfe.busy:  # a running job finishes on its face's place in the list
+            self.report({"ERROR"}, "a face operation is running; wait or press Cancel, then remove the face")
+            return {"CANCELLED"}
+        try:
+            index = list(scene.nfe_faces).index(_face(context, self.face_index))
+        except EngineError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        scene.nfe_faces.remove(index)
+        scene.nfe_active = _index_after_removal(scene.nfe_active, index, len(scene.nfe_faces))
+        scene.nfe.donor_index = _index_after_removal(scene.nfe.donor_index, index, len(scene.nfe_faces))
+        return {"FINISHED"}
+
+
+def _index_after_removal(i: int, removed: int, count: int) -> int:
+    """Where the face at `i` is once the one at `removed` is gone (the one before it, if it was that one)."""
+    if i > removed or (i == removed and i > 0):
+        i -= 1
+    return min(i, max(count - 1, 0))
+
+
 class NFE_OT_cancel(bpy.types.Operator):
     """Cancel the running face operation"""
 
@@ -387,5 +418,5 @@ class NFE_OT_install_engine(bpy.types.Operator):
 
 
 CLASSES = (NFE_OT_generate, NFE_OT_preview, NFE_OT_paint_mask, NFE_OT_apply_edit, NFE_OT_style_transfer, NFE_OT_invert_photo,
-           NFE_OT_import_mesh,
+           NFE_OT_import_mesh, NFE_OT_remove_face,
            NFE_OT_cancel, NFE_OT_restart_engine, NFE_OT_install_engine)

@@ -44,7 +44,9 @@ class NFE_PT_face(bpy.types.Panel):
         row.prop(s, "truncation")
         col.operator("nfe.generate", icon="ADD")
 
-        layout.template_list("NFE_UL_faces", "", context.scene, "nfe_faces", context.scene, "nfe_active", rows=4)
+        row = layout.row()
+        row.template_list("NFE_UL_faces", "", context.scene, "nfe_faces", context.scene, "nfe_active", rows=4)
+        row.column(align=True).operator("nfe.remove_face", icon="REMOVE", text="")
 
         col = layout.column(align=True)
         col.label(text="View and edit (active camera)")

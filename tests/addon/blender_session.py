@@ -210,4 +210,11 @@ from nfe_engine.face import Face  # noqa: E402
 
 dataclasses.replace(Face.load(scene.nfe_faces[0].path), model_id="tiny:0123abcd").save(scene.nfe_faces[0].path)
 report["preview_of_old_face"] = bpy.ops.nfe.preview(face_index=0, size=32) == {"FINISHED"}
+# removing a face from the list: the active face and the donor stay the faces they were
+names = [f.name for f in scene.nfe_faces]
+scene.nfe_active, scene.nfe.donor_index = len(names) - 1, 0
+removed_path = scene.nfe_faces[1].path
+bpy.ops.nfe.remove_face(face_index=1)
+report["after_remove"] = [[f.name for f in scene.nfe_faces] == names[:1] + names[2:], scene.nfe_faces[scene.nfe_active].name == names[-1],
+                          scene.nfe_faces[scene.nfe.donor_index].name == names[0], os.path.exists(removed_path)]
 print("REPORT " + json.dumps(report))

@@ -45,7 +45,8 @@ def test_labels_travel_from_the_engine(addon_zip):
 def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     r = _session(addon_zip, tmp_path, "init:tiny")
     assert r["operators"] == ["apply_edit", "cancel", "generate", "import_mesh", "install_engine", "invert_photo", "paint_mask",
-                              "preview", "restart_engine", "style_transfer"]
+                              "preview", "remove_face", "restart_engine", "style_transfer"]
+    assert r["after_remove"] == [True, True, True, True]  # its file stays (Undo brings the face back)
     assert r["inverted"] == "grace_hopper"
     assert "no face" in r["failed_job"] and r["failed_job_unchanged"]  # a failed job changes nothing
     assert r["faces"] == ["Face 7"] and r["preview"] and r["background_fit"] == "FIT"
