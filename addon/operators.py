@@ -10,7 +10,9 @@ import bpy
 from bpy.props import FloatProperty, IntProperty, StringProperty
 
 from . import engine, properties, scene_build, storage
-from .cameras import engine_camera
+from mathutils import Matrix
+
+from .cameras import engine_camera, orbit_camera
 from .client import EngineError
 from .preferences import install_commands, install_log_tail, prefs, run_install_step, venv_python
 
@@ -292,6 +294,39 @@ class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
         item.mesh_object = scene_build.import_head(self._glb, labels, item.name, replace=item.mesh_object)
 
 
+ORBIT_CAMERA = "NFE Camera"
+
+
+class NFE_OT_orbit_camera(bpy.types.Operator):
+    """Make the camera "NFE Camera" (made if missing) the active one, looking at the face from the engine's
+    orbit at this yaw and pitch: the framing faces are generated and trained at"""
+
+    bl_idname = "nfe.orbit_camera"
+    bl_label = "Orbit Camera"
+    bl_options = {"REGISTER", "UNDO"}
+    yaw: FloatProperty(name="Yaw", default=0.0, min=-180.0, max=180.0, description="Degrees about the head's vertical axis")
+    pitch: FloatProperty(name="Pitch", default=0.0, min=-80.0, max=80.0, description="Degrees above (+) or below the face")
+    face_index: IntProperty(default=-1)
+
+    def execute(self, context):
+        scene = context.scene
+        faces = scene.nfe_faces
+        i = scene.nfe_active if self.face_index < 0 else self.face_index
+        head = faces[i].mesh_object if 0 <= i < len(faces) else None  # the camera follows an imported head where it stands
+        obj = bpy.data.objects.get(ORBIT_CAMERA)
+        if obj is None or obj.type != "CAMERA":
+            obj = bpy.data.objects.new(ORBIT_CAMERA, bpy.data.cameras.new(ORBIT_CAMERA))
+        if scene not in obj.users_scene:
+            scene.collection.objects.link(obj)
+        r, cam = scene.render, obj.data
+        cam.type, cam.sensor_fit, cam.shift_x, cam.shift_y = "PERSP", "AUTO", 0.0, 0.0
+        matrix, cam.lens = orbit_camera(self.yaw, self.pitch, cam.sensor_width, r.resolution_x, r.resolution_y,
+                                        r.pixel_aspect_x, r.pixel_aspect_y)
+        obj.matrix_world = (head.matrix_world if head is not None else Matrix.Identity(4)) @ Matrix(matrix)
+        scene.camera = obj
+        return {"FINISHED"}
+
+
 class NFE_OT_remove_face(bpy.types.Operator):
     """Remove the face from the faces list (its files and its mesh object stay; Undo brings it back)"""
 
@@ -418,5 +453,5 @@ class NFE_OT_install_engine(bpy.types.Operator):
 
 
 CLASSES = (NFE_OT_generate, NFE_OT_preview, NFE_OT_paint_mask, NFE_OT_apply_edit, NFE_OT_style_transfer, NFE_OT_invert_photo,
-           NFE_OT_import_mesh, NFE_OT_remove_face,
+           NFE_OT_import_mesh, NFE_OT_orbit_camera, NFE_OT_remove_face,
            NFE_OT_cancel, NFE_OT_restart_engine, NFE_OT_install_engine)

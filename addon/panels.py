@@ -50,6 +50,7 @@ class NFE_PT_face(bpy.types.Panel):
 
         col = layout.column(align=True)
         col.label(text="View and edit (active camera)")
+        col.operator("nfe.orbit_camera", icon="VIEW_CAMERA")  # yaw and pitch in the Adjust Last Operation panel
         col.prop(s, "preview_size")
         col.operator("nfe.preview", icon="RENDER_STILL")
         col.operator("nfe.paint_mask", icon="BRUSH_DATA")

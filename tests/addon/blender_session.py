@@ -210,6 +210,18 @@ from nfe_engine.face import Face  # noqa: E402
 
 dataclasses.replace(Face.load(scene.nfe_faces[0].path), model_id="tiny:0123abcd").save(scene.nfe_faces[0].path)
 report["preview_of_old_face"] = bpy.ops.nfe.preview(face_index=0, size=32) == {"FINISHED"}
+# the orbit camera: the engine sees it as its own orbit camera at that yaw and pitch
+from importlib import import_module  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from nfe_engine.camera import Camera  # noqa: E402
+
+bpy.ops.nfe.orbit_camera(yaw=30.0, pitch=10.0)
+seen = import_module(pkg + ".operators")._camera(bpy.context, scene.nfe_faces[0])
+report["orbit_camera"] = [scene.camera.name, bool(np.allclose(np.reshape(seen["cam2world"], (4, 4)), Camera.orbit(30.0, 10.0).cam2world, atol=1e-5)),
+                          bool(np.allclose(np.reshape(seen["intrinsics"], (3, 3)), Camera.orbit(30.0, 10.0).intrinsics, atol=1e-5))]
+
 # removing a face from the list: the active face and the donor stay the faces they were
 names = [f.name for f in scene.nfe_faces]
 scene.nfe_active, scene.nfe.donor_index = len(names) - 1, 0

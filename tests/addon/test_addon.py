@@ -44,8 +44,9 @@ def test_labels_travel_from_the_engine(addon_zip):
 
 def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     r = _session(addon_zip, tmp_path, "init:tiny")
-    assert r["operators"] == ["apply_edit", "cancel", "generate", "import_mesh", "install_engine", "invert_photo", "paint_mask",
-                              "preview", "remove_face", "restart_engine", "style_transfer"]
+    assert r["operators"] == ["apply_edit", "cancel", "generate", "import_mesh", "install_engine", "invert_photo", "orbit_camera",
+                              "paint_mask", "preview", "remove_face", "restart_engine", "style_transfer"]
+    assert r["orbit_camera"] == ["NFE Camera", True, True]
     assert r["after_remove"] == [True, True, True, True]  # its file stays (Undo brings the face back)
     assert r["inverted"] == "grace_hopper"
     assert "no face" in r["failed_job"] and r["failed_job_unchanged"]  # a failed job changes nothing

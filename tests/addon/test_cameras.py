@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nfe_engine.camera import FFHQ_FOCAL, Camera
+from nfe_engine.camera import FFHQ_FOCAL, FRONTAL_PIVOT, FRONTAL_RADIUS, Camera
 
 spec = importlib.util.spec_from_file_location("addon_cameras", Path(__file__).resolve().parents[2] / "addon" / "cameras.py")
 cameras = importlib.util.module_from_spec(spec)
@@ -55,3 +55,14 @@ def test_head_object_frame_and_point_map():
     np.testing.assert_allclose(moved["cam2world"], still["cam2world"], atol=1e-9)
     p = cameras.engine_to_blender_points(np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
     np.testing.assert_allclose(p, [[0, 0, 0.45], [0, -0.45, 0]])  # engine up -> Blender +z; face forward -> -y
+
+
+def test_orbit_camera_is_the_engine_orbit_camera():
+    assert (cameras.FOCAL, cameras.ORBIT_RADIUS, cameras.ORBIT_PIVOT) == (FFHQ_FOCAL, FRONTAL_RADIUS, FRONTAL_PIVOT)
+    head = _blender_matrix(_euler_x(0.3), (0.2, 1.0, -0.5))  # a head moved and turned: the camera follows it
+    for yaw, pitch, (w, h) in ((0.0, 0.0, (512, 512)), (30.0, 10.0, (1920, 1080)), (-45.0, -15.0, (600, 900))):
+        matrix, lens = cameras.orbit_camera(yaw, pitch, 36.0, w, h)
+        out = cameras.engine_camera(head @ np.array(matrix), lens, 36.0, 24.0, "AUTO", w, h, object_matrix=head)
+        expected = Camera.orbit(yaw, pitch)
+        np.testing.assert_allclose(np.array(out["cam2world"]).reshape(4, 4), expected.cam2world, atol=1e-9)
+        np.testing.assert_allclose(np.array(out["intrinsics"]).reshape(3, 3), expected.intrinsics, atol=1e-9)
