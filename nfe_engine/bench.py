@@ -159,7 +159,8 @@ def bench_edit(model: str = "default", steps: int = 100, seed: int = 900_003, si
     skin, hair = label_index("skin"), label_index("hair")
     rows = np.where((target == skin).any(1))[0]
     if rows.size == 0:
-        raise RuntimeError(f"face {seed} shows no skin at the frontal camera; pick another --seed")
+        raise NFEError(f"the benchmark's face (seed {seed}) shows no skin at the frontal camera with model {engine.model_id}: "
+                       "the edit benchmark paints hair over the forehead and needs a model that renders skin (a trained one)")
     band = (np.arange(size)[:, None] >= rows.min()) & (np.arange(size)[:, None] < rows.min() + 12 * size // 128) & (target == skin)
     target[band] = hair
     engine.lpips()  # loaded once, as the worker keeps it

@@ -153,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--parser", default=None, help="nfe: Theta, the teacher of the cross-entropy (a parser file or the public "
                    "79999_iter.pth; default: the embedded parser)")
     p.add_argument("--views", type=int, default=4000, help="parser: synthetic training views")
-    p.add_argument("--heads", type=int, default=None, help="base/nfe: synthetic training heads; parser with --base: the base's "
+    p.add_argument("--heads", type=int, default=None, help="base: synthetic training heads; parser with --base: the base's "
                    "training heads whose images it learns (4 views each; default 1000)")
     p.add_argument("--held-out", type=int, default=200, help="parser: held-out views it is measured on")
     p.add_argument("--size", type=int, default=256, help="parser: image size")
@@ -174,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--coarse-grad", choices=("on", "off"), default="on",
                    help="base/nfe: differentiate the coarse pass of each render too (on, as EG3D) or only the importance pass "
                         "(off: a base step about 1.2x faster, nearly the same gradient; nfe bench train)")
-    p.add_argument("--cache", default=None, help="folder for the rendered training views (default out/<stage>_data)")
+    p.add_argument("--cache", default=None, help="base: folder for the rendered training views (default out/base_data)")
     p.add_argument("--out", required=True, help="parser: file to write (.safetensors); base/nfe: run folder")
 
     p = sub.add_parser("eval", help="measure a NeRFFaceEditing model against the synthetic oracle (held-out heads)")
@@ -430,6 +430,9 @@ def _cmd_train(args) -> dict:
 
         if not args.base:
             raise NFEError("nfe train nfe needs --base: the frozen base generator (.safetensors or EG3D .pkl)")
+        if args.heads is not None or args.cache:
+            raise NFEError("nfe train nfe draws a fresh latent for every sample and renders its targets with the base: "
+                           "--heads and --cache are options of nfe train base")
         cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation), init=args.init, parser=args.parser, precision=args.precision,
                              coarse_grad=args.coarse_grad == "on")
         cfg = replace(cfg, **{k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("lr", args.lr)) if v is not None})

@@ -189,7 +189,7 @@ def painted_iou(target: np.ndarray, before: np.ndarray, after: np.ndarray, roi: 
 
 def edit_warnings(op: dict, below: float = 0.2) -> list[str]:
     """A warning for each painted label an edit (`op`, the history entry) drew at IoU under `below`: the
-    model may not render that label (the default model renders no glasses or open mouth, docs/editing.md)
+    model may not render that label (the default model renders no glasses, docs/editing.md)
     or that shape."""
     return [f"the edit drew {label} at IoU {iou:.2f} of the painted shape: this model may not render {label}, or not "
             f"that shape, at this view; the face was saved with the edit as it came out"

@@ -21,7 +21,7 @@ PRECISIONS = ("auto", "fp32", "bf16")
 
 
 def resolve_precision(precision: str, device: torch.device | str) -> str:
-    """"auto": bf16 on CPUs with native bf16 (PSNR > 50 dB against fp32, see docs/benchmarks.md), else fp32."""
+    """"auto": bf16 on CPUs with native bf16 (image PSNR against fp32: 49.8 dB ffhq512, 51.0 dB tiny; docs/benchmarks.md), else fp32."""
     device = torch.device(device)
     if precision == "auto":
         native = device.type == "cpu" and torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()

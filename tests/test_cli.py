@@ -69,8 +69,9 @@ def test_bad_values_and_outputs_are_refused_before_any_work(tmp_path, capsys):
         (["mesh", str(face), "--uv-faces", "5", "--out", str(tmp_path / "m.glb")], "at least 500"),
         (["mesh", str(face), "--scale", "0", "--out", str(tmp_path / "m.glb")], "positive number"),
         (["synth", "--out", str(face)], "is a file"),
+        (["train", "nfe", "--base", str(face), "--heads", "10", "--out", str(tmp_path / "run")], "options of nfe train base"),
     ):
-        assert main([*args, *tiny] if args[0] != "synth" else args) == 2, args
+        assert main([*args, *tiny] if args[0] not in ("synth", "train") else args) == 2, args
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], (args, err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.nfe", "folder.nfe"]  # nothing written by any of them
