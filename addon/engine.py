@@ -39,6 +39,7 @@ class JobOperator:
     """Mixin for operators that run one engine job. Subclasses define `request(context)` ->
     (op, params) or None, and `finish(context, result)`; errors are reported and change nothing."""
 
+    bl_options = {"UNDO"}  # Ctrl+Z takes a job's result back (its files stay: new ones never overwrite them)
     _job: str | None = None
     _client: EngineClient | None = None
     _timer = None
