@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import bpy
 
 from . import engine
@@ -12,7 +14,8 @@ class NFE_UL_faces(bpy.types.UIList):
     def draw_item(self, context, layout, data, item, icon, active_data, active_prop, index):
         icon_value = item.thumbnail.preview.icon_id if item.thumbnail and item.thumbnail.preview else 0
         row = layout.row()
-        row.label(text=item.name, icon_value=icon_value) if icon_value else row.label(text=item.name, icon="USER")
+        icon = {"icon_value": icon_value} if icon_value else {"icon": "USER"}
+        row.prop(item, "name", text="", emboss=False, **icon)  # double-click renames (files keep their names)
         if item.mesh_object:
             row.label(text="", icon="MESH_DATA")
 
@@ -47,6 +50,9 @@ class NFE_PT_face(bpy.types.Panel):
         row = layout.row()
         row.template_list("NFE_UL_faces", "", context.scene, "nfe_faces", context.scene, "nfe_active", rows=4)
         row.column(align=True).operator("nfe.remove_face", icon="REMOVE", text="")
+        faces = context.scene.nfe_faces
+        if 0 <= context.scene.nfe_active < len(faces):
+            layout.label(text=f"History: {history_text(faces[context.scene.nfe_active].history)}")
 
         col = layout.column(align=True)
         col.label(text="View and edit (active camera)")
@@ -72,6 +78,23 @@ class NFE_PT_face(bpy.types.Panel):
         row.prop(s, "mesh_resolution")
         row.prop(s, "texture_size")
         col.operator("nfe.import_mesh", icon="IMPORT")
+
+
+def history_text(history: str) -> str:
+    """The operations that made a face, in a line: "generate 7 > edit hair > style"."""
+    try:
+        ops = json.loads(history or "[]")
+    except ValueError:
+        return "?"
+    words = []
+    for op in ops:
+        name = op.get("op", "?")
+        if name == "generate" and op.get("seed") is not None:
+            name += f" {op['seed']}"
+        elif name == "edit" and op.get("iou"):
+            name += " " + "+".join(op["iou"])
+        words.append(name)
+    return " > ".join(words) or "none"
 
 
 CLASSES = (NFE_UL_faces, NFE_PT_face)

@@ -28,6 +28,8 @@ class _Layout:  # records what the panel draws (headless Blender draws no UI)
         def call(*args, **kwargs):
             if name in ("prop", "operator"):
                 self.drawn.append(args[1] if name == "prop" else args[0])
+            elif name == "label" and kwargs.get("text", "").startswith("History"):
+                self.drawn.append(kwargs["text"])
             return self
         return call
 
@@ -36,7 +38,10 @@ def panel_drawn():
     from importlib import import_module
 
     panel = type("Panel", (), {"layout": _Layout()})()
-    import_module(pkg + ".panels").NFE_PT_face.draw(panel, bpy.context)
+    panels = import_module(pkg + ".panels")
+    panels.NFE_PT_face.draw(panel, bpy.context)
+    for item in bpy.context.scene.nfe_faces:  # the faces list's rows
+        panels.NFE_UL_faces.draw_item(None, bpy.context, panel.layout, None, item, 0, None, "", 0)
     return panel.layout.drawn
 
 scene = bpy.context.scene
@@ -83,6 +88,7 @@ old_path = face.path
 bpy.ops.nfe.apply_edit(steps=2)
 report["edited"] = face.path != old_path and os.path.exists(face.path)
 report["history"] = [h["op"] for h in json.loads(face.history)]
+report["history_line"] = next(x for x in panel_drawn() if x.startswith("History"))
 # the thumbnail and the preview show the edited face: rendered from its new file
 report["refreshed"] = [os.path.basename(os.path.dirname(bpy.path.abspath(im.filepath))) for im in
                        (face.thumbnail, bpy.data.images["NFE Preview Face_7"], cam_data.background_images[0].image)]

@@ -51,10 +51,11 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert r["inverted"] == "grace_hopper"
     assert "no face" in r["failed_job"] and r["failed_job_unchanged"]  # a failed job changes nothing
     assert r["faces"] == ["Face 7"] and r["preview"] and r["background_fit"] == "FIT"
-    assert r["panel"][:3] == ["model", "device", "nfe.restart_engine"] and "nfe.apply_edit" in r["panel"]  # the engine's model and device
+    assert r["panel"][:3] == ["model", "device", "nfe.restart_engine"] and "History: generate 7" in r["panel"]
+    assert r["panel"][-1] == "name"  # a face's row: its name, renamed by double-click and "nfe.apply_edit" in r["panel"]  # the engine's model and device
     assert "engine renders perspective cameras" in r["ortho"]
     assert r["other_scene_face"] == [["Face 7"], True, True]  # its own file and thumbnail; the first scene's kept
-    assert r["edited"] and r["history"] == ["generate", "edit"]
+    assert r["edited"] and r["history"] == ["generate", "edit"] and r["history_line"] == "History: generate 7 > edit hair"
     assert r["refreshed"] == ["thumbnail_Face_7@2", "preview_Face_7@2", "preview_Face_7@2"]
     assert "not label colours" in r["bad_mask"] and r["bad_mask_unchanged"]
     assert r["faces_after_style"] == ["Face 7", "grace_hopper", "Face 8", "Face 7 x Face 8"]
