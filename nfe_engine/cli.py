@@ -174,7 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--coarse-grad", choices=("on", "off"), default="on",
                    help="base/nfe: differentiate the coarse pass of each render too (on, as EG3D) or only the importance pass "
                         "(off: a base step about 1.2x faster, nearly the same gradient; nfe bench train)")
-    p.add_argument("--cache", default=None, help="base: folder for the rendered training views (default out/base_data)")
+    p.add_argument("--cache", default=None, help="base: folder for the rendered training views (default out/base_data); parser: for its "
+                   "renders and the base's images (default out/parser_data)")
     p.add_argument("--out", required=True, help="parser: file to write (.safetensors); base/nfe: run folder")
 
     p = sub.add_parser("eval", help="measure a NeRFFaceEditing model against the synthetic oracle (held-out heads)")
