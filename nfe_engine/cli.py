@@ -433,7 +433,7 @@ def _cmd_train(args) -> dict:
             raise NFEError("nfe train nfe needs --base: the frozen base generator (.safetensors or EG3D .pkl)")
         if args.heads is not None or args.cache:
             raise NFEError("nfe train nfe draws a fresh latent for every sample and renders its targets with the base: "
-                           "--heads and --cache are options of nfe train base")
+                           "--heads and --cache are options of nfe train base (and parser)")
         cfg = NFETrainConfig(seed=args.seed, ablations=tuple(args.ablation), init=args.init, parser=args.parser, precision=args.precision,
                              coarse_grad=args.coarse_grad == "on")
         cfg = replace(cfg, **{k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("lr", args.lr)) if v is not None})
