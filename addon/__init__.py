@@ -4,6 +4,8 @@ own process (`nfe worker`); this add-on never imports torch."""
 
 from __future__ import annotations
 
+import os
+
 import bpy
 from bpy.app.handlers import persistent
 
@@ -12,12 +14,30 @@ from . import engine, operators, panels, preferences, properties, storage
 _CLASSES = (*properties.CLASSES, preferences.NFE_Preferences, *operators.CLASSES, *panels.CLASSES)
 
 
+_moved_by_save: list[tuple[str, int, str]] = []  # (scene, face index, path before) of the save under way
+
+
 @persistent
 def _before_save(filepath, *_):
+    path = filepath if isinstance(filepath, str) and filepath else bpy.data.filepath
     moved = {}
+    _moved_by_save.clear()
     for scene in bpy.data.scenes:
-        storage.adopt_unsaved_faces(scene, filepath if isinstance(filepath, str) else bpy.data.filepath, moved)
+        if scene.library is None:  # a linked scene is the other file's: its faces are saved there
+            _moved_by_save.extend((scene.name, i, old) for i, old in storage.adopt_unsaved_faces(scene, path, moved))
     storage.pack_images()
+
+
+@persistent
+def _after_save(filepath, *_):
+    """A Save Copy wrote another file (the open one keeps its name): the copy took its faces' files along,
+    the open file's faces stay where they were."""
+    if isinstance(filepath, str) and filepath and os.path.abspath(filepath) != os.path.abspath(bpy.data.filepath or filepath):
+        for scene_name, i, old in _moved_by_save:
+            scene = bpy.data.scenes.get(scene_name)
+            if scene is not None and i < len(scene.nfe_faces):
+                scene.nfe_faces[i].path = old
+    _moved_by_save.clear()
 
 
 @persistent
@@ -32,6 +52,7 @@ def register():
         bpy.utils.register_class(cls)
     properties.register_props()
     bpy.app.handlers.save_pre.append(_before_save)
+    bpy.app.handlers.save_post.append(_after_save)
     bpy.app.handlers.load_post.append(_after_load)
 
 
@@ -39,6 +60,8 @@ def unregister():
     engine.shutdown()
     if _before_save in bpy.app.handlers.save_pre:
         bpy.app.handlers.save_pre.remove(_before_save)
+    if _after_save in bpy.app.handlers.save_post:
+        bpy.app.handlers.save_post.remove(_after_save)
     if _after_load in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(_after_load)
     properties.unregister_props()

@@ -44,8 +44,12 @@ class JobOperator:
     _client: EngineClient | None = None
     _timer = None
 
+    def _job_scene(self, context):
+        """The scene the job was started in: its busy flag, progress and Cancel (the user may switch scenes meanwhile)."""
+        return bpy.data.scenes.get(getattr(self, "_job_scene_name", "")) or context.scene
+
     def _settings(self, context):
-        return context.scene.nfe
+        return self._job_scene(context).nfe
 
     def execute(self, context):
         try:
@@ -56,6 +60,7 @@ class JobOperator:
         if req is None:
             return {"CANCELLED"}
         op, params = req
+        self._job_scene_name = context.scene.name
         settings = self._settings(context)
         if settings.busy and not bpy.app.background:
             self.report({"ERROR"}, "another face operation is running; wait or press Cancel")
@@ -72,8 +77,9 @@ class JobOperator:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         settings.busy, settings.progress, settings.status = True, 0.0, f"{op}..."
-        context.scene["nfe_job"] = self._job
-        context.scene["nfe_cancel_requested"] = False  # a Cancel pressed while no job ran is not this job's
+        scene = self._job_scene(context)
+        scene["nfe_job"] = self._job
+        scene["nfe_cancel_requested"] = False  # a Cancel pressed while no job ran is not this job's
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
         wm.modal_handler_add(self)
@@ -82,8 +88,9 @@ class JobOperator:
 
     def modal(self, context, event):
         settings = self._settings(context)
-        if event.type == "ESC" or context.scene.get("nfe_cancel_requested"):
-            context.scene["nfe_cancel_requested"] = False
+        scene = self._job_scene(context)
+        if event.type == "ESC" or scene.get("nfe_cancel_requested"):
+            scene["nfe_cancel_requested"] = False
             self._client.cancel(self._job)
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
@@ -120,7 +127,7 @@ class JobOperator:
     def _end(self, context):
         settings = self._settings(context)
         settings.busy, settings.progress, settings.status = False, 0.0, ""
-        context.scene.pop("nfe_job", None)
+        self._job_scene(context).pop("nfe_job", None)
         wm = context.window_manager
         wm.progress_end()
         if self._timer is not None:

@@ -25,11 +25,11 @@ def _face(context, index: int):
     return faces[i]
 
 
-def _camera(context, item):
-    cam = context.scene.camera
+def _camera(scene, item):
+    cam = scene.camera
     if cam is None or cam.type != "CAMERA":
-        raise EngineError("the scene has no active camera: add one and make it active (Ctrl+Numpad 0)")
-    r, d = context.scene.render, cam.data
+        raise EngineError("the scene has no active camera: add one and make it active (Ctrl+Numpad 0, or Orbit Camera)")
+    r, d = scene.render, cam.data
     if d.type != "PERSP":
         raise EngineError(f"the active camera {cam.name} is {d.type.lower()}; the engine renders perspective cameras "
                           "(Camera properties > Lens > Type: Perspective)")
@@ -61,44 +61,86 @@ def _image_name(item, kind: str = "") -> str:
     return f"{storage.IMAGE_PREFIX}{kind + ' ' if kind else ''}{_lineage(item)}"
 
 
-def _refresh_images(op, context, item) -> None:
+def _job_face(context, index: int):
+    """(scene name, face file) of the face a job works on: where its result goes when the job ends, found
+    again then (meanwhile the list may have changed: a face removed, an undo, another scene active)."""
+    return context.scene.name, _face(context, index).path
+
+
+def _face_of(job_face):
+    """(scene, face item) of `_job_face`'s answer, or an error saying the face is gone."""
+    scene_name, path = job_face
+    scene = bpy.data.scenes.get(scene_name)
+    item = next((f for f in scene.nfe_faces if f.path == path), None) if scene is not None else None
+    if item is None:
+        raise EngineError(f"the face of {os.path.basename(path)} left the faces list of scene {scene_name} while the job ran "
+                          "(removed, or undone); the scene is as it was")
+    return scene, item
+
+
+def _show_preview(scene, item, path: str) -> None:
+    """The render at `path` as the face's preview image and the active camera's background."""
+    old = item.preview_image
+    image = scene_build.load_image(path, _image_name(item, "Preview"))
+    item.preview_image = image
+    if scene.camera is not None:
+        scene_build.set_camera_background(scene.camera, image)
+    scene_build.replace_image(old, image, _image_name(item, "Preview"))
+
+
+def _show_thumbnail(item, path: str) -> None:
+    old = item.thumbnail
+    item.thumbnail = scene_build.load_image(path, _image_name(item))
+    item.thumbnail.preview_ensure()
+    scene_build.replace_image(old, item.thumbnail, _image_name(item))
+
+
+def _refresh_images(op, scene, item) -> None:
     """After an edit: the face's thumbnail, and its preview where it has one, show the edited face. Short renders
-    run in place (the mesh's re-import is the job that may follow); one that fails is a warning, the edit stands."""
-    preview = bpy.data.images.get(_image_name(item, "Preview"))
+    run in place (the mesh's re-import is the job that may follow); one that cannot run is a warning, the edit stands."""
+    if any(s.nfe.busy for s in bpy.data.scenes):  # the engine runs one job at a time: these would wait for that one
+        op.report({"WARNING"}, "the edit is done; its thumbnail and preview show the face before it until the running job ends "
+                               "(Preview renders it again)")
+        return
+    renders = [("thumbnail", {"yaw": 0.0, "pitch": 0.0}, 128)]
     try:
-        renders = [("thumbnail", {"yaw": 0.0, "pitch": 0.0}, item.thumbnail.size[0] or 128)] if item.thumbnail else []
-        if preview is not None and context.scene.camera is not None:
-            renders.append(("preview", _camera(context, item), preview.size[0] or context.scene.nfe.preview_size))
-        for kind, camera, size in renders:
-            out = engine.client().call("render", face=item.path, camera=camera, size=size, outputs=["rgb"], out_dir=_job_dir(kind, item))
-            image = scene_build.load_image(out["outputs"]["rgb"], _image_name(item, "" if kind == "thumbnail" else "Preview"))
-            if kind == "thumbnail":
-                item.thumbnail = image
-                image.preview_ensure()
-            else:
-                scene_build.set_camera_background(context.scene.camera, image)
+        if item.preview_image is not None:
+            renders.append(("preview", _camera(scene, item), item.preview_image.size[0] or scene.nfe.preview_size))
     except EngineError as exc:
-        op.report({"WARNING"}, f"the edit is done; its thumbnail or preview still shows the face before it ({exc})")
+        op.report({"WARNING"}, f"the edit is done; its preview shows the face before it ({exc})")
+    for kind, camera, size in renders:
+        try:
+            out = engine.client().call("render", face=item.path, camera=camera, size=size, outputs=["rgb"], out_dir=_job_dir(kind, item))
+        except EngineError as exc:
+            op.report({"WARNING"}, f"the edit is done; its {kind} shows the face before it ({exc})")
+            continue
+        if kind == "thumbnail":
+            _show_thumbnail(item, out["outputs"]["rgb"])
+        else:
+            _show_preview(scene, item, out["outputs"]["rgb"])
 
 
 def _render_request(context, index: int, size: int, kind: str, output: str):
     """(face item, ("render", params)) for one output of the active face from the active camera."""
     item = _face(context, index)
-    params = {"face": item.path, "camera": _camera(context, item), "size": size or context.scene.nfe.preview_size,
+    params = {"face": item.path, "camera": _camera(context.scene, item), "size": size or context.scene.nfe.preview_size,
               "outputs": [output], "out_dir": _job_dir(kind, item)}
     return item, ("render", params)
 
 
-def _new_face(context, name: str, result: dict, history_op: dict | None = None):
-    item = context.scene.nfe_faces.add()
+def _new_face(scene_name: str, name: str, result: dict, history_op: dict | None = None):
+    """A new face in the faces list of the scene its job was started in (the active one may be another by now)."""
+    scene = bpy.data.scenes.get(scene_name)
+    if scene is None:
+        raise EngineError(f"scene {scene_name} is gone; its new face stays in {result['face']}")
+    item = scene.nfe_faces.add()
     item.name = name
     item.path = result["face"]
     item.seed = int(result.get("seed") if result.get("seed") is not None else -1)
     item.history = json.dumps([history_op] if history_op else [])
     if result.get("thumbnail"):
-        item.thumbnail = scene_build.load_image(result["thumbnail"], _image_name(item))
-        item.thumbnail.preview_ensure()
-    context.scene.nfe_active = len(context.scene.nfe_faces) - 1
+        _show_thumbnail(item, result["thumbnail"])
+    scene.nfe_active = len(scene.nfe_faces) - 1
     return item
 
 
@@ -122,12 +164,12 @@ class NFE_OT_generate(engine.JobOperator, bpy.types.Operator):
         s = context.scene.nfe
         seed = s.seed if self.seed < 0 else self.seed
         trunc = s.truncation if self.truncation < 0 else self.truncation
-        self._name = _unique(context, f"Face {seed}")
+        self._name, self._scene = _unique(context, f"Face {seed}"), context.scene.name
         out = storage.face_path(self._name)
         return "generate", {"seed": seed, "truncation": trunc, "out": out, "thumbnail": out[:-4] + "_thumb.png", "thumbnail_size": 128}
 
     def finish(self, context, result):
-        _new_face(context, self._name, result, {"op": "generate", "seed": result.get("seed")})
+        _new_face(self._scene, self._name, result, {"op": "generate", "seed": result.get("seed")})
 
 
 class NFE_OT_preview(engine.JobOperator, bpy.types.Operator):
@@ -139,14 +181,13 @@ class NFE_OT_preview(engine.JobOperator, bpy.types.Operator):
     size: IntProperty(name="Size", default=0, description="0: the panel's preview size")
 
     def request(self, context):
-        item, request = _render_request(context, self.face_index, self.size, "preview", "rgb")
-        self._image_name = _image_name(item, "Preview")
+        _, request = _render_request(context, self.face_index, self.size, "preview", "rgb")
+        self._target = _job_face(context, self.face_index)
         return request
 
     def finish(self, context, result):
-        image = scene_build.load_image(result["outputs"]["rgb"], self._image_name)
-        if context.scene.camera is not None:
-            scene_build.set_camera_background(context.scene.camera, image)
+        scene, item = _face_of(self._target)
+        _show_preview(scene, item, result["outputs"]["rgb"])
 
 
 class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
@@ -158,13 +199,14 @@ class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
     size: IntProperty(name="Size", default=0)
 
     def request(self, context):
-        item, request = _render_request(context, self.face_index, self.size, "mask", "labels")
-        self._index = list(context.scene.nfe_faces).index(item)
+        _, request = _render_request(context, self.face_index, self.size, "mask", "labels")
+        self._target = _job_face(context, self.face_index)
         self._camera = request[1]["camera"]
         return request
 
     def finish(self, context, result):
-        item = context.scene.nfe_faces[self._index]
+        _, item = _face_of(self._target)
+        old = item.mask_image
         image = scene_build.load_image(result["outputs"]["labels"], _image_name(item, "Mask"))
         image.colorspace_settings.name = "Non-Color"  # palette values are painted and read back as they are
         item.mask_image = image
@@ -181,6 +223,7 @@ class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
                     area.spaces.active.image = image
                     area.spaces.active.ui_mode = "PAINT"
                     break
+        scene_build.replace_image(old, image, _image_name(item, "Mask"))
 
 
 class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
@@ -195,31 +238,25 @@ class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
         item = _face(context, self.face_index)
         if item.mask_image is None or not item.mask_camera:
             raise EngineError("paint a mask first (Paint Mask renders it from the active camera)")
-        self._index = list(context.scene.nfe_faces).index(item)
-        job = _job_dir("edit", item)
-        mask_path = os.path.join(job, "painted.png")
-        image = item.mask_image
-        if image.packed_file is not None:  # packed by a save: from now on the painted file is its pixels (pack_images)
-            image.unpack(method="REMOVE")
-        saved = image.filepath_raw, image.file_format
-        image.filepath_raw, image.file_format = mask_path, "PNG"
+        self._target = _job_face(context, self.face_index)
+        mask_path = os.path.join(_job_dir("edit", item), "painted.png")
         try:
-            image.save()  # the image is that file from now on: a save of the .blend packs the painted pixels, not the render
+            scene_build.save_pixels(item.mask_image, mask_path)
         except RuntimeError as exc:  # e.g. its pixels are gone with the file it was loaded from
-            image.filepath_raw, image.file_format = saved
-            raise EngineError(f"cannot save the painted mask {image.name} for the edit ({exc}); paint a mask again (Paint Mask)") from None
+            raise EngineError(f"cannot save the painted mask {item.mask_image.name} for the edit ({exc}); paint a mask again (Paint Mask)") from None
         self._out = storage.edit_path(item.path, len(json.loads(item.history or "[]")) + 1)
         steps = self.steps or context.scene.nfe.edit_steps
         return "edit", {"face": item.path, "mask": mask_path, "camera": json.loads(item.mask_camera), "steps": steps, "out": self._out}
 
     def finish(self, context, result):
-        item = context.scene.nfe_faces[self._index]
+        scene, item = _face_of(self._target)
         item.path = result["face"]
         history = json.loads(item.history or "[]")
         item.history = json.dumps([*history, result["edit"]])
-        _refresh_images(self, context, item)
+        _refresh_images(self, scene, item)
         if item.mesh_object is not None:
-            bpy.ops.nfe.import_mesh(face_index=self._index)
+            with context.temp_override(scene=scene):
+                bpy.ops.nfe.import_mesh(face_index=list(scene.nfe_faces).index(item))
 
 
 class NFE_OT_style_transfer(engine.JobOperator, bpy.types.Operator):
@@ -235,12 +272,12 @@ class NFE_OT_style_transfer(engine.JobOperator, bpy.types.Operator):
         item = _face(context, self.face_index)
         donor = _face(context, context.scene.nfe.donor_index if self.donor_index < 0 else self.donor_index)
         mix = context.scene.nfe.mix if self.mix < 0 else self.mix
-        self._name = _unique(context, f"{item.name} x {donor.name}")
+        self._name, self._scene = _unique(context, f"{item.name} x {donor.name}"), context.scene.name
         self._op = {"op": "style", "geometry": item.name, "appearance": donor.name, "mix": mix}
         return "style", {"face": item.path, "appearance": donor.path, "mix": mix, "out": storage.face_path(self._name)}
 
     def finish(self, context, result):
-        _new_face(context, self._name, result, self._op)
+        _new_face(self._scene, self._name, result, self._op)
 
 
 class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
@@ -259,7 +296,7 @@ class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
         photo = bpy.path.abspath(self.filepath)
         if not os.path.isfile(photo):
             raise EngineError(f"choose a photo file (got {photo or 'nothing'})")
-        self._name = _unique(context, os.path.splitext(os.path.basename(photo))[0])
+        self._name, self._scene = _unique(context, os.path.splitext(os.path.basename(photo))[0]), context.scene.name
         out = storage.face_path(self._name)
         params = {"photo": photo, "out": out, "aligned": out[:-4] + "_thumb.png"}
         if self.steps:
@@ -267,7 +304,7 @@ class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
         return "invert", params
 
     def finish(self, context, result):
-        item = _new_face(context, self._name, {**result, "thumbnail": result.get("aligned")}, {"op": "invert"})
+        item = _new_face(self._scene, self._name, {**result, "thumbnail": result.get("aligned")}, {"op": "invert"})
         item.seed = -1
 
 
@@ -282,14 +319,14 @@ class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
 
     def request(self, context):
         item = _face(context, self.face_index)
-        self._index = list(context.scene.nfe_faces).index(item)
+        self._target = _job_face(context, self.face_index)
         s = context.scene.nfe
         self._glb = os.path.join(_job_dir("mesh", item), "head.glb")
         return "mesh", {"face": item.path, "out": self._glb, "resolution": self.resolution or s.mesh_resolution,
                         "texture_size": self.texture_size or s.texture_size}
 
     def finish(self, context, result):
-        item = context.scene.nfe_faces[self._index]
+        _, item = _face_of(self._target)
         labels = next(p for p in result["outputs"] if p.endswith("_vertex_labels.npz"))
         item.mesh_object = scene_build.import_head(self._glb, labels, item.name, replace=item.mesh_object)
 
@@ -313,8 +350,10 @@ class NFE_OT_orbit_camera(bpy.types.Operator):
         faces = scene.nfe_faces
         i = scene.nfe_active if self.face_index < 0 else self.face_index
         head = faces[i].mesh_object if 0 <= i < len(faces) else None  # the camera follows an imported head where it stands
-        obj = bpy.data.objects.get(ORBIT_CAMERA)
-        if obj is None or obj.type != "CAMERA":
+        # the orbit camera made before ("NFE Camera", or NFE Camera.001 where an object that is no camera had the name)
+        obj = next((o for o in bpy.data.objects if o.type == "CAMERA" and o.library is None
+                    and (o.name == ORBIT_CAMERA or o.name.startswith(ORBIT_CAMERA + "."))), None)
+        if obj is None:
             obj = bpy.data.objects.new(ORBIT_CAMERA, bpy.data.cameras.new(ORBIT_CAMERA))
         if scene not in obj.users_scene:
             scene.collection.objects.link(obj)

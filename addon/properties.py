@@ -12,6 +12,7 @@ class NFE_FaceItem(bpy.types.PropertyGroup):
     seed: IntProperty(name="Seed", default=-1)
     history: StringProperty(name="History", description="Operations that made this face (JSON)")
     thumbnail: PointerProperty(name="Thumbnail", type=bpy.types.Image)
+    preview_image: PointerProperty(name="Preview", type=bpy.types.Image)
     mask_image: PointerProperty(name="Mask", type=bpy.types.Image)
     mask_camera: StringProperty(name="Mask camera", description="The engine camera the mask was rendered from (JSON)")
     mesh_object: PointerProperty(name="Mesh", type=bpy.types.Object)

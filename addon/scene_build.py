@@ -12,18 +12,39 @@ from .labels import LABEL_NAMES, PALETTE
 
 
 def load_image(path: str, name: str) -> bpy.types.Image:
-    """Load (or reload in place) an image file under a fixed datablock name."""
-    image = bpy.data.images.get(name)
-    if image is not None and bpy.path.abspath(image.filepath) == path:
-        if image.packed_file is not None:  # packed at a save: its pixels are the old file's, the new ones are on disk
-            image.unpack(method="REMOVE")
-        image.reload()
-        return image
-    if image is not None:
-        bpy.data.images.remove(image)
+    """A new image datablock of the file at `path`, named `name` (Blender adds .001 while another has it).
+    Never an image found by name: another scene's face, or a copy of this scene, may hold that one."""
     image = bpy.data.images.load(path, check_existing=False)
     image.name = name
     return image
+
+
+def replace_image(old: bpy.types.Image | None, new: bpy.types.Image, name: str) -> None:
+    """Once `new` has taken `old`'s place: `old` goes if nothing uses it any more (a copied scene's face may
+    still show it), and `new` takes the name `name` it may have waited for."""
+    if old is None or old == new or old.users:
+        return
+    bpy.data.images.remove(old)
+    new.name = name
+
+
+def save_pixels(image: bpy.types.Image, path: str) -> None:
+    """Write the pixels `image` holds now (strokes painted since its file included; loaded from the .blend
+    where it is packed) to a PNG at `path`, leaving the image as it is: its file, packing and unsaved state,
+    so that a save of the .blend still keeps the strokes."""
+    width, height = image.size
+    if not width or not height:
+        raise RuntimeError("it holds no pixels")
+    pixels = [0.0] * (width * height * 4)
+    image.pixels.foreach_get(pixels)
+    copy = bpy.data.images.new("nfe_pixels_copy", width, height, alpha=True)
+    try:
+        copy.colorspace_settings.name = image.colorspace_settings.name  # before its pixels: values written as they are
+        copy.pixels.foreach_set(pixels)
+        copy.filepath_raw, copy.file_format = path, "PNG"
+        copy.save()
+    finally:
+        bpy.data.images.remove(copy)
 
 
 def set_camera_background(camera_obj, image) -> None:

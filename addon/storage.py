@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import filecmp
 import os
 import re
 import shutil
@@ -54,43 +55,60 @@ def edit_path(face: str, n: int) -> str:
 
 
 def _unused(base: str) -> str:
-    """base + ".nfe", or base_2.nfe, base_3.nfe, ...: the first path no file (nor its thumbnail) has."""
+    """base + ".nfe", or base_2.nfe, base_3.nfe, ...: the first path no file (nor its thumbnail or tuning) has."""
     path, n = base + ".nfe", 2
-    while os.path.exists(path) or os.path.exists(path[:-4] + "_thumb.png"):
+    while any(os.path.exists(p) for p in (path, path[:-4] + "_thumb.png", path + TUNING_SUFFIX)):
         path, n = f"{base}_{n}.nfe", n + 1
     return path
 
 
-def adopt_unsaved_faces(scene, blend_path: str, moved: dict[str, str]) -> None:
+def _same_face_file(a: str, b: str) -> bool:
+    """Whether face file b is a copy of a (with the same tuning file, or none beside either)."""
+    if not filecmp.cmp(a, b, shallow=False):
+        return False
+    ta, tb = a + TUNING_SUFFIX, b + TUNING_SUFFIX
+    return os.path.exists(ta) == os.path.exists(tb) and (not os.path.exists(ta) or filecmp.cmp(ta, tb, shallow=False))
+
+
+def adopt_unsaved_faces(scene, blend_path: str, moved: dict[str, str]) -> list[tuple[int, str]]:
     """Before a save to `blend_path`, copy face files kept elsewhere (the user folder, or beside the
     .blend's old name) into the folder beside it, so the .blend and its faces travel together. A file
-    already there keeps its bytes (another project saved under that name before): the copy takes a
-    name of its own. `moved` (old path -> copy) is shared by the scenes of one save, so a face file two
-    scenes hold is copied once."""
+    already there is used where it holds the same face (saved there before), and otherwise keeps its
+    bytes (another project's): the copy takes a name of its own. `moved` (old path -> copy) is shared by
+    the scenes of one save, so a face file two scenes hold is copied once. Returns (face index, old path)
+    of each face it moved, for a Save Copy to put back."""
     if not blend_path:
-        return
+        return []
     target = faces_dir(blend_path)
-    for item in scene.nfe_faces:
+    changed = []
+    for i, item in enumerate(scene.nfe_faces):
         if not item.path or not os.path.exists(item.path):
             continue
         source = os.path.abspath(item.path)
         if os.path.dirname(source) == os.path.abspath(target):
             continue
         if source not in moved:
-            dest = _unused(os.path.join(target, os.path.splitext(os.path.basename(source))[0]))
-            # an inverted photo's generator tuning travels with it (the face file names it <face file>.tuning.safetensors)
-            if os.path.exists(source + TUNING_SUFFIX):
-                shutil.copy2(source + TUNING_SUFFIX, dest + TUNING_SUFFIX)
-            shutil.copy2(source, dest)
-            moved[source] = dest
+            same = os.path.join(target, os.path.basename(source))
+            if os.path.exists(same) and _same_face_file(source, same):
+                moved[source] = same
+            else:
+                dest = _unused(os.path.join(target, os.path.splitext(os.path.basename(source))[0]))
+                # an inverted photo's generator tuning travels with it (the face file names it <face file>.tuning.safetensors)
+                if os.path.exists(source + TUNING_SUFFIX):
+                    shutil.copy2(source + TUNING_SUFFIX, dest + TUNING_SUFFIX)
+                shutil.copy2(source, dest)
+                moved[source] = dest
+        changed.append((i, item.path))
         item.path = moved[source]
+    return changed
 
 
 def pack_images() -> None:
     """Before a save: the add-on's images (thumbnails, previews, painted masks) travel inside the .blend. A
     painted mask's strokes live only in memory until then, and the jobs' files stay in the old folder."""
     for image in bpy.data.images:
-        if image.name.startswith(IMAGE_PREFIX) and image.source == "FILE" and (image.packed_file is None or image.is_dirty):
+        if (image.name.startswith(IMAGE_PREFIX) and image.users and image.library is None and image.source == "FILE"
+                and (image.packed_file is None or image.is_dirty)):
             try:
                 image.pack()
             except RuntimeError:  # its file is gone and it holds no pixels: nothing to keep

@@ -85,15 +85,19 @@ for y in range(h - 20, h - 8):  # a painted hair band near the top (Blender rows
         px[i : i + 3] = hair
 mask.pixels[:] = px
 old_path = face.path
+copied = bpy.context.scene.copy()  # a copy of the scene shares the face's images: the edit leaves the copy's alone
 bpy.ops.nfe.apply_edit(steps=2)
+report["copy_thumbnail_kept"] = [copied.nfe_faces[0].thumbnail is not None, copied.nfe_faces[0].thumbnail != face.thumbnail]
+bpy.data.scenes.remove(copied)
 report["edited"] = face.path != old_path and os.path.exists(face.path)
 report["history"] = [h["op"] for h in json.loads(face.history)]
 report["history_line"] = next(x for x in panel_drawn() if x.startswith("History"))
 # the thumbnail and the preview show the edited face: rendered from its new file
 report["refreshed"] = [os.path.basename(os.path.dirname(bpy.path.abspath(im.filepath))) for im in
-                       (face.thumbnail, bpy.data.images["NFE Preview Face_7"], cam_data.background_images[0].image)]
+                       (face.thumbnail, face.preview_image, cam_data.background_images[0].image)]
 
 # a foreign colour in the mask: a message, nothing changed
+first_pixel = px[0:3]
 px[0:3] = (0.5, 0.1, 0.9)
 mask.pixels[:] = px
 path_before = face.path
@@ -184,8 +188,9 @@ os.makedirs(os.path.join(work, "faces_faces"))
 taken = os.path.join(work, "faces_faces", "Face_9.nfe")  # a file of another project once saved under this name
 with open(taken, "wb") as f:
     f.write(b"another project's face")
-mask = scene.nfe_faces[0].mask_image  # the last edit saved its painted pixels; one more stroke only in memory
+mask = scene.nfe_faces[0].mask_image  # painted strokes, in memory only: the .blend keeps them
 px = list(mask.pixels)
+px[0:3] = first_pixel
 px[4:7] = hair
 mask.pixels[:] = px
 scene.nfe.busy = True  # as when the file is saved while a job runs (Ctrl+S reaches Blender during one)
@@ -195,15 +200,23 @@ scene = bpy.context.scene
 with open(taken, "rb") as f:
     report["taken_file_kept"] = f.read() == b"another project's face"
 report["face_9_path"] = os.path.basename(scene.nfe_faces[-1].path)
+before_edit = scene.nfe_faces[0].path
+bpy.ops.nfe.apply_edit(face_index=0, steps=1)  # straight after reopening: the packed strokes are what it edits to
+report["edit_after_reopen"] = scene.nfe_faces[0].path != before_edit
 mask = scene.nfe_faces[0].mask_image
 report["mask_after_reopen"] = [mask.packed_file is not None, [round(v, 2) for v in mask.pixels[0:3]], [round(v, 2) for v in mask.pixels[4:7]]]
+report["first_pixel"] = [round(v, 2) for v in first_pixel]
+# Save Copy: the copy takes its faces' files along; the open file's faces stay where they were
+paths = [f.path for f in scene.nfe_faces]
+bpy.ops.wm.save_as_mainfile(filepath=os.path.join(work, "copy.blend"), copy=True)
+report["save_copy"] = [[f.path for f in scene.nfe_faces] == paths, sorted(os.listdir(os.path.join(work, "copy_faces"))) != []]
 report["busy_after_reopen"] = scene.nfe.busy
 report["reopened"] = [(f.name, os.path.exists(f.path), os.path.dirname(f.path).endswith("faces_faces")) for f in scene.nfe_faces]
 bpy.ops.nfe.preview(face_index=0, size=32)
 report["preview_after_reopen"] = bool(bpy.data.images.get("NFE Preview Face_7"))
 bpy.ops.wm.save_mainfile()  # packs the new preview; a preview after it shows the new render, not the packed one
 bpy.ops.nfe.preview(face_index=0, size=48)
-report["preview_size_after_save"] = list(bpy.data.images["NFE Preview Face_7"].size)
+report["preview_size_after_save"] = list(scene.nfe_faces[0].preview_image.size)
 inverted = next(i for i, f in enumerate(scene.nfe_faces) if f.name == report["inverted"])
 bpy.ops.nfe.preview(face_index=inverted, size=32)  # its generator tuning came along beside the .blend
 report["inverted_preview_after_reopen"] = os.path.exists(scene.nfe_faces[inverted].path + ".tuning.safetensors") and bool(
@@ -223,8 +236,11 @@ import numpy as np  # noqa: E402
 
 from nfe_engine.camera import Camera  # noqa: E402
 
-bpy.ops.nfe.orbit_camera(yaw=30.0, pitch=10.0)
-seen = import_module(pkg + ".operators")._camera(bpy.context, scene.nfe_faces[0])
+bpy.data.objects.new("NFE Camera", None)  # an object of that name that is no camera: the orbit camera is NFE Camera.001
+bpy.ops.nfe.orbit_camera(yaw=-20.0)
+bpy.ops.nfe.orbit_camera(yaw=30.0, pitch=10.0)  # the same camera again
+report["orbit_cameras"] = sorted(o.name for o in bpy.data.objects if o.type == "CAMERA" and o.name.startswith("NFE Camera"))
+seen = import_module(pkg + ".operators")._camera(bpy.context.scene, scene.nfe_faces[0])
 report["orbit_camera"] = [scene.camera.name, bool(np.allclose(np.reshape(seen["cam2world"], (4, 4)), Camera.orbit(30.0, 10.0).cam2world, atol=1e-5)),
                           bool(np.allclose(np.reshape(seen["intrinsics"], (3, 3)), Camera.orbit(30.0, 10.0).intrinsics, atol=1e-5))]
 

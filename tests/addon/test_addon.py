@@ -46,7 +46,7 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     r = _session(addon_zip, tmp_path, "init:tiny")
     assert r["operators"] == ["apply_edit", "cancel", "generate", "import_mesh", "install_engine", "invert_photo", "orbit_camera",
                               "paint_mask", "preview", "remove_face", "restart_engine", "style_transfer"]
-    assert r["orbit_camera"] == ["NFE Camera", True, True]
+    assert r["orbit_camera"] == ["NFE Camera.001", True, True] and r["orbit_cameras"] == ["NFE Camera.001"]
     assert r["after_remove"] == [True, True, True, True]  # its file stays (Undo brings the face back)
     assert r["inverted"] == "grace_hopper"
     assert "no face" in r["failed_job"] and r["failed_job_unchanged"]  # a failed job changes nothing
@@ -57,6 +57,7 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert r["other_scene_face"] == [["Face 7"], True, True]  # its own file and thumbnail; the first scene's kept
     assert r["edited"] and r["history"] == ["generate", "edit"] and r["history_line"] == "History: generate 7 > edit hair"
     assert r["refreshed"] == ["thumbnail_Face_7@2", "preview_Face_7@2", "preview_Face_7@2"]
+    assert r["copy_thumbnail_kept"] == [True, True]  # a copied scene's face keeps its own thumbnail
     assert "not label colours" in r["bad_mask"] and r["bad_mask_unchanged"]
     assert r["faces_after_style"] == ["Face 7", "grace_hopper", "Face 8", "Face 7 x Face 8"]
     assert r["after_kill"] == 5  # the killed worker came back for the next operation
@@ -65,7 +66,9 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert r["preview_after_reopen"] and r["preview_size_after_save"] == [48, 48]
     assert r["taken_file_kept"] and r["face_9_path"] == "Face_9_2.nfe"  # Save As never overwrites a file beside the .blend
     # the painted mask travels inside the .blend: the pixels the edit saved and a stroke painted after it
-    assert r["mask_after_reopen"] == [True, [0.5, 0.1, 0.9], [round(v, 2) for v in (51 / 255, 204 / 255, 51 / 255)]]
+    assert r["mask_after_reopen"] == [True, r["first_pixel"], [round(v, 2) for v in (51 / 255, 204 / 255, 51 / 255)]]
+    assert r["edit_after_reopen"]  # straight after reopening, Apply Edit edits to the packed strokes
+    assert r["save_copy"] == [True, True]
     assert r["preview_of_old_face"] and re.search(r"Warning: \S+ was made with model tiny:0123abcd", r["stdout"])  # a warning report
 
 
