@@ -163,7 +163,7 @@ if do_mesh:
         bpy.context.view_layer.update()
         face = scene.nfe_faces[0]
         out_dir = os.path.join(work, f"sil_{yaw:g}")
-        res = eng_mod.client().call("render", face=face.path, camera=ops_mod._camera(bpy.context, face), size=96,
+        res = eng_mod.client().call("render", face=face.path, camera=ops_mod._camera(bpy.context.scene, face), size=96,
                                     outputs=["opacity"], out_dir=out_dir)
         eng_img = bpy.data.images.load(res["outputs"]["opacity"])
         eng_alpha = np.array(eng_img.pixels[:]).reshape(96, 96, 4)[..., 0] > 0.5
