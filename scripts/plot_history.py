@@ -29,7 +29,7 @@ RUNS = {
     "nfe": (("train_nfe2", None, 800), ("train_nfe3", None, 993), ("train_nfe4", None, 1182), ("train_nfe5", None, 1200),
             ("train_nfe6", None, None), ("train_nfe7", None, None),
             ("train_nfe8", None, None), ("train_nfe9", None, None), ("train_nfe10", None, None),
-            ("train_nfe11", None, None)),
+            ("train_nfe11", None, None), ("train_nfe12", None, None)),
 }
 
 

@@ -74,4 +74,8 @@ OMP_NUM_THREADS=2 $nfe train parser --views 4000 --held-out 200 --size 256 --ste
 OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
     --base "$base" --init "$out/train_nfe10/nfe.safetensors" --parser "$out/teacher2.safetensors" --steps 1100 \
     --out "$out/train_nfe11"
-scripts/ship_default_model.sh "$base" "$out/train_nfe11/nfe.safetensors" "$out/teacher2.safetensors"
+# stage 2, run 11: a fresh schedule from run 10's weights, the same teacher
+OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
+    --base "$base" --init "$out/train_nfe11/nfe.safetensors" --parser "$out/teacher2.safetensors" --steps 1100 \
+    --out "$out/train_nfe12"
+scripts/ship_default_model.sh "$base" "$out/train_nfe12/nfe.safetensors" "$out/teacher2.safetensors"
