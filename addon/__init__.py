@@ -28,16 +28,31 @@ def _before_save(filepath, *_):
     storage.pack_images()
 
 
+def _put_back() -> None:
+    for scene_name, i, old in _moved_by_save:
+        scene = bpy.data.scenes.get(scene_name)
+        if scene is not None and i < len(scene.nfe_faces):
+            scene.nfe_faces[i].path = old
+    _moved_by_save.clear()
+
+
 @persistent
 def _after_save(filepath, *_):
-    """A Save Copy wrote another file (the open one keeps its name): the copy took its faces' files along,
-    the open file's faces stay where they were."""
-    if isinstance(filepath, str) and filepath and os.path.abspath(filepath) != os.path.abspath(bpy.data.filepath or filepath):
-        for scene_name, i, old in _moved_by_save:
-            scene = bpy.data.scenes.get(scene_name)
-            if scene is not None and i < len(scene.nfe_faces):
-                scene.nfe_faces[i].path = old
+    """A Save Copy wrote another file (the open one keeps its name, or stays unsaved): the copy took its faces'
+    files along, the open file's faces stay where they were."""
+    opened = os.path.abspath(bpy.data.filepath) if bpy.data.filepath else ""
+    if isinstance(filepath, str) and filepath and os.path.abspath(filepath) != opened:
+        _put_back()
     _moved_by_save.clear()
+
+
+@persistent
+def _after_failed_save(*_):
+    """No file was written: the faces stay where they were."""
+    _put_back()
+
+
+_SAVE_HANDLERS = (("save_pre", _before_save), ("save_post", _after_save), ("save_post_fail", _after_failed_save))
 
 
 @persistent
@@ -51,17 +66,17 @@ def register():
     for cls in _CLASSES:
         bpy.utils.register_class(cls)
     properties.register_props()
-    bpy.app.handlers.save_pre.append(_before_save)
-    bpy.app.handlers.save_post.append(_after_save)
+    for name, handler in _SAVE_HANDLERS:
+        if hasattr(bpy.app.handlers, name):
+            getattr(bpy.app.handlers, name).append(handler)
     bpy.app.handlers.load_post.append(_after_load)
 
 
 def unregister():
     engine.shutdown()
-    if _before_save in bpy.app.handlers.save_pre:
-        bpy.app.handlers.save_pre.remove(_before_save)
-    if _after_save in bpy.app.handlers.save_post:
-        bpy.app.handlers.save_post.remove(_after_save)
+    for name, handler in _SAVE_HANDLERS:
+        if handler in getattr(bpy.app.handlers, name, ()):
+            getattr(bpy.app.handlers, name).remove(handler)
     if _after_load in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(_after_load)
     properties.unregister_props()

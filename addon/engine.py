@@ -35,6 +35,16 @@ def status_text() -> str:
     return f"running ({_client.model}, {_client.device})"
 
 
+def scene_key(scene) -> tuple[int, str]:
+    """What finds a scene again later: its session id (a rename keeps it), and its name after a reload."""
+    return scene.session_uid, scene.name
+
+
+def find_scene(key: tuple[int, str]):
+    uid, name = key
+    return next((s for s in bpy.data.scenes if s.session_uid == uid), None) or bpy.data.scenes.get(name)
+
+
 class JobOperator:
     """Mixin for operators that run one engine job. Subclasses define `request(context)` ->
     (op, params) or None, and `finish(context, result)`; errors are reported and change nothing."""
@@ -45,8 +55,17 @@ class JobOperator:
     _timer = None
 
     def _job_scene(self, context):
-        """The scene the job was started in: its busy flag, progress and Cancel (the user may switch scenes meanwhile)."""
-        return bpy.data.scenes.get(getattr(self, "_job_scene_name", "")) or context.scene
+        """The scene the job was started in: its busy flag, progress and Cancel (the user may switch scenes, or
+        rename this one, meanwhile)."""
+        key = getattr(self, "_job_scene_key", None)
+        return (find_scene(key) if key else None) or context.scene
+
+    def job_scene(self, context):
+        """The scene a finished job's result goes to; an error if it is gone."""
+        scene = find_scene(self._job_scene_key)
+        if scene is None:
+            raise EngineError(f"scene {self._job_scene_key[1]} was deleted while the job ran; nothing was added")
+        return scene
 
     def _settings(self, context):
         return self._job_scene(context).nfe
@@ -60,7 +79,7 @@ class JobOperator:
         if req is None:
             return {"CANCELLED"}
         op, params = req
-        self._job_scene_name = context.scene.name
+        self._job_scene_key = scene_key(context.scene)
         settings = self._settings(context)
         if settings.busy and not bpy.app.background:
             self.report({"ERROR"}, "another face operation is running; wait or press Cancel")

@@ -61,20 +61,15 @@ def _image_name(item, kind: str = "") -> str:
     return f"{storage.IMAGE_PREFIX}{kind + ' ' if kind else ''}{_lineage(item)}"
 
 
-def _job_face(context, index: int):
-    """(scene name, face file) of the face a job works on: where its result goes when the job ends, found
-    again then (meanwhile the list may have changed: a face removed, an undo, another scene active)."""
-    return context.scene.name, _face(context, index).path
-
-
-def _face_of(job_face):
-    """(scene, face item) of `_job_face`'s answer, or an error saying the face is gone."""
-    scene_name, path = job_face
-    scene = bpy.data.scenes.get(scene_name)
-    item = next((f for f in scene.nfe_faces if f.path == path), None) if scene is not None else None
+def _face_of(op, context):
+    """(scene, face item) a finished job's result goes to: the face of the file `op._face_file` in the scene the
+    job started in, found again now (meanwhile the list may have changed: a face removed, an undo, another
+    scene active), or an error saying it is gone."""
+    scene = op.job_scene(context)
+    item = next((f for f in scene.nfe_faces if f.path == op._face_file), None)
     if item is None:
-        raise EngineError(f"the face of {os.path.basename(path)} left the faces list of scene {scene_name} while the job ran "
-                          "(removed, or undone); the scene is as it was")
+        raise EngineError(f"the face of {os.path.basename(op._face_file)} left the faces list of scene {scene.name} while "
+                          "the job ran (removed, or undone); the scene is as it was")
     return scene, item
 
 
@@ -128,11 +123,8 @@ def _render_request(context, index: int, size: int, kind: str, output: str):
     return item, ("render", params)
 
 
-def _new_face(scene_name: str, name: str, result: dict, history_op: dict | None = None):
-    """A new face in the faces list of the scene its job was started in (the active one may be another by now)."""
-    scene = bpy.data.scenes.get(scene_name)
-    if scene is None:
-        raise EngineError(f"scene {scene_name} is gone; its new face stays in {result['face']}")
+def _new_face(scene, name: str, result: dict, history_op: dict | None = None):
+    """A new face in the faces list of `scene`, the one its job was started in (the active one may be another by now)."""
     item = scene.nfe_faces.add()
     item.name = name
     item.path = result["face"]
@@ -164,12 +156,12 @@ class NFE_OT_generate(engine.JobOperator, bpy.types.Operator):
         s = context.scene.nfe
         seed = s.seed if self.seed < 0 else self.seed
         trunc = s.truncation if self.truncation < 0 else self.truncation
-        self._name, self._scene = _unique(context, f"Face {seed}"), context.scene.name
+        self._name = _unique(context, f"Face {seed}")
         out = storage.face_path(self._name)
         return "generate", {"seed": seed, "truncation": trunc, "out": out, "thumbnail": out[:-4] + "_thumb.png", "thumbnail_size": 128}
 
     def finish(self, context, result):
-        _new_face(self._scene, self._name, result, {"op": "generate", "seed": result.get("seed")})
+        _new_face(self.job_scene(context), self._name, result, {"op": "generate", "seed": result.get("seed")})
 
 
 class NFE_OT_preview(engine.JobOperator, bpy.types.Operator):
@@ -182,11 +174,11 @@ class NFE_OT_preview(engine.JobOperator, bpy.types.Operator):
 
     def request(self, context):
         _, request = _render_request(context, self.face_index, self.size, "preview", "rgb")
-        self._target = _job_face(context, self.face_index)
+        self._face_file = _face(context, self.face_index).path
         return request
 
     def finish(self, context, result):
-        scene, item = _face_of(self._target)
+        scene, item = _face_of(self, context)
         _show_preview(scene, item, result["outputs"]["rgb"])
 
 
@@ -200,12 +192,12 @@ class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
 
     def request(self, context):
         _, request = _render_request(context, self.face_index, self.size, "mask", "labels")
-        self._target = _job_face(context, self.face_index)
+        self._face_file = _face(context, self.face_index).path
         self._camera = request[1]["camera"]
         return request
 
     def finish(self, context, result):
-        _, item = _face_of(self._target)
+        _, item = _face_of(self, context)
         old = item.mask_image
         image = scene_build.load_image(result["outputs"]["labels"], _image_name(item, "Mask"))
         image.colorspace_settings.name = "Non-Color"  # palette values are painted and read back as they are
@@ -238,7 +230,7 @@ class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
         item = _face(context, self.face_index)
         if item.mask_image is None or not item.mask_camera:
             raise EngineError("paint a mask first (Paint Mask renders it from the active camera)")
-        self._target = _job_face(context, self.face_index)
+        self._face_file = item.path
         mask_path = os.path.join(_job_dir("edit", item), "painted.png")
         try:
             scene_build.save_pixels(item.mask_image, mask_path)
@@ -249,7 +241,7 @@ class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
         return "edit", {"face": item.path, "mask": mask_path, "camera": json.loads(item.mask_camera), "steps": steps, "out": self._out}
 
     def finish(self, context, result):
-        scene, item = _face_of(self._target)
+        scene, item = _face_of(self, context)
         item.path = result["face"]
         history = json.loads(item.history or "[]")
         item.history = json.dumps([*history, result["edit"]])
@@ -272,12 +264,12 @@ class NFE_OT_style_transfer(engine.JobOperator, bpy.types.Operator):
         item = _face(context, self.face_index)
         donor = _face(context, context.scene.nfe.donor_index if self.donor_index < 0 else self.donor_index)
         mix = context.scene.nfe.mix if self.mix < 0 else self.mix
-        self._name, self._scene = _unique(context, f"{item.name} x {donor.name}"), context.scene.name
+        self._name = _unique(context, f"{item.name} x {donor.name}")
         self._op = {"op": "style", "geometry": item.name, "appearance": donor.name, "mix": mix}
         return "style", {"face": item.path, "appearance": donor.path, "mix": mix, "out": storage.face_path(self._name)}
 
     def finish(self, context, result):
-        _new_face(self._scene, self._name, result, self._op)
+        _new_face(self.job_scene(context), self._name, result, self._op)
 
 
 class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
@@ -296,7 +288,7 @@ class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
         photo = bpy.path.abspath(self.filepath)
         if not os.path.isfile(photo):
             raise EngineError(f"choose a photo file (got {photo or 'nothing'})")
-        self._name, self._scene = _unique(context, os.path.splitext(os.path.basename(photo))[0]), context.scene.name
+        self._name = _unique(context, os.path.splitext(os.path.basename(photo))[0])
         out = storage.face_path(self._name)
         params = {"photo": photo, "out": out, "aligned": out[:-4] + "_thumb.png"}
         if self.steps:
@@ -304,7 +296,7 @@ class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
         return "invert", params
 
     def finish(self, context, result):
-        item = _new_face(self._scene, self._name, {**result, "thumbnail": result.get("aligned")}, {"op": "invert"})
+        item = _new_face(self.job_scene(context), self._name, {**result, "thumbnail": result.get("aligned")}, {"op": "invert"})
         item.seed = -1
 
 
@@ -319,14 +311,14 @@ class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
 
     def request(self, context):
         item = _face(context, self.face_index)
-        self._target = _job_face(context, self.face_index)
+        self._face_file = item.path
         s = context.scene.nfe
         self._glb = os.path.join(_job_dir("mesh", item), "head.glb")
         return "mesh", {"face": item.path, "out": self._glb, "resolution": self.resolution or s.mesh_resolution,
                         "texture_size": self.texture_size or s.texture_size}
 
     def finish(self, context, result):
-        _, item = _face_of(self._target)
+        _, item = _face_of(self, context)
         labels = next(p for p in result["outputs"] if p.endswith("_vertex_labels.npz"))
         item.mesh_object = scene_build.import_head(self._glb, labels, item.name, replace=item.mesh_object)
 
@@ -350,8 +342,9 @@ class NFE_OT_orbit_camera(bpy.types.Operator):
         faces = scene.nfe_faces
         i = scene.nfe_active if self.face_index < 0 else self.face_index
         head = faces[i].mesh_object if 0 <= i < len(faces) else None  # the camera follows an imported head where it stands
-        # the orbit camera made before ("NFE Camera", or NFE Camera.001 where an object that is no camera had the name)
-        obj = next((o for o in bpy.data.objects if o.type == "CAMERA" and o.library is None
+        # the orbit camera made before in this scene ("NFE Camera", or NFE Camera.001 where another object had the name);
+        # another scene's stays where it frames that scene's head
+        obj = next((o for o in scene.objects if o.type == "CAMERA" and o.library is None
                     and (o.name == ORBIT_CAMERA or o.name.startswith(ORBIT_CAMERA + "."))), None)
         if obj is None:
             obj = bpy.data.objects.new(ORBIT_CAMERA, bpy.data.cameras.new(ORBIT_CAMERA))

@@ -12,10 +12,13 @@ from .labels import LABEL_NAMES, PALETTE
 
 
 def load_image(path: str, name: str) -> bpy.types.Image:
-    """A new image datablock of the file at `path`, named `name` (Blender adds .001 while another has it).
-    Never an image found by name: another scene's face, or a copy of this scene, may hold that one."""
+    """A new image datablock of the file at `path`, named `name` (Blender adds .001 while another has it),
+    packed at once: the next render of that face writes the same file, and an image still shown elsewhere
+    (another camera's background, a copied scene) keeps its own pixels. Never an image found by name:
+    another scene's face, or a copy of this scene, may hold that one."""
     image = bpy.data.images.load(path, check_existing=False)
     image.name = name
+    image.pack()
     return image
 
 

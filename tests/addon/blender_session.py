@@ -183,6 +183,25 @@ eng.client().proc.wait()
 bpy.ops.nfe.generate(seed=9)
 report["after_kill"] = len(scene.nfe_faces)
 
+# a Save Copy of the unsaved file: the copy gets its faces, this session's stay in the user folder
+unsaved_paths = [f.path for f in scene.nfe_faces]
+bpy.ops.wm.save_as_mainfile(filepath=os.path.join(work, "early_copy.blend"), copy=True)
+report["unsaved_copy"] = [[f.path for f in scene.nfe_faces] == unsaved_paths, len(os.listdir(os.path.join(work, "early_copy_faces"))) > 0]
+# a scene renamed while a job runs is found again by its session id
+eng_mod = import_module(pkg + ".engine")
+key = eng_mod.scene_key(scene)
+scene.name = "Renamed scene"
+report["renamed_scene_found"] = eng_mod.find_scene(key) == scene
+scene.name = key[1]
+# a second camera's preview: the first camera's background keeps its own render through a save
+cam2 = bpy.data.objects.new("Cam2", bpy.data.cameras.new("Cam2"))
+scene.collection.objects.link(cam2)
+cam2.matrix_world, cam2.data.lens = cam.matrix_world.copy(), cam_data.lens
+scene.camera = cam2
+bpy.ops.nfe.preview(face_index=0, size=48)
+scene.camera = cam
+report["first_camera_preview"] = list(cam_data.background_images[0].image.size)
+
 blend = os.path.join(work, "faces.blend")
 os.makedirs(os.path.join(work, "faces_faces"))
 taken = os.path.join(work, "faces_faces", "Face_9.nfe")  # a file of another project once saved under this name
@@ -200,6 +219,7 @@ scene = bpy.context.scene
 with open(taken, "rb") as f:
     report["taken_file_kept"] = f.read() == b"another project's face"
 report["face_9_path"] = os.path.basename(scene.nfe_faces[-1].path)
+report["first_camera_preview_after_reopen"] = list(bpy.data.objects["Cam"].data.background_images[0].image.size)
 before_edit = scene.nfe_faces[0].path
 bpy.ops.nfe.apply_edit(face_index=0, steps=1)  # straight after reopening: the packed strokes are what it edits to
 report["edit_after_reopen"] = scene.nfe_faces[0].path != before_edit

@@ -68,7 +68,10 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     # the painted mask travels inside the .blend: the pixels the edit saved and a stroke painted after it
     assert r["mask_after_reopen"] == [True, r["first_pixel"], [round(v, 2) for v in (51 / 255, 204 / 255, 51 / 255)]]
     assert r["edit_after_reopen"]  # straight after reopening, Apply Edit edits to the packed strokes
-    assert r["save_copy"] == [True, True]
+    assert r["save_copy"] == [True, True] and r["unsaved_copy"] == [True, True]
+    assert r["renamed_scene_found"]
+    # each camera's background keeps the render it showed (a later render of that face writes the same file)
+    assert r["first_camera_preview"] == r["first_camera_preview_after_reopen"] == [64, 64]
     assert r["preview_of_old_face"] and re.search(r"Warning: \S+ was made with model tiny:0123abcd", r["stdout"])  # a warning report
 
 
