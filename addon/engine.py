@@ -81,8 +81,10 @@ class JobOperator:
         op, params = req
         self._job_scene_key = scene_key(context.scene)
         settings = self._settings(context)
-        if settings.busy and not bpy.app.background:
-            self.report({"ERROR"}, "another face operation is running; wait or press Cancel")
+        running = next((s.name for s in bpy.data.scenes if s.library is None and s.nfe.busy), None)
+        if running is not None and not bpy.app.background:  # the engine runs one job at a time, for every scene
+            where = "" if running == context.scene.name else f" in scene {running}"
+            self.report({"ERROR"}, f"another face operation is running{where}; wait or press Cancel")
             return {"CANCELLED"}
         try:
             c = client()
