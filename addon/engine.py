@@ -35,6 +35,11 @@ def status_text() -> str:
     return f"running ({_client.model}, {_client.device})"
 
 
+def running_scene() -> str | None:
+    """The name of a scene whose job is running: the engine runs one job at a time, for every scene."""
+    return next((s.name for s in bpy.data.scenes if s.library is None and s.nfe.busy), None)
+
+
 def scene_key(scene) -> tuple[int, str]:
     """What finds a scene again later: its session id (a rename keeps it), and its name after a reload."""
     return scene.session_uid, scene.name
@@ -81,8 +86,8 @@ class JobOperator:
         op, params = req
         self._job_scene_key = scene_key(context.scene)
         settings = self._settings(context)
-        running = next((s.name for s in bpy.data.scenes if s.library is None and s.nfe.busy), None)
-        if running is not None and not bpy.app.background:  # the engine runs one job at a time, for every scene
+        running = running_scene()
+        if running is not None and not bpy.app.background:
             where = "" if running == context.scene.name else f" in scene {running}"
             self.report({"ERROR"}, f"another face operation is running{where}; wait or press Cancel")
             return {"CANCELLED"}

@@ -75,25 +75,18 @@ def _face_of(op, context):
 
 def _show_preview(scene, item, path: str) -> None:
     """The render at `path` as the face's preview image and the active camera's background."""
-    old = item.preview_image
-    image = scene_build.load_image(path, _image_name(item, "Preview"))
-    item.preview_image = image
-    if scene.camera is not None:
-        scene_build.set_camera_background(scene.camera, image)
-    scene_build.replace_image(old, image, _image_name(item, "Preview"))
+    show = (lambda image: scene_build.set_camera_background(scene.camera, image)) if scene.camera is not None else None
+    scene_build.swap_image(item, "preview_image", path, _image_name(item, "Preview"), show)
 
 
 def _show_thumbnail(item, path: str) -> None:
-    old = item.thumbnail
-    item.thumbnail = scene_build.load_image(path, _image_name(item))
-    item.thumbnail.preview_ensure()
-    scene_build.replace_image(old, item.thumbnail, _image_name(item))
+    scene_build.swap_image(item, "thumbnail", path, _image_name(item), lambda image: image.preview_ensure())
 
 
 def _refresh_images(op, scene, item) -> None:
     """After an edit: the face's thumbnail, and its preview where it has one, show the edited face. Short renders
     run in place (the mesh's re-import is the job that may follow); one that cannot run is a warning, the edit stands."""
-    if any(s.nfe.busy for s in bpy.data.scenes):  # the engine runs one job at a time: these would wait for that one
+    if engine.running_scene() is not None:  # the engine runs one job at a time: these would wait for that one
         op.report({"WARNING"}, "the edit is done; its thumbnail and preview show the face before it until the running job ends "
                                "(Preview renders it again)")
         return
@@ -173,13 +166,24 @@ class NFE_OT_preview(engine.JobOperator, bpy.types.Operator):
     size: IntProperty(name="Size", default=0, description="0: the panel's preview size")
 
     def request(self, context):
-        _, request = _render_request(context, self.face_index, self.size, "preview", "rgb")
-        self._face_file = _face(context, self.face_index).path
+        item, request = _render_request(context, self.face_index, self.size, "preview", "rgb")
+        self._face_file = item.path
         return request
 
     def finish(self, context, result):
         scene, item = _face_of(self, context)
         _show_preview(scene, item, result["outputs"]["rgb"])
+
+
+def _show_mask(image) -> None:
+    """A new mask, in the first Image Editor in paint mode (before the old mask goes: it was shown there)."""
+    image.colorspace_settings.name = "Non-Color"  # palette values are painted and read back as they are
+    if not bpy.app.background:
+        for area in bpy.context.screen.areas:
+            if area.type == "IMAGE_EDITOR":
+                area.spaces.active.image = image
+                area.spaces.active.ui_mode = "PAINT"
+                break
 
 
 class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
@@ -191,17 +195,14 @@ class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
     size: IntProperty(name="Size", default=0)
 
     def request(self, context):
-        _, request = _render_request(context, self.face_index, self.size, "mask", "labels")
-        self._face_file = _face(context, self.face_index).path
+        item, request = _render_request(context, self.face_index, self.size, "mask", "labels")
+        self._face_file = item.path
         self._camera = request[1]["camera"]
         return request
 
     def finish(self, context, result):
         _, item = _face_of(self, context)
-        old = item.mask_image
-        image = scene_build.load_image(result["outputs"]["labels"], _image_name(item, "Mask"))
-        image.colorspace_settings.name = "Non-Color"  # palette values are painted and read back as they are
-        item.mask_image = image
+        scene_build.swap_image(item, "mask_image", result["outputs"]["labels"], _image_name(item, "Mask"), _show_mask)
         item.mask_camera = json.dumps(self._camera)
         palette = scene_build.label_palette()
         paint = context.tool_settings.image_paint
@@ -209,13 +210,6 @@ class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
         brush = paint.brush
         if brush is not None:
             brush.curve_preset = "CONSTANT"  # hard edges: every pixel a palette colour
-        if not bpy.app.background:
-            for area in context.screen.areas:
-                if area.type == "IMAGE_EDITOR":
-                    area.spaces.active.image = image
-                    area.spaces.active.ui_mode = "PAINT"
-                    break
-        scene_build.replace_image(old, image, _image_name(item, "Mask"))
 
 
 class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
@@ -369,7 +363,7 @@ class NFE_OT_remove_face(bpy.types.Operator):
 
     def execute(self, context):
         scene = context.scene
-        if scene.nfe.busy:  # a running job finishes on its face's place in the list
+        if scene.nfe.busy:  # the running job's result would be dropped (it finds its face by file when it ends)
             self.report({"ERROR"}, "a face operation is running; wait or press Cancel, then remove the face")
             return {"CANCELLED"}
         try:

@@ -11,24 +11,24 @@ from .cameras import METRES_PER_UNIT, engine_to_blender_points
 from .labels import LABEL_NAMES, PALETTE
 
 
-def load_image(path: str, name: str) -> bpy.types.Image:
-    """A new image datablock of the file at `path`, named `name` (Blender adds .001 while another has it),
-    packed at once: the next render of that face writes the same file, and an image still shown elsewhere
-    (another camera's background, a copied scene) keeps its own pixels. Never an image found by name:
-    another scene's face, or a copy of this scene, may hold that one."""
+def swap_image(owner, attr: str, path: str, name: str, show=None) -> bpy.types.Image:
+    """`owner.attr` becomes a new image datablock of the file at `path`, named `name`, packed at once: the next
+    render of that face writes the same file, and an image still shown elsewhere (another camera's
+    background, a copied scene) keeps its own pixels. Never an image found by name: another scene's face,
+    or a copy of this scene, may hold that one. `show(image)` puts it where the old one was shown; then the
+    old one goes if nothing uses it any more, and the new one takes the name it may have waited for
+    (Blender adds .001 while another has it)."""
+    old = getattr(owner, attr)
     image = bpy.data.images.load(path, check_existing=False)
     image.name = name
     image.pack()
+    setattr(owner, attr, image)
+    if show is not None:
+        show(image)
+    if old is not None and old != image and not old.users:
+        bpy.data.images.remove(old)
+        image.name = name
     return image
-
-
-def replace_image(old: bpy.types.Image | None, new: bpy.types.Image, name: str) -> None:
-    """Once `new` has taken `old`'s place: `old` goes if nothing uses it any more (a copied scene's face may
-    still show it), and `new` takes the name `name` it may have waited for."""
-    if old is None or old == new or old.users:
-        return
-    bpy.data.images.remove(old)
-    new.name = name
 
 
 def save_pixels(image: bpy.types.Image, path: str) -> None:
