@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .conventions import FFHQ_FOCAL, FRONTAL_PIVOT, FRONTAL_RADIUS  # the engine's orbit cameras (copied at build time)
+
 METRES_PER_UNIT = 0.45  # the default model's heads are ~0.5 units tall -> ~23 cm
-# the engine's orbit cameras (nfe_engine/camera.py: FFHQ_FOCAL, FRONTAL_RADIUS, FRONTAL_PIVOT; a test holds them equal)
-FOCAL, ORBIT_RADIUS, ORBIT_PIVOT = 4.2647, 2.7, (0.0, 0.0, 0.2)
 
 # engine -> Blender axes (glTF's map), and back
 ENGINE_TO_BLENDER = np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
@@ -20,9 +20,20 @@ BLENDER_TO_ENGINE = ENGINE_TO_BLENDER.T
 BLENDER_CAM_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-def engine_camera(matrix_world, lens: float, sensor_width: float, sensor_height: float, sensor_fit: str,
-                  resolution_x: int, resolution_y: int, pixel_aspect_x: float = 1.0, pixel_aspect_y: float = 1.0,
-                  shift_x: float = 0.0, shift_y: float = 0.0, object_matrix=None) -> dict:
+def engine_camera(
+    matrix_world,
+    lens: float,
+    sensor_width: float,
+    sensor_height: float,
+    sensor_fit: str,
+    resolution_x: int,
+    resolution_y: int,
+    pixel_aspect_x: float = 1.0,
+    pixel_aspect_y: float = 1.0,
+    shift_x: float = 0.0,
+    shift_y: float = 0.0,
+    object_matrix=None,
+) -> dict:
     """A Blender camera (its data and world matrix) -> {"cam2world": 16, "intrinsics": 9} in the engine's
     world. `object_matrix` is the face object's world matrix (the head's frame; identity by default),
     so the engine sees the camera relative to the head wherever the head is placed.
@@ -59,19 +70,26 @@ def engine_to_blender_points(points) -> np.ndarray:
     return np.stack([p[:, 0], -p[:, 2], p[:, 1]], axis=1) * METRES_PER_UNIT
 
 
-def orbit_camera(yaw: float, pitch: float, sensor_width: float, resolution_x: int, resolution_y: int,
-                 pixel_aspect_x: float = 1.0, pixel_aspect_y: float = 1.0) -> tuple[list[list[float]], float]:
+def orbit_camera(
+    yaw: float,
+    pitch: float,
+    sensor_width: float,
+    resolution_x: int,
+    resolution_y: int,
+    pixel_aspect_x: float = 1.0,
+    pixel_aspect_y: float = 1.0,
+) -> tuple[list[list[float]], float]:
     """The Blender camera (world matrix in the head's frame, lens in mm for sensor fit AUTO) that the engine
     sees as its orbit camera at `yaw`, `pitch` degrees: the view faces are generated and trained at,
     framed in the centred square of any frame. The inverse of `engine_camera`."""
     y, p = np.radians(yaw), np.radians(pitch)
-    origin = ORBIT_RADIUS * np.array([np.cos(p) * np.sin(y), np.sin(p), np.cos(p) * np.cos(y)])
-    forward = np.asarray(ORBIT_PIVOT) - origin
+    origin = FRONTAL_RADIUS * np.array([np.cos(p) * np.sin(y), np.sin(p), np.cos(p) * np.cos(y)])
+    forward = np.asarray(FRONTAL_PIVOT) - origin
     forward /= np.linalg.norm(forward)
     right = -np.cross([0.0, 1.0, 0.0], forward)
     right /= np.linalg.norm(right)
     cam = np.eye(4)  # OpenCV cam2world in the engine's world, as EG3D's look-at builds it
     cam[:3, 0], cam[:3, 1], cam[:3, 2], cam[:3, 3] = right, np.cross(forward, right), forward, origin * METRES_PER_UNIT
     w, h = resolution_x * pixel_aspect_x, resolution_y * pixel_aspect_y
-    lens = FOCAL * sensor_width * min(w, h) / max(w, h)
+    lens = FFHQ_FOCAL * sensor_width * min(w, h) / max(w, h)
     return (ENGINE_TO_BLENDER @ cam @ BLENDER_CAM_TO_OPENCV).tolist(), float(lens)

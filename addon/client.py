@@ -48,15 +48,24 @@ class EngineClient:
         if self.alive:
             return
         if not self.python or not os.path.exists(self.python):
-            raise EngineError(f"the engine's Python ({self.python or 'not set'}) does not exist; set it in the add-on's "
-                              "preferences or press Install engine")
+            raise EngineError(
+                f"the engine's Python ({self.python or 'not set'}) does not exist; set it in the add-on's "
+                "preferences or press Install engine"
+            )
         cmd = [self.python, "-m", "nfe_engine", "worker", "--model", self.model, "--device", self.device]
         env = {**os.environ, **(self.env or {})}
         env.pop("PYTHONPATH", None)  # Blender's own modules must not shadow the engine's environment
         env.pop("PYTHONHOME", None)
         try:
-            self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                         bufsize=1, env=env)
+            self.proc = subprocess.Popen(
+                cmd,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                bufsize=1,
+                env=env,
+            )
         except OSError as exc:
             raise EngineError(f"could not start the engine ({' '.join(cmd)}): {exc}") from exc
         threading.Thread(target=self._read, args=(self.proc,), daemon=True).start()
@@ -75,8 +84,15 @@ class EngineClient:
         for job, q in list(self.events.items()):
             if self.sent_to.get(job) is not proc:
                 continue
-            q.put({"id": job, "event": "error", "message": "the engine stopped unexpectedly"
-                   + (f": {self.stderr_tail[-1]}" if self.stderr_tail else "") + " (it restarts at the next operation)"})
+            q.put(
+                {
+                    "id": job,
+                    "event": "error",
+                    "message": "the engine stopped unexpectedly"
+                    + (f": {self.stderr_tail[-1]}" if self.stderr_tail else "")
+                    + " (it restarts at the next operation)",
+                }
+            )
 
     def _read_stderr(self, proc: subprocess.Popen) -> None:
         for line in proc.stderr:

@@ -8,10 +8,9 @@ import os
 
 import bpy
 from bpy.props import FloatProperty, IntProperty, StringProperty
-
-from . import engine, properties, scene_build, storage
 from mathutils import Matrix
 
+from . import engine, properties, scene_build, storage
 from .cameras import engine_camera, orbit_camera
 from .client import EngineError
 from .preferences import install_commands, install_log_tail, prefs, run_install_step, venv_python
@@ -31,12 +30,25 @@ def _camera(scene, item):
         raise EngineError("the scene has no active camera: add one and make it active (Ctrl+Numpad 0, or Orbit Camera)")
     r, d = scene.render, cam.data
     if d.type != "PERSP":
-        raise EngineError(f"the active camera {cam.name} is {d.type.lower()}; the engine renders perspective cameras "
-                          "(Camera properties > Lens > Type: Perspective)")
+        raise EngineError(
+            f"the active camera {cam.name} is {d.type.lower()}; the engine renders perspective cameras "
+            "(Camera properties > Lens > Type: Perspective)"
+        )
     head = item.mesh_object.matrix_world if item.mesh_object else None
-    return engine_camera([list(row) for row in cam.matrix_world], d.lens, d.sensor_width, d.sensor_height, d.sensor_fit,
-                         r.resolution_x, r.resolution_y, r.pixel_aspect_x, r.pixel_aspect_y, d.shift_x, d.shift_y,
-                         [list(row) for row in head] if head is not None else None)
+    return engine_camera(
+        [list(row) for row in cam.matrix_world],
+        d.lens,
+        d.sensor_width,
+        d.sensor_height,
+        d.sensor_fit,
+        r.resolution_x,
+        r.resolution_y,
+        r.pixel_aspect_x,
+        r.pixel_aspect_y,
+        d.shift_x,
+        d.shift_y,
+        [list(row) for row in head] if head is not None else None,
+    )
 
 
 def _job_dir(kind: str, item) -> str:
@@ -68,8 +80,10 @@ def _face_of(op, context):
     scene = op.job_scene(context)
     item = next((f for f in scene.nfe_faces if f.path == op._face_file), None)
     if item is None:
-        raise EngineError(f"the face of {os.path.basename(op._face_file)} left the faces list of scene {scene.name} while "
-                          "the job ran (removed, or undone); the scene is as it was")
+        raise EngineError(
+            f"the face of {os.path.basename(op._face_file)} left the faces list of scene {scene.name} while "
+            "the job ran (removed, or undone); the scene is as it was"
+        )
     return scene, item
 
 
@@ -85,10 +99,14 @@ def _show_thumbnail(item, path: str) -> None:
 
 def _refresh_images(op, scene, item) -> None:
     """After an edit: the face's thumbnail, and its preview where it has one, show the edited face. Short renders
-    run in place (the mesh's re-import is the job that may follow); one that cannot run is a warning, the edit stands."""
+    run in place (the mesh's re-import is the job that may follow); one that cannot run is a warning, the edit
+    stands."""
     if engine.running_scene() is not None:  # the engine runs one job at a time: these would wait for that one
-        op.report({"WARNING"}, "the edit is done; its thumbnail and preview show the face before it until the running job ends "
-                               "(Preview renders it again)")
+        op.report(
+            {"WARNING"},
+            "the edit is done; its thumbnail and preview show the face before it until the running job ends "
+            "(Preview renders it again)",
+        )
         return
     renders = [("thumbnail", {"yaw": 0.0, "pitch": 0.0}, 128)]
     try:
@@ -98,7 +116,9 @@ def _refresh_images(op, scene, item) -> None:
         op.report({"WARNING"}, f"the edit is done; its preview shows the face before it ({exc})")
     for kind, camera, size in renders:
         try:
-            out = engine.client().call("render", face=item.path, camera=camera, size=size, outputs=["rgb"], out_dir=_job_dir(kind, item))
+            out = engine.client().call(
+                "render", face=item.path, camera=camera, size=size, outputs=["rgb"], out_dir=_job_dir(kind, item)
+            )
         except EngineError as exc:
             op.report({"WARNING"}, f"the edit is done; its {kind} shows the face before it ({exc})")
             continue
@@ -111,20 +131,27 @@ def _refresh_images(op, scene, item) -> None:
 def _render_request(context, index: int, size: int, kind: str, output: str):
     """(face item, ("render", params)) for one output of the active face from the active camera."""
     item = _face(context, index)
-    params = {"face": item.path, "camera": _camera(context.scene, item), "size": size or context.scene.nfe.preview_size,
-              "outputs": [output], "out_dir": _job_dir(kind, item)}
+    params = {
+        "face": item.path,
+        "camera": _camera(context.scene, item),
+        "size": size or context.scene.nfe.preview_size,
+        "outputs": [output],
+        "out_dir": _job_dir(kind, item),
+    }
     return item, ("render", params)
 
 
 def _new_face(scene, name: str, result: dict, history_op: dict | None = None):
-    """A new face in the faces list of `scene`, the one its job was started in (the active one may be another by now)."""
+    """A new face in the faces list of `scene`, the one its job was started in (the active one may be another by
+    now)."""
     item = scene.nfe_faces.add()
     item.name = name
-    item.path = result["face"]
+    item.path = result["outputs"]["face"]
     item.seed = int(result.get("seed") if result.get("seed") is not None else -1)
     item.history = json.dumps([history_op] if history_op else [])
-    if result.get("thumbnail"):
-        _show_thumbnail(item, result["thumbnail"])
+    thumbnail = result["outputs"].get("thumbnail") or result["outputs"].get("aligned")  # an inverted photo's crop
+    if thumbnail:
+        _show_thumbnail(item, thumbnail)
     scene.nfe_active = len(scene.nfe_faces) - 1
     return item
 
@@ -143,7 +170,9 @@ class NFE_OT_generate(engine.JobOperator, bpy.types.Operator):
     bl_idname = "nfe.generate"
     bl_label = "Generate"
     seed: IntProperty(name="Seed", default=-1, description="-1: the panel's seed")
-    truncation: FloatProperty(name="Truncation", default=-1.0, min=-1.0, max=2.0, description="-1: the panel's truncation; 0 .. 2 (1: none)")
+    truncation: FloatProperty(
+        name="Truncation", default=-1.0, min=-1.0, max=2.0, description="-1: the panel's truncation; 0 .. 2 (1: none)"
+    )
 
     def request(self, context):
         s = context.scene.nfe
@@ -151,7 +180,13 @@ class NFE_OT_generate(engine.JobOperator, bpy.types.Operator):
         trunc = s.truncation if self.truncation < 0 else self.truncation
         self._name = _unique(context, f"Face {seed}")
         out = storage.face_path(self._name)
-        return "generate", {"seed": seed, "truncation": trunc, "out": out, "thumbnail": out[:-4] + "_thumb.png", "thumbnail_size": 128}
+        return "generate", {
+            "seed": seed,
+            "truncation": trunc,
+            "out": out,
+            "thumbnail": out[:-4] + "_thumb.png",
+            "thumbnail_size": 128,
+        }
 
     def finish(self, context, result):
         _new_face(self.job_scene(context), self._name, result, {"op": "generate", "seed": result.get("seed")})
@@ -229,14 +264,23 @@ class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
         try:
             scene_build.save_pixels(item.mask_image, mask_path)
         except RuntimeError as exc:  # e.g. its pixels are gone with the file it was loaded from
-            raise EngineError(f"cannot save the painted mask {item.mask_image.name} for the edit ({exc}); paint a mask again (Paint Mask)") from None
+            raise EngineError(
+                f"cannot save the painted mask {item.mask_image.name} for the edit ({exc}); "
+                "paint a mask again (Paint Mask)"
+            ) from None
         self._out = storage.edit_path(item.path, len(json.loads(item.history or "[]")) + 1)
         steps = self.steps or context.scene.nfe.edit_steps
-        return "edit", {"face": item.path, "mask": mask_path, "camera": json.loads(item.mask_camera), "steps": steps, "out": self._out}
+        return "edit", {
+            "face": item.path,
+            "mask": mask_path,
+            "camera": json.loads(item.mask_camera),
+            "steps": steps,
+            "out": self._out,
+        }
 
     def finish(self, context, result):
         scene, item = _face_of(self, context)
-        item.path = result["face"]
+        item.path = result["outputs"]["face"]
         history = json.loads(item.history or "[]")
         item.history = json.dumps([*history, result["edit"]])
         _refresh_images(self, scene, item)
@@ -252,7 +296,9 @@ class NFE_OT_style_transfer(engine.JobOperator, bpy.types.Operator):
     bl_label = "Style Transfer"
     face_index: IntProperty(default=-1)
     donor_index: IntProperty(default=-1, description="-1: the panel's donor")
-    mix: FloatProperty(default=-1.0, min=-1.0, max=1.0, description="-1: the panel's mix; 0 (own look) .. 1 (the donor's)")
+    mix: FloatProperty(
+        default=-1.0, min=-1.0, max=1.0, description="-1: the panel's mix; 0 (own look) .. 1 (the donor's)"
+    )
 
     def request(self, context):
         item = _face(context, self.face_index)
@@ -290,7 +336,7 @@ class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
         return "invert", params
 
     def finish(self, context, result):
-        item = _new_face(self.job_scene(context), self._name, {**result, "thumbnail": result.get("aligned")}, {"op": "invert"})
+        item = _new_face(self.job_scene(context), self._name, result, {"op": "invert"})
         item.seed = -1
 
 
@@ -308,12 +354,16 @@ class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
         self._face_file = item.path
         s = context.scene.nfe
         self._glb = os.path.join(_job_dir("mesh", item), "head.glb")
-        return "mesh", {"face": item.path, "out": self._glb, "resolution": self.resolution or s.mesh_resolution,
-                        "texture_size": self.texture_size or s.texture_size}
+        return "mesh", {
+            "face": item.path,
+            "out": self._glb,
+            "resolution": self.resolution or s.mesh_resolution,
+            "texture_size": self.texture_size or s.texture_size,
+        }
 
     def finish(self, context, result):
         _, item = _face_of(self, context)
-        labels = next(p for p in result["outputs"] if p.endswith("_vertex_labels.npz"))
+        labels = result["outputs"]["vertex_labels"]
         item.mesh_object = scene_build.import_head(self._glb, labels, item.name, replace=item.mesh_object)
 
 
@@ -327,27 +377,42 @@ class NFE_OT_orbit_camera(bpy.types.Operator):
     bl_idname = "nfe.orbit_camera"
     bl_label = "Orbit Camera"
     bl_options = {"REGISTER", "UNDO"}
-    yaw: FloatProperty(name="Yaw", default=0.0, min=-180.0, max=180.0, description="Degrees about the head's vertical axis")
-    pitch: FloatProperty(name="Pitch", default=0.0, min=-80.0, max=80.0, description="Degrees above (+) or below the face")
+    yaw: FloatProperty(
+        name="Yaw", default=0.0, min=-180.0, max=180.0, description="Degrees about the head's vertical axis"
+    )
+    pitch: FloatProperty(
+        name="Pitch", default=0.0, min=-80.0, max=80.0, description="Degrees above (+) or below the face"
+    )
     face_index: IntProperty(default=-1)
 
     def execute(self, context):
         scene = context.scene
         faces = scene.nfe_faces
         i = scene.nfe_active if self.face_index < 0 else self.face_index
-        head = faces[i].mesh_object if 0 <= i < len(faces) else None  # the camera follows an imported head where it stands
-        # the orbit camera made before in this scene ("NFE Camera", or NFE Camera.001 where another object had the name);
-        # another scene's stays where it frames that scene's head
-        obj = next((o for o in scene.objects if o.type == "CAMERA" and o.library is None
-                    and (o.name == ORBIT_CAMERA or o.name.startswith(ORBIT_CAMERA + "."))), None)
+        head = (
+            faces[i].mesh_object if 0 <= i < len(faces) else None
+        )  # the camera follows an imported head where it stands
+        # the orbit camera made before in this scene ("NFE Camera", or NFE Camera.001 where another object had the
+        # name); another scene's stays where it frames that scene's head
+        obj = next(
+            (
+                o
+                for o in scene.objects
+                if o.type == "CAMERA"
+                and o.library is None
+                and (o.name == ORBIT_CAMERA or o.name.startswith(ORBIT_CAMERA + "."))
+            ),
+            None,
+        )
         if obj is None:
             obj = bpy.data.objects.new(ORBIT_CAMERA, bpy.data.cameras.new(ORBIT_CAMERA))
         if scene not in obj.users_scene:
             scene.collection.objects.link(obj)
         r, cam = scene.render, obj.data
         cam.type, cam.sensor_fit, cam.shift_x, cam.shift_y = "PERSP", "AUTO", 0.0, 0.0
-        matrix, cam.lens = orbit_camera(self.yaw, self.pitch, cam.sensor_width, r.resolution_x, r.resolution_y,
-                                        r.pixel_aspect_x, r.pixel_aspect_y)
+        matrix, cam.lens = orbit_camera(
+            self.yaw, self.pitch, cam.sensor_width, r.resolution_x, r.resolution_y, r.pixel_aspect_x, r.pixel_aspect_y
+        )
         obj.matrix_world = (head.matrix_world if head is not None else Matrix.Identity(4)) @ Matrix(matrix)
         scene.camera = obj
         return {"FINISHED"}
@@ -402,7 +467,9 @@ class NFE_OT_restart_engine(bpy.types.Operator):
     bl_label = "Restart Engine"
 
     def execute(self, context):
-        for scene in bpy.data.scenes:  # a job the old process ran is gone with it (its operator ends on the old client's error)
+        for (
+            scene
+        ) in bpy.data.scenes:  # a job the old process ran is gone with it (its operator ends on the old client's error)
             properties.reset_job_state(scene)
         try:
             engine.shutdown()
@@ -478,6 +545,17 @@ class NFE_OT_install_engine(bpy.types.Operator):
         return status
 
 
-CLASSES = (NFE_OT_generate, NFE_OT_preview, NFE_OT_paint_mask, NFE_OT_apply_edit, NFE_OT_style_transfer, NFE_OT_invert_photo,
-           NFE_OT_import_mesh, NFE_OT_orbit_camera, NFE_OT_remove_face,
-           NFE_OT_cancel, NFE_OT_restart_engine, NFE_OT_install_engine)
+CLASSES = (
+    NFE_OT_generate,
+    NFE_OT_preview,
+    NFE_OT_paint_mask,
+    NFE_OT_apply_edit,
+    NFE_OT_style_transfer,
+    NFE_OT_invert_photo,
+    NFE_OT_import_mesh,
+    NFE_OT_orbit_camera,
+    NFE_OT_remove_face,
+    NFE_OT_cancel,
+    NFE_OT_restart_engine,
+    NFE_OT_install_engine,
+)

@@ -66,7 +66,11 @@ class NFE_PT_face(bpy.types.Panel):
         col = layout.column(align=True)
         col.label(text="Style")
         if len(context.scene.nfe_faces):
-            col.prop(s, "donor_index", text=f"Donor: {context.scene.nfe_faces[min(s.donor_index, len(context.scene.nfe_faces) - 1)].name}")
+            col.prop(
+                s,
+                "donor_index",
+                text=f"Donor: {context.scene.nfe_faces[min(s.donor_index, len(context.scene.nfe_faces) - 1)].name}",
+            )
         col.prop(s, "mix")
         col.operator("nfe.style_transfer", icon="SHADING_TEXTURE")
 

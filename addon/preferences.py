@@ -15,7 +15,11 @@ from .client import EngineError
 
 
 def venv_python(folder: str) -> str:
-    return os.path.join(folder, "Scripts", "python.exe") if sys.platform == "win32" else os.path.join(folder, "bin", "python")
+    return (
+        os.path.join(folder, "Scripts", "python.exe")
+        if sys.platform == "win32"
+        else os.path.join(folder, "bin", "python")
+    )
 
 
 def find_engine_python() -> str:
@@ -37,12 +41,20 @@ def find_engine_python() -> str:
 class NFE_Preferences(bpy.types.AddonPreferences):
     bl_idname = __package__
 
-    python: StringProperty(name="Engine Python", subtype="FILE_PATH",
-                           description="Python of the environment where nfe_engine is installed (empty: found automatically)")
-    model: StringProperty(name="Model", default="default", description="default, or a model file (.safetensors / EG3D .pkl)")
+    python: StringProperty(
+        name="Engine Python",
+        subtype="FILE_PATH",
+        description="Python of the environment where nfe_engine is installed (empty: found automatically)",
+    )
+    model: StringProperty(
+        name="Model", default="default", description="default, or a model file (.safetensors / EG3D .pkl)"
+    )
     device: EnumProperty(name="Device", items=[("cpu", "CPU", ""), ("cuda", "CUDA GPU", "")], default="cpu")
-    engine_source: StringProperty(name="Engine source", subtype="DIR_PATH",
-                                  description="Folder of the NeRFFaceEditing project (pyproject.toml) for Install engine")
+    engine_source: StringProperty(
+        name="Engine source",
+        subtype="DIR_PATH",
+        description="Folder of the NeRFFaceEditing project (pyproject.toml) for Install engine",
+    )
 
     def draw(self, context):
         col = self.layout.column()
@@ -68,13 +80,23 @@ def install_commands(source: str, venv: str) -> list[list[str]]:
     path = os.path.join(source, "pyproject.toml")
     try:
         with open(path, "rb") as f:
-            no_deps = tomllib.load(f).get("tool", {}).get("nfe", {}).get("no_deps", [])
+            project = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise EngineError(f"cannot read the engine source's {path}: {exc}") from None
+    no_deps = project.get("tool", {}).get("nfe", {}).get("no_deps", [])
+    torch_spec = [
+        d for d in project.get("project", {}).get("dependencies", []) if d.replace(" ", "").startswith("torch==")
+    ]
+    if not torch_spec:
+        raise EngineError(f"the engine source's {path} pins no torch version (expected a 'torch==...' dependency)")
     python = venv_python(venv)
     base = shutil.which("python3.11") or shutil.which("python3") or sys.executable
-    steps = [[base, "-m", "venv", venv], [python, "-m", "pip", "install", "--upgrade", "pip"],
-             [python, "-m", "pip", "install", "torch==2.13.0"], [python, "-m", "pip", "install", source]]
+    steps = [
+        [base, "-m", "venv", venv],
+        [python, "-m", "pip", "install", "--upgrade", "pip"],
+        [python, "-m", "pip", "install", torch_spec[0]],
+        [python, "-m", "pip", "install", source],
+    ]
     if no_deps:
         steps.append([python, "-m", "pip", "install", "--no-deps", *no_deps])
     return [*steps, [python, "-m", "nfe_engine", "weights", "fetch"]]

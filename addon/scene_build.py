@@ -56,7 +56,9 @@ def set_camera_background(camera_obj, image) -> None:
     bg = cam.background_images[0] if len(cam.background_images) else cam.background_images.new()
     bg.image = image
     bg.alpha = 1.0
-    bg.frame_method = "FIT"  # the engine renders the centred square of the frame (cameras.engine_camera), not all of it stretched
+    bg.frame_method = (
+        "FIT"  # the engine renders the centred square of the frame (cameras.engine_camera), not all of it stretched
+    )
 
 
 def label_palette() -> bpy.types.Palette:
@@ -69,7 +71,9 @@ def label_palette() -> bpy.types.Palette:
     return palette
 
 
-def import_head(glb_path: str, labels_path: str, name: str, replace: bpy.types.Object | None = None) -> bpy.types.Object:
+def import_head(
+    glb_path: str, labels_path: str, name: str, replace: bpy.types.Object | None = None
+) -> bpy.types.Object:
     """Import a GLB head (glTF's axis map: engine y-up -> Blender z-up), scale it to metres, smooth it,
     add vertex groups per label (matched by position to the engine's per-vertex labels) and put it in
     place of `replace` (same name and transform) if given."""
@@ -118,8 +122,10 @@ def _vertex_groups(obj, labels_path: str) -> None:
         _, index, _ = tree.find(v.co)
         label = int(labels[index])
         if label not in groups:
-            groups[label] = (obj.vertex_groups.get(LABEL_NAMES[label]) or obj.vertex_groups.new(name=LABEL_NAMES[label]), [])
+            groups[label] = (
+                obj.vertex_groups.get(LABEL_NAMES[label]) or obj.vertex_groups.new(name=LABEL_NAMES[label]),
+                [],
+            )
         groups[label][1].append(v.index)
     for group, members in groups.values():
         group.add(members, 1.0, "REPLACE")
-

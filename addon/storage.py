@@ -10,7 +10,8 @@ import shutil
 
 import bpy
 
-TUNING_SUFFIX = ".tuning.safetensors"  # nfe_engine/face.py: a face's tuning file is its own file name + this
+from .conventions import FACE_SUFFIX, TUNING_SUFFIX
+
 IMAGE_PREFIX = "NFE "  # the names of the image datablocks the add-on makes (pack_images keeps them in the .blend)
 
 
@@ -56,9 +57,9 @@ def edit_path(face: str, n: int) -> str:
 
 def _unused(base: str) -> str:
     """base + ".nfe", or base_2.nfe, base_3.nfe, ...: the first path no file (nor its thumbnail or tuning) has."""
-    path, n = base + ".nfe", 2
-    while any(os.path.exists(p) for p in (path, path[:-4] + "_thumb.png", path + TUNING_SUFFIX)):
-        path, n = f"{base}_{n}.nfe", n + 1
+    path, n = base + FACE_SUFFIX, 2
+    while any(os.path.exists(p) for p in (path, path[: -len(FACE_SUFFIX)] + "_thumb.png", path + TUNING_SUFFIX)):
+        path, n = f"{base}_{n}{FACE_SUFFIX}", n + 1
     return path
 
 
@@ -93,7 +94,8 @@ def adopt_unsaved_faces(scene, blend_path: str, moved: dict[str, str]) -> list[t
                 moved[source] = same
             else:
                 dest = _unused(os.path.join(target, os.path.splitext(os.path.basename(source))[0]))
-                # an inverted photo's generator tuning travels with it (the face file names it <face file>.tuning.safetensors)
+                # an inverted photo's generator tuning travels with it (the face file names it
+                # <face file>.tuning.safetensors)
                 if os.path.exists(source + TUNING_SUFFIX):
                     shutil.copy2(source + TUNING_SUFFIX, dest + TUNING_SUFFIX)
                 shutil.copy2(source, dest)
@@ -107,8 +109,13 @@ def pack_images() -> None:
     """Before a save: the add-on's images (thumbnails, previews, painted masks) travel inside the .blend. A
     painted mask's strokes live only in memory until then, and the jobs' files stay in the old folder."""
     for image in bpy.data.images:
-        if (image.name.startswith(IMAGE_PREFIX) and image.users and image.library is None and image.source == "FILE"
-                and (image.packed_file is None or image.is_dirty)):
+        if (
+            image.name.startswith(IMAGE_PREFIX)
+            and image.users
+            and image.library is None
+            and image.source == "FILE"
+            and (image.packed_file is None or image.is_dirty)
+        ):
             try:
                 image.pack()
             except RuntimeError:  # its file is gone and it holds no pixels: nothing to keep

@@ -18,11 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .conventions import FFHQ_FOCAL, FRONTAL_PIVOT, FRONTAL_RADIUS
 from .errors import NFEError
 
-FFHQ_FOCAL = 4.2647
-FRONTAL_RADIUS = 2.7
-FRONTAL_PIVOT = (0.0, 0.0, 0.2)
+__all__ = ["Camera", "FFHQ_FOCAL", "FRONTAL_PIVOT", "FRONTAL_RADIUS", "focal_from_fov", "fov_from_focal"]
 
 
 def focal_from_fov(fov_degrees: float) -> float:
@@ -68,9 +67,13 @@ class Camera:
 
     @classmethod
     def orbit(
-        cls, yaw: float = 0.0, pitch: float = 0.0, radius: float = FRONTAL_RADIUS,
-        pivot=FRONTAL_PIVOT, focal: float = FFHQ_FOCAL,
-    ) -> "Camera":
+        cls,
+        yaw: float = 0.0,
+        pitch: float = 0.0,
+        radius: float = FRONTAL_RADIUS,
+        pivot=FRONTAL_PIVOT,
+        focal: float = FFHQ_FOCAL,
+    ) -> Camera:
         """Camera on a sphere about the world origin looking at `pivot`; yaw and pitch in degrees."""
         y, p = math.radians(yaw), math.radians(pitch)
         if abs(p) >= math.pi / 2:
@@ -79,12 +82,12 @@ class Camera:
         return cls(look_at(origin, pivot), intrinsics_matrix(focal))
 
     @classmethod
-    def frontal(cls) -> "Camera":
+    def frontal(cls) -> Camera:
         """The conditioning camera EG3D's scripts use."""
         return cls.orbit(0.0, 0.0)
 
     @classmethod
-    def from_label(cls, label) -> "Camera":
+    def from_label(cls, label) -> Camera:
         label = np.asarray(label, dtype=np.float32).reshape(-1)
         if label.shape != (25,):
             raise NFEError(f"a camera label has 25 values (16 cam2world + 9 intrinsics), got {label.shape[0]}")
@@ -99,12 +102,16 @@ class Camera:
         return fov_from_focal(float(self.intrinsics[1, 1]))
 
 
-def eg3d_lookat_pose(horizontal: float, vertical: float, radius: float = FRONTAL_RADIUS, pivot=FRONTAL_PIVOT) -> np.ndarray:
+def eg3d_lookat_pose(
+    horizontal: float, vertical: float, radius: float = FRONTAL_RADIUS, pivot=FRONTAL_PIVOT
+) -> np.ndarray:
     """EG3D's `LookAtPoseSampler.sample(h, v)` without noise: (4, 4) cam2world; frontal is (pi/2, pi/2)."""
     v = min(max(vertical, 1e-5), math.pi - 1e-5) / math.pi
     phi = math.acos(1 - 2 * v)
     theta = horizontal
-    origin = radius * np.array([math.sin(phi) * math.cos(math.pi - theta), math.cos(phi), math.sin(phi) * math.sin(math.pi - theta)])
+    origin = radius * np.array(
+        [math.sin(phi) * math.cos(math.pi - theta), math.cos(phi), math.sin(phi) * math.sin(math.pi - theta)]
+    )
     return look_at(origin, pivot)
 
 

@@ -10,23 +10,24 @@ import collections
 import copy
 import hashlib
 import os
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from . import weights
 from .camera import Camera
-from .checkpoint import file_digest, load_model
-from .config import PLANE_CHANNELS, preset
-from .disentangle import AppearanceStats, denormalise
 from .errors import NFEError
 from .face import Face
-from .generator import TriPlaneGenerator
-from .precision import resolve_precision
+from .formats.model_file import file_digest, load_model
+from .model.config import PLANE_CHANNELS, preset
+from .model.disentangle import AppearanceStats, denormalise
+from .model.generator import TriPlaneGenerator
+from .model.precision import resolve_precision
 
-EMBEDDED_MODEL = Path(__file__).parent / "models" / "default.safetensors"
+EMBEDDED_MODEL = weights.DEFAULT_MODEL
 RENDER_OUTPUTS = ("rgb", "rgb_raw", "labels", "logits", "depth", "opacity")
 _PLANE_CACHE_SIZE = 8
 
@@ -54,7 +55,14 @@ def model_file_id(generator: TriPlaneGenerator, path: str | os.PathLike) -> str:
 
 
 class Engine:
-    def __init__(self, generator: TriPlaneGenerator, model_id: str, device: torch.device, source: str = "", precision: str = "auto"):
+    def __init__(
+        self,
+        generator: TriPlaneGenerator,
+        model_id: str,
+        device: torch.device,
+        source: str = "",
+        precision: str = "auto",
+    ):
         self.precision = resolve_precision(precision, device)
         self.generator = generator.to(device).eval().requires_grad_(False).set_precision(self.precision)
         self.model_id = model_id
@@ -67,7 +75,9 @@ class Engine:
 
     # ----------------------------------------------------------------------------------------------
     @classmethod
-    def load(cls, model: str | os.PathLike = "default", device: str = "cpu", init_seed: int = 0, precision: str = "auto") -> "Engine":
+    def load(
+        cls, model: str | os.PathLike = "default", device: str = "cpu", init_seed: int = 0, precision: str = "auto"
+    ) -> Engine:
         """Load a model: "default" (the embedded model), "init:<preset>" (untrained weights drawn from
         `init_seed`, for pipelines and benchmarks), a model file (.safetensors) or an EG3D /
         NeRFFaceEditing network pickle (.pkl, imported without executing it). `precision`: see
@@ -90,7 +100,7 @@ class Engine:
         else:
             path = Path(model)
         if path.suffix == ".pkl":
-            from .eg3d_pickle import import_generator
+            from .formats.eg3d_pickle import import_generator
 
             generator, source = import_generator(path)
             meta = {}
@@ -107,7 +117,13 @@ class Engine:
     def _label(self, camera: Camera) -> torch.Tensor:
         return torch.from_numpy(camera.label()).to(self.device)[None]
 
-    def mapping(self, z: torch.Tensor, camera: Camera | None = None, truncation: float = 1.0, truncation_cutoff: int | None = None) -> torch.Tensor:
+    def mapping(
+        self,
+        z: torch.Tensor,
+        camera: Camera | None = None,
+        truncation: float = 1.0,
+        truncation_cutoff: int | None = None,
+    ) -> torch.Tensor:
         """z (N, z_dim) -> ws (N, num_ws, w_dim), conditioned on `camera` (default: frontal)."""
         c = self._label(camera or Camera.frontal()).expand(z.shape[0], -1)
         with torch.no_grad():
@@ -116,11 +132,15 @@ class Engine:
     def check_face(self, face: Face, what: str = "face") -> Face:
         """`face` if its latent fits this model, else an error naming the model it was made with."""
         if tuple(face.ws.shape[1:]) != (self.cfg.num_ws, self.cfg.mapping.w_dim):
-            raise NFEError(f"{what}: face latent has shape {tuple(face.ws.shape)}, but model {self.model_id} expects "
-                           f"(1, {self.cfg.num_ws}, {self.cfg.mapping.w_dim}); use the model it was made with ({face.model_id})")
+            raise NFEError(
+                f"{what}: face latent has shape {tuple(face.ws.shape)}, but model {self.model_id} expects "
+                f"(1, {self.cfg.num_ws}, {self.cfg.mapping.w_dim}); use the model it was made with ({face.model_id})"
+            )
         if face.appearance.mean.shape[-1] != PLANE_CHANNELS:
-            raise NFEError(f"{what}: face appearance has {face.appearance.mean.shape[-1]} channels per plane, but model "
-                           f"{self.model_id} has {PLANE_CHANNELS}; use the model it was made with ({face.model_id})")
+            raise NFEError(
+                f"{what}: face appearance has {face.appearance.mean.shape[-1]} channels per plane, but model "
+                f"{self.model_id} has {PLANE_CHANNELS}; use the model it was made with ({face.model_id})"
+            )
         return face
 
     def foreign_face(self, face: Face, what: str = "face") -> str | None:
@@ -128,8 +148,10 @@ class Engine:
         default model): it renders, but not as it looked when it was made. None for this model's faces."""
         if not self.provenance(face):
             return None
-        return (f"{what} was made with model {face.model_id}, not this model ({self.model_id}): it renders, but not as "
-                f"it looked when it was made; load the model it was made with to see it as it was")
+        return (
+            f"{what} was made with model {face.model_id}, not this model ({self.model_id}): it renders, but not as "
+            f"it looked when it was made; load the model it was made with to see it as it was"
+        )
 
     def generator_for(self, face: Face | None) -> TriPlaneGenerator:
         """The generator that renders `face`: the model's, or a copy with the face's pivotal tuning added."""
@@ -141,12 +163,17 @@ class Engine:
             state = tuned.state_dict()
             unknown = set(face.tuning) - set(state)
             if unknown:
-                raise NFEError(f"the face's generator tuning names weights this model lacks ({', '.join(sorted(unknown)[:3])}); "
-                               f"use the model it was made with ({face.model_id})")
+                raise NFEError(
+                    f"the face's generator tuning names weights this model lacks ({', '.join(sorted(unknown)[:3])}); "
+                    f"use the model it was made with ({face.model_id})"
+                )
             wrong = [n for n, d in face.tuning.items() if d.shape != state[n].shape]
             if wrong:
-                raise NFEError(f"the face's generator tuning does not fit this model: {wrong[0]} is {tuple(face.tuning[wrong[0]].shape)}, "
-                               f"the model's {tuple(state[wrong[0]].shape)}; use the model it was made with ({face.model_id})")
+                raise NFEError(
+                    f"the face's generator tuning does not fit this model: {wrong[0]} is "
+                    f"{tuple(face.tuning[wrong[0]].shape)}, "
+                    f"the model's {tuple(state[wrong[0]].shape)}; use the model it was made with ({face.model_id})"
+                )
             with torch.no_grad():
                 for name, delta in face.tuning.items():
                     state[name].add_(delta.to(state[name]))
@@ -155,7 +182,9 @@ class Engine:
                 self._tuned.pop(next(iter(self._tuned)))
         return self._tuned[key]
 
-    def _synthesise(self, ws: torch.Tensor, generator: TriPlaneGenerator | None = None) -> tuple[torch.Tensor, AppearanceStats]:
+    def _synthesise(
+        self, ws: torch.Tensor, generator: TriPlaneGenerator | None = None
+    ) -> tuple[torch.Tensor, AppearanceStats]:
         """Normalised planes and own F_app of a W+ latent, from the cache when it holds them."""
         g = generator or self.generator
         key = hashlib.sha1(ws.detach().cpu().numpy().tobytes() + str(id(g)).encode()).digest()
@@ -170,12 +199,23 @@ class Engine:
             self._planes.popitem(last=False)
         return entry
 
-    def face_from_ws(self, ws: torch.Tensor, seed: int | None = None, truncation: float | None = None, history: list | None = None) -> Face:
+    def face_from_ws(
+        self, ws: torch.Tensor, seed: int | None = None, truncation: float | None = None, history: list | None = None
+    ) -> Face:
         """A face with its own appearance from a W+ latent (1, num_ws, w_dim)."""
         _, stats = self._synthesise(ws)
-        return Face(ws.detach().cpu().float(), AppearanceStats(stats.mean.cpu(), stats.std.cpu()), self.model_id, seed, truncation, list(history or []))
+        return Face(
+            ws.detach().cpu().float(),
+            AppearanceStats(stats.mean.cpu(), stats.std.cpu()),
+            self.model_id,
+            seed,
+            truncation,
+            list(history or []),
+        )
 
-    def generate(self, seed: int = 0, truncation: float = 1.0, truncation_cutoff: int | None = 14, camera: Camera | None = None) -> Face:
+    def generate(
+        self, seed: int = 0, truncation: float = 1.0, truncation_cutoff: int | None = 14, camera: Camera | None = None
+    ) -> Face:
         """The face of `seed`: EG3D's latent for that seed, mapped with the frontal camera (or `camera`)."""
         if not 0.0 <= truncation <= 2.0:  # (NaN fails too)
             raise NFEError(f"truncation must be between 0 (the average face) and 2 (1: none), got {truncation}")
@@ -199,8 +239,14 @@ class Engine:
 
     # ----------------------------------------------------------------------------------------------
     def render(
-        self, face: Face, camera: Camera, size: int | None = None, outputs: Iterable[str] = ("rgb",),
-        appearance: Face | AppearanceStats | None = None, jitter: bool = True, seed: int = 0,
+        self,
+        face: Face,
+        camera: Camera,
+        size: int | None = None,
+        outputs: Iterable[str] = ("rgb",),
+        appearance: Face | AppearanceStats | None = None,
+        jitter: bool = True,
+        seed: int = 0,
         neural_resolution: int | None = None,
     ) -> dict[str, np.ndarray]:
         """Render `face` from `camera`. Returns numpy arrays for the requested outputs:
@@ -217,8 +263,10 @@ class Engine:
         if unknown:
             raise NFEError(f"unknown render output {', '.join(unknown)}; accepted: {', '.join(RENDER_OUTPUTS)}")
         if ({"labels", "logits"} & set(outputs)) and not self.generator.disentangled:
-            raise NFEError(f"model {self.model_id} has no geometry decoder, so it renders no semantic labels "
-                           "(EG3D weights gain one through NeRFFaceEditing fine-tuning)")
+            raise NFEError(
+                f"model {self.model_id} has no geometry decoder, so it renders no semantic labels "
+                "(EG3D weights gain one through NeRFFaceEditing fine-tuning)"
+            )
         size = self.cfg.image_resolution if size is None else size
         if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 8 <= size <= 4096:
             raise NFEError(f"size must be a whole number of pixels between 8 and 4096, got {size!r}")
@@ -245,7 +293,6 @@ class Engine:
                     result[name] = _resize(out[name], size)[0, 0].cpu().numpy()
         return result
 
-
     # ----------------------------------------------------------------------------------------------
     def lpips(self):
         """LPIPS-VGG on this engine's device (loaded once; `nfe weights fetch` provides the weights)."""
@@ -262,8 +309,15 @@ class Engine:
             raise NFEError(f"mix must be between 0 (the face's own look) and 1 (the donor's), got {mix}")
         stats = geometry.appearance.lerp(appearance.appearance, float(mix))
         op = {"op": "style", "appearance_seed": appearance.seed, "mix": float(mix), **self.provenance(geometry)}
-        return Face(geometry.ws.clone(), stats, self.model_id, geometry.seed, geometry.truncation, [*geometry.history, op],
-                    geometry.tuning)
+        return Face(
+            geometry.ws.clone(),
+            stats,
+            self.model_id,
+            geometry.seed,
+            geometry.truncation,
+            [*geometry.history, op],
+            geometry.tuning,
+        )
 
     def provenance(self, face: Face) -> dict:
         """For the history entry of an operation this model made on `face`: the model the face came from,
@@ -277,22 +331,39 @@ class Engine:
 
         return build_mesh(self, face, MeshConfig(resolution=resolution, texture_size=texture_size, **options), progress)
 
-    def invert(self, image: np.ndarray, yaw: float | None = None, pitch: float | None = None, progress=None, cancel=None,
-               framed: bool = False, **options) -> tuple[Face, dict]:
+    def invert(
+        self,
+        image: np.ndarray,
+        yaw: float | None = None,
+        pitch: float | None = None,
+        progress=None,
+        cancel=None,
+        framed: bool = False,
+        **options,
+    ) -> tuple[Face, dict]:
         """A photo (H, W, 3) float in [0, 1] as a face (see `inversion.py`): landmarks, FFHQ alignment, pose
         (or the given yaw / pitch), W then W+ optimisation, pivotal tuning; `framed` skips detection and
         alignment for an image already cropped as the model frames heads. Returns (face, info)."""
-        from .inversion import InversionConfig, invert
+        from .editing.inversion import InversionConfig, invert
 
         return invert(self, image, yaw, pitch, InversionConfig(**options), progress, cancel, framed)
 
-    def edit(self, face: Face, camera: Camera, target: np.ndarray, roi: np.ndarray | None = None, steps: int = 100,
-             progress=None, cancel=None, **options) -> Face:
-        """Mask-guided edit (see `editing.py`): a new face whose label mask at `camera` is `target`
-        ((H, W) uint8 labels, square, 8 to 4096 pixels a side); `roi` (H, W) bool limits the change (default: where the labels
-        change, dilated). `progress(step, total, losses)` is called after each step; `cancel()` returning
-        True stops between steps with `editing.Cancelled` and leaves `face` as it was."""
-        from .editing import EditConfig, edit_face
+    def edit(
+        self,
+        face: Face,
+        camera: Camera,
+        target: np.ndarray,
+        roi: np.ndarray | None = None,
+        steps: int = 100,
+        progress=None,
+        cancel=None,
+        **options,
+    ) -> Face:
+        """Mask-guided edit (`editing/mask_edit.py`): a new face whose label mask at `camera` is `target`
+        ((H, W) uint8 labels, square, 8 to 4096 pixels a side); `roi` (H, W) bool limits the change (default: where
+        the labels change, dilated). `progress(step, total, losses)` is called after each step; `cancel()` returning
+        True stops between steps with `errors.Cancelled` and leaves `face` as it was."""
+        from .editing.mask_edit import EditConfig, edit_face
 
         return edit_face(self, face, camera, target, roi, EditConfig(steps=steps, **options), progress, cancel)
 

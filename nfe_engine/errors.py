@@ -10,3 +10,7 @@ class NFEError(Exception):
 
 class CheckpointError(NFEError):
     """A model file that cannot be loaded: wrong keys, wrong shapes, unsafe or unknown content."""
+
+
+class Cancelled(NFEError):
+    """The operation was cancelled between steps; nothing was changed."""

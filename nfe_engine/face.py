@@ -17,9 +17,10 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from .disentangle import AppearanceStats
+from .conventions import TUNING_SUFFIX, tuning_file_name
 from .errors import NFEError
-from .image_io import atomic_group
+from .formats.image_io import atomic_group
+from .model.disentangle import AppearanceStats
 
 FACE_FORMAT = "nfe-face"
 FACE_VERSION = "1"
@@ -70,13 +71,17 @@ class Face:
         }
         face_tmp = claim(path)  # claimed first, renamed last: the face never refers to a tuning not yet in place
         if self.tuning:
-            sidecar = path.with_name(path.name + ".tuning.safetensors")
-            save_file({k: v.detach().cpu().contiguous() for k, v in self.tuning.items()}, str(claim(sidecar)), metadata={"format": "nfe-tuning"})
+            sidecar = path.with_name(tuning_file_name(path.name))
+            save_file(
+                {k: v.detach().cpu().contiguous() for k, v in self.tuning.items()},
+                str(claim(sidecar)),
+                metadata={"format": "nfe-tuning"},
+            )
             meta["tuning"] = sidecar.name
         save_file(tensors, str(face_tmp), metadata=meta)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "Face":
+    def load(cls, path: str | os.PathLike) -> Face:
         path = Path(path)
         if not path.is_file():
             raise NFEError(f"face file {path} does not exist")
@@ -89,29 +94,41 @@ class Face:
         except (SafetensorError, OSError, ValueError) as exc:
             raise NFEError(f"{path} is not a face file (.nfe, safetensors): {exc}") from exc
         if meta.get("format") != FACE_FORMAT:
-            raise NFEError(f"{path} is not a face file: metadata format {meta.get('format')!r}, expected {FACE_FORMAT!r}")
+            raise NFEError(
+                f"{path} is not a face file: metadata format {meta.get('format')!r}, expected {FACE_FORMAT!r}"
+            )
         missing = {"ws", "appearance_mean", "appearance_std"} - set(tensors)
         if missing:
             raise NFEError(f"face file {path} lacks {', '.join(sorted(missing))}")
         ws, mean, std = tensors["ws"], tensors["appearance_mean"], tensors["appearance_std"]
         if ws.ndim != 3 or ws.shape[0] != 1 or mean.shape != std.shape or mean.ndim != 3 or mean.shape[:2] != (1, 3):
-            raise NFEError(f"face file {path} is damaged: ws {tuple(ws.shape)}, appearance {tuple(mean.shape)} / {tuple(std.shape)}; "
-                           "a face holds ws (1, num_ws, w_dim) and appearance statistics (1, 3, channels)")
+            raise NFEError(
+                f"face file {path} is damaged: ws {tuple(ws.shape)}, "
+                f"appearance {tuple(mean.shape)} / {tuple(std.shape)}; "
+                "a face holds ws (1, num_ws, w_dim) and appearance statistics (1, 3, channels)"
+            )
         if not all(bool(torch.isfinite(t).all()) for t in (ws, mean, std)):
             raise NFEError(f"face file {path} is damaged: its tensors hold NaN or infinite values")
         try:
-            seed, truncation, history = (json.loads(meta.get(k, d)) for k, d in (("seed", "null"), ("truncation", "null"), ("history", "[]")))
+            seed, truncation, history = (
+                json.loads(meta.get(k, d)) for k, d in (("seed", "null"), ("truncation", "null"), ("history", "[]"))
+            )
         except ValueError as exc:
             raise NFEError(f"face file {path} is damaged: its metadata is not valid JSON ({exc})") from exc
         tuning = None
         if meta.get("tuning"):
             name = meta["tuning"]
-            if Path(name).name != name or not name.endswith(".tuning.safetensors"):
-                raise NFEError(f"face file {path} names its tuning file {name!r}; it must be a file name beside it (*.tuning.safetensors)")
+            if Path(name).name != name or not name.endswith(TUNING_SUFFIX):
+                raise NFEError(
+                    f"face file {path} names its tuning file {name!r}; "
+                    f"it must be a file name beside it (*{TUNING_SUFFIX})"
+                )
             sidecar = path.with_name(name)
             if not sidecar.is_file():
-                raise NFEError(f"face file {path} refers to its generator tuning {sidecar.name}, which is missing; "
-                               "keep the two files together")
+                raise NFEError(
+                    f"face file {path} refers to its generator tuning {sidecar.name}, which is missing; "
+                    "keep the two files together"
+                )
             try:
                 tuning = load_file(str(sidecar))
             except (SafetensorError, OSError, ValueError) as exc:

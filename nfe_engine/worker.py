@@ -9,12 +9,13 @@ label an edit could not draw). Large payloads
 atomically, so a cancelled or failed job leaves none behind. `{"op": "cancel", "params": {"job": id}}`
 stops that job at its next step (edits check between optimisation steps, meshes between stages).
 Requests run one at a time in order; cancel is handled as soon as it arrives, shutdown once the
-running job ends (the add-on's client waits 5 s for it, then ends the process). The model stays loaded between requests (`load`
-changes it; a model that fails to load leaves the one before in place).
+running job ends (the add-on's client waits 5 s for it, then ends the process). The model stays loaded between
+requests (`load` changes it; a model that fails to load leaves the one before in place).
 
 Ops: ping, load {model, device}, generate {seed, truncation, out, thumbnail?, thumbnail_size?},
 render {face, camera, size?, outputs?, appearance?, out_dir}, edit {face, mask, camera, steps?, roi?, out},
-style {face, appearance, mix?, out}, invert {photo, out, yaw?, pitch?, w_steps?, wplus_steps?, tune_steps?, aligned?, framed?},
+style {face, appearance, mix?, out},
+invert {photo, out, yaw?, pitch?, w_steps?, wplus_steps?, tune_steps?, aligned?, framed?},
 mesh {face, out, resolution?, texture_size?}, shutdown.
 A camera is {"yaw", "pitch"} in degrees or {"cam2world": 16 floats (OpenCV, row-major), "intrinsics": 9}.
 """
@@ -22,7 +23,6 @@ A camera is {"yaw", "pitch"} in degrees or {"cam2world": 16 floats (OpenCV, row-
 from __future__ import annotations
 
 import json
-import math
 import queue
 import sys
 import threading
@@ -32,23 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera
-from .editing import Cancelled
-from .errors import NFEError
-
-PROTOCOL_VERSION = 1
-
-
-def _number(params: dict, key: str, default, kind=float):
-    """params[key] as a finite `kind` (int or float), or `default` when absent; else an NFEError naming it."""
-    value = params.get(key)
-    if value is None:
-        return default
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (isinstance(value, int) or math.isfinite(value))
-    if ok and kind is int:
-        ok = float(value).is_integer()
-    if not ok:
-        raise NFEError(f"{key} must be {'a whole number' if kind is int else 'a number'}, got {json.dumps(value)[:100]}")
-    return kind(value)
+from .conventions import WORKER_PROTOCOL
+from .errors import Cancelled, NFEError
+from .params import FINITE, PITCH, SEED, STEPS, STEPS_OR_NONE, WHOLE
 
 
 class Worker:
@@ -58,7 +44,6 @@ class Worker:
         self.out = out
         self.lock = threading.Lock()
         self.cancelled: set[str] = set()
-        self.warnings: list[str] = []
 
     # -- events -------------------------------------------------------------------------------------
     def emit(self, event: dict) -> None:
@@ -79,15 +64,10 @@ class Worker:
             self.engine = Engine.load(self.model, self.device)
         return self.engine
 
-    def _face(self, path: str):
-        from .face import Face
+    def _job(self, job: str):
+        from .operations import Job
 
-        e = self._engine()
-        face = e.check_face(Face.load(path), path)
-        note = e.foreign_face(face, path)
-        if note and note not in self.warnings:
-            self.warnings.append(note)
-        return face
+        return Job(lambda fraction, message: self.progress(job, fraction, message), lambda: job in self.cancelled)
 
     @staticmethod
     def _camera(spec) -> Camera:
@@ -99,7 +79,7 @@ class Worker:
                 if np.isfinite(c2w).all() and np.isfinite(intr).all():
                     return Camera(c2w, intr)
             elif isinstance(spec, dict) and ("yaw" in spec or "pitch" in spec):
-                return Camera.orbit(_number(spec, "yaw", 0.0), _number(spec, "pitch", 0.0))
+                return Camera.orbit(FINITE.read(spec, "yaw", 0.0), PITCH.read(spec, "pitch", 0.0))
         except (KeyError, TypeError, ValueError) as exc:
             raise NFEError(f"{usage} ({exc})") from exc
         raise NFEError(f"{usage}; got {json.dumps(spec)[:200]}")
@@ -107,7 +87,7 @@ class Worker:
     # -- ops ----------------------------------------------------------------------------------------
     def op_ping(self, job, p):
         e = self.engine
-        return {"protocol": PROTOCOL_VERSION, "model_id": e.model_id if e else None, "model": self.model}
+        return {"protocol": WORKER_PROTOCOL, "model_id": e.model_id if e else None, "model": self.model}
 
     def op_load(self, job, p):
         from .engine import Engine
@@ -118,102 +98,93 @@ class Worker:
         return {"model_id": e.model_id, "image_resolution": e.cfg.image_resolution, "labels": e.generator.disentangled}
 
     def op_generate(self, job, p):
-        from .image_io import atomic_group, check_output, write_png
+        from . import operations
 
-        check_output(p["out"], (".nfe",), "face")
-        if p.get("thumbnail"):
-            check_output(p["thumbnail"], (".png",), "thumbnail")
-        e = self._engine()
-        face = e.generate(seed=_number(p, "seed", 0, int), truncation=_number(p, "truncation", 0.7))
-        result = {"face": p["out"], "seed": face.seed, "model_id": e.model_id}
-        with atomic_group() as claim:  # the face and its thumbnail: both or neither
-            if p.get("thumbnail"):
-                size = _number(p, "thumbnail_size", 128, int)
-                write_png(claim(p["thumbnail"]), e.render(face, Camera.frontal(), size, ("rgb",), jitter=False)["rgb"])
-                result["thumbnail"] = p["thumbnail"]
-            face.save(p["out"], claim)
-        return result
+        return operations.generate(
+            self._engine,
+            p["out"],
+            SEED.read(p, "seed", 0),
+            FINITE.read(p, "truncation", 0.7),
+            p.get("thumbnail"),
+            WHOLE.read(p, "thumbnail_size", 128),
+            self._job(job),
+        )
 
     def op_render(self, job, p):
-        from .engine import RENDER_OUTPUTS
-        from .image_io import RENDER_SUFFIXES, write_render
+        from . import operations
 
-        e = self._engine()
-        face = self._face(p["face"])
-        appearance = self._face(p["appearance"]) if p.get("appearance") else None
         outputs = p.get("outputs", ["rgb"])
         outputs = (outputs,) if isinstance(outputs, str) else tuple(outputs) if isinstance(outputs, list) else None
         if outputs is None or not all(isinstance(o, str) for o in outputs):
-            raise NFEError(f"render: outputs is a list of names, e.g. [\"rgb\", \"labels\"]; got {json.dumps(p.get('outputs'))[:200]}")
-        size = _number(p, "size", None, int)
+            raise NFEError(
+                f'render: outputs is a list of names, e.g. ["rgb", "labels"]; got {json.dumps(p.get("outputs"))[:200]}'
+            )
         folder = Path(p["out_dir"])
         if folder.exists() and not folder.is_dir():
             raise NFEError(f"render: out_dir {folder} is a file; name a folder")
-        unwritable = [o for o in outputs if o in RENDER_OUTPUTS and o not in RENDER_SUFFIXES]  # unknown ones: render says so
-        if unwritable:
-            raise NFEError(f"render: {', '.join(unwritable)} cannot be written to a file; accepted outputs: {', '.join(RENDER_SUFFIXES)}")
-        out = e.render(face, self._camera(p["camera"]), size, outputs, appearance=appearance, jitter=False)
+        paths = operations.render_files(folder, outputs)
+        camera = self._camera(p["camera"])
         folder.mkdir(parents=True, exist_ok=True)
-        return {"outputs": write_render(out, {name: folder / f"{name}{RENDER_SUFFIXES[name]}" for name in outputs})}
+        return operations.render(
+            self._engine,
+            p["face"],
+            camera,
+            paths,
+            WHOLE.read(p, "size"),
+            p.get("appearance"),
+            jitter=False,
+            job=self._job(job),
+        )
 
     def op_edit(self, job, p):
-        from .editing import edit_warnings
-        from .image_io import check_output, read_label_mask, read_roi_mask
+        from . import operations
 
-        check_output(p["out"], (".nfe",), "edited face")
-        e = self._engine()
-        face = self._face(p["face"])
-        target = read_label_mask(p["mask"])
-        roi = read_roi_mask(p["roi"]) if p.get("roi") else None
-        steps = _number(p, "steps", 100, int)
-        edited = e.edit(face, self._camera(p["camera"]), target, roi, steps=steps, seed=_number(p, "seed", 0, int),
-                        progress=lambda s, n, losses: self.progress(job, s / n, f"edit step {s}/{n}"),
-                        cancel=lambda: job in self.cancelled)
-        edited.save(p["out"])
-        self.warnings.extend(edit_warnings(edited.history[-1]))
-        return {"face": p["out"], "edit": edited.history[-1]}
+        return operations.edit(
+            self._engine,
+            p["face"],
+            p["mask"],
+            self._camera(p["camera"]),
+            p["out"],
+            p.get("roi"),
+            STEPS.read(p, "steps", 100),
+            SEED.read(p, "seed", 0),
+            self._job(job),
+        )
 
     def op_style(self, job, p):
-        from .image_io import check_output
+        from . import operations
 
-        check_output(p["out"], (".nfe",), "result")
-        e = self._engine()
-        styled = e.style(self._face(p["face"]), self._face(p["appearance"]), _number(p, "mix", 1.0))
-        styled.save(p["out"])
-        return {"face": p["out"]}
+        return operations.style(
+            self._engine, p["face"], p["appearance"], p["out"], FINITE.read(p, "mix", 1.0), self._job(job)
+        )
 
     def op_invert(self, job, p):
-        from .image_io import atomic_group, check_output, read_image, write_png
+        from . import operations
 
-        check_output(p["out"], (".nfe",), "face")
-        if p.get("aligned"):
-            check_output(p["aligned"], (".png",), "aligned crop")
-        e = self._engine()
-        photo = read_image(p["photo"])
-        steps = {k: _number(p, k, None, int) for k in ("w_steps", "wplus_steps", "tune_steps") if p.get(k) is not None}
-        face, info = e.invert(photo, _number(p, "yaw", None), _number(p, "pitch", None), **steps, framed=bool(p.get("framed", False)),
-                              progress=lambda s, n, stage, losses: self.progress(job, s / n, f"invert: {stage} {s}/{n}"),
-                              cancel=lambda: job in self.cancelled)
-        result = {"face": p["out"], "yaw": info["yaw"], "pitch": info["pitch"]}
-        with atomic_group() as claim:  # the face, its tuning and the crop: all or none
-            face.save(p["out"], claim)
-            if p.get("aligned"):
-                write_png(claim(p["aligned"]), info["aligned"])
-                result["aligned"] = p["aligned"]
-        return result
+        steps = {k: STEPS_OR_NONE.read(p, k) for k in ("w_steps", "wplus_steps", "tune_steps") if p.get(k) is not None}
+        return operations.invert(
+            self._engine,
+            p["photo"],
+            p["out"],
+            FINITE.read(p, "yaw"),
+            PITCH.read(p, "pitch"),
+            p.get("aligned"),
+            bool(p.get("framed", False)),
+            self._job(job),
+            **steps,
+        )
 
     def op_mesh(self, job, p):
-        from .image_io import check_output
-        from .mesh.export import FORMATS, export
+        from . import operations
 
-        check_output(p["out"], FORMATS, "mesh")
-        e = self._engine()
-        face = self._face(p["face"])
-        stages = ["density grid", "surface", "uv unwrap", "bake"]
-        mesh = e.mesh(face, _number(p, "resolution", 256, int), _number(p, "texture_size", 2048, int),
-                      progress=lambda stage: self.progress(job, stages.index(stage) / len(stages), f"mesh: {stage}"))
-        self.progress(job, 0.95, "mesh: writing")
-        return {"outputs": export(mesh, p["out"]), "stats": mesh.stats}
+        return operations.mesh(
+            self._engine,
+            p["face"],
+            p["out"],
+            WHOLE.read(p, "resolution", 256),
+            WHOLE.read(p, "texture_size", 2048),
+            self._job(job),
+        )
 
     # -- loop ---------------------------------------------------------------------------------------
     def handle(self, request: dict) -> bool:
@@ -233,11 +204,10 @@ class Worker:
             self.cancelled.discard(job)
             self.emit({"id": job, "event": "error", "message": f"{op}: cancelled before it started", "cancelled": True})
             return True
-        self.warnings = []  # this job's (a face made by another model, a label an edit could not draw), in its result
         try:
             result = fn(job, request.get("params") or {})
-            if self.warnings:
-                result["warnings"] = self.warnings
+            if not isinstance(result, dict):  # an operation's Result: outputs, figures, warnings
+                result = result.to_json()
             self.emit({"id": job, "event": "result", "result": result})
         except Cancelled as exc:
             self.emit({"id": job, "event": "error", "message": str(exc), "cancelled": True})
@@ -246,8 +216,14 @@ class Worker:
         except KeyError as exc:
             self.emit({"id": job, "event": "error", "message": f"{op}: missing parameter {exc}"})
         except Exception as exc:  # an engine bug: report it, keep serving
-            self.emit({"id": job, "event": "error", "message": f"{op} failed: {type(exc).__name__}: {exc}",
-                       "traceback": traceback.format_exc(limit=5)})
+            self.emit(
+                {
+                    "id": job,
+                    "event": "error",
+                    "message": f"{op} failed: {type(exc).__name__}: {exc}",
+                    "traceback": traceback.format_exc(limit=5),
+                }
+            )
         finally:
             self.cancelled.discard(job)
         return True
@@ -272,14 +248,25 @@ def serve(model: str = "default", device: str = "cpu", stdin=sys.stdin, stdout=s
                         raise ValueError(f"params must be an object, got {json.dumps(request['params'])[:100]}")
                 except (ValueError, RecursionError) as exc:  # RecursionError: JSON nested too deep
                     rid = request.get("id") if isinstance(request, dict) else None
-                    worker.emit({"id": rid, "event": "error", "message": f"a request is one JSON object per line, "
-                                 f'{{"id", "op", "params": {{...}}}} ({exc})'})
+                    worker.emit(
+                        {
+                            "id": rid,
+                            "event": "error",
+                            "message": f"a request is one JSON object per line, "
+                            f'{{"id", "op", "params": {{...}}}} ({exc})',
+                        }
+                    )
                     continue
                 if request.get("op") == "cancel":
                     target = (request.get("params") or {}).get("job")
                     if target is None or str(target) == "":
-                        worker.emit({"id": request.get("id"), "event": "error",
-                                     "message": 'cancel names the job to stop: {"op": "cancel", "params": {"job": id}}'})
+                        worker.emit(
+                            {
+                                "id": request.get("id"),
+                                "event": "error",
+                                "message": 'cancel names the job to stop: {"op": "cancel", "params": {"job": id}}',
+                            }
+                        )
                         continue
                     worker.cancelled.add(str(target))
                     worker.emit({"id": request.get("id"), "event": "result", "result": {"cancelling": str(target)}})

@@ -1,4 +1,4 @@
-"""What limits the base generator: docs/base_diagnostics.json (the model card's "What limits the base").
+"""What limits the base generator: results/base_diagnostics.json (the model card's known limits).
 
 - under- or over-fitting: PSNR of the super-resolved image on training heads vs held-out heads;
 - where the error is: PSNR on the world's background pixels (opacity 0) and on the head (opacity 1),
@@ -10,7 +10,7 @@ The mean image is scored on the views it is the mean of (slightly optimistic for
 rendered into out/base_data and out/eval_data when missing (a few minutes).
 
 Run: .venv/bin/python scripts/base_diagnostics.py [BASE_MODEL] [OUT_JSON]
-(defaults: nfe_engine/models/default_base.safetensors, docs/base_diagnostics.json). About a minute
+(defaults: nfe_engine/weights/default_base.safetensors, results/base_diagnostics.json). About a minute
 with the views rendered.
 """
 
@@ -24,9 +24,10 @@ import torch
 import torch.nn.functional as F
 
 from nfe_engine.camera import Camera
-from nfe_engine.checkpoint import load_model
-from nfe_engine.training.base import EVAL_SET, TRAIN_SET, _targets, evaluate_base
-from nfe_engine.training.base_data import render_view_set
+from nfe_engine.evaluation.base_eval import evaluate_base
+from nfe_engine.formats.model_file import load_model
+from nfe_engine.training.base import EVAL_SET, TRAIN_SET, view_targets
+from nfe_engine.training.view_sets import render_view_set
 
 HEADS = 25  # of each set
 
@@ -39,16 +40,22 @@ def _psnr(err: torch.Tensor) -> float:
 def regions(G, data: dict[str, np.ndarray]) -> dict:
     """PSNR of G's image on background and head pixels, and the mean-image predictor's."""
     idx = np.arange(data["rgb"].shape[0] * data["rgb"].shape[1])
-    t = _targets(data, idx, G.cfg.rendering.neural_rendering_resolution, G.cfg.rendering.white_back)
+    t = view_targets(data, idx, G.cfg.rendering.neural_rendering_resolution, G.cfg.rendering.white_back)
     frontal = torch.from_numpy(Camera.frontal().label()).float().expand(len(idx), -1)
     image = G(G.mapping(t["z"], frontal), t["camera"], jitter=False)["image"].clamp(-1, 1)
     opacity = torch.from_numpy(data["opacity"].reshape(len(idx), 1, *data["opacity"].shape[2:])).float() / 255
     err = ((image - t["rgb"]) / 2).square().mean(1, keepdim=True)
     mean_err = ((t["rgb"].mean(0, keepdim=True) - t["rgb"]) / 2).square().mean(1, keepdim=True)
     bg, head = opacity < 0.01, opacity > 0.99
-    return {"psnr": _psnr(err), "psnr_background": _psnr(err[bg]), "psnr_head": _psnr(err[head]),
-            "mean_image_psnr": _psnr(mean_err), "mean_image_psnr_head": _psnr(mean_err[head]),
-            "background_fraction": float(bg.float().mean()), "views": int(len(idx))}
+    return {
+        "psnr": _psnr(err),
+        "psnr_background": _psnr(err[bg]),
+        "psnr_head": _psnr(err[head]),
+        "mean_image_psnr": _psnr(mean_err),
+        "mean_image_psnr_head": _psnr(mean_err[head]),
+        "background_fraction": float(bg.float().mean()),
+        "views": int(len(idx)),
+    }
 
 
 def resolution_ceiling(data: dict[str, np.ndarray], sizes=(32, 64)) -> dict:
@@ -83,5 +90,12 @@ def main(model: str, out: Path) -> dict:
 
 if __name__ == "__main__":
     args = sys.argv[1:]
-    print(json.dumps(main(args[0] if args else "nfe_engine/models/default_base.safetensors",
-                          Path(args[1] if len(args) > 1 else "docs/base_diagnostics.json")), indent=1))
+    print(
+        json.dumps(
+            main(
+                args[0] if args else "nfe_engine/weights/default_base.safetensors",
+                Path(args[1] if len(args) > 1 else "results/base_diagnostics.json"),
+            ),
+            indent=1,
+        )
+    )

@@ -1,4 +1,4 @@
-"""Every measured figure the docs show, before and after a re-ship: the JSON files under docs/ against
+"""Every measured figure the docs show, before and after a re-ship: the JSON files under results/ against
 the same files at a git revision, one line per changed number (what the docs' prose must follow).
 
   python scripts/compare_figures.py [--rev HEAD] [--all] [FILE ...]   (default: the files the ship script redoes;
@@ -18,8 +18,14 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = ("docs/model_eval.json", "docs/base_diagnostics.json", "docs/edit_eval.json", "docs/edit_eval_paper_loss.json",
-           "docs/photo_inversion.json", "docs/mesh_report.json")
+SHIPPED = (
+    "results/model_eval.json",
+    "results/base_diagnostics.json",
+    "results/edit_eval.json",
+    "results/edit_eval_paper_loss.json",
+    "results/photo_inversion.json",
+    "results/mesh_report.json",
+)
 TIMINGS = ("seconds", "minutes", "_s")
 
 
@@ -76,7 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rev", default="HEAD", help="git revision to compare against (default HEAD)")
     p.add_argument("--all", action="store_true", help="timings too")
     args = p.parse_args(argv)
-    if subprocess.run(["git", "rev-parse", "--verify", "--quiet", args.rev + "^{commit}"], cwd=ROOT, capture_output=True).returncode:
+    if subprocess.run(
+        ["git", "rev-parse", "--verify", "--quiet", args.rev + "^{commit}"], cwd=ROOT, capture_output=True
+    ).returncode:
         sys.exit(f"compare_figures: {args.rev!r} is not a git revision of {ROOT}")
     for name in args.files:
         shown = subprocess.run(["git", "show", f"{args.rev}:{name}"], cwd=ROOT, capture_output=True, text=True)

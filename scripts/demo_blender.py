@@ -62,5 +62,14 @@ scene.render.resolution_x, scene.render.resolution_y = 512, 320
 scene.render.filepath = os.path.join(out, "demo.png")
 bpy.ops.render.render(write_still=True)
 bpy.ops.wm.save_mainfile()
-print(json.dumps({"blend": bpy.data.filepath, "picture": scene.render.filepath,
-                  "faces": [(f.name, json.loads(f.history or "[]")[-1]["op"] if f.history else None) for f in scene.nfe_faces]}))
+print(
+    json.dumps(
+        {
+            "blend": bpy.data.filepath,
+            "picture": scene.render.filepath,
+            "faces": [
+                (f.name, json.loads(f.history or "[]")[-1]["op"] if f.history else None) for f in scene.nfe_faces
+            ],
+        }
+    )
+)

@@ -10,7 +10,7 @@ import numpy as np
 
 from nfe_engine.camera import Camera
 from nfe_engine.engine import Engine
-from nfe_engine.image_io import write_png
+from nfe_engine.formats.image_io import write_png
 
 SEEDS = (900_003, 900_011, 900_020, 900_032, 900_047)
 SIZE = 128

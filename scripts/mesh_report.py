@@ -1,4 +1,4 @@
-"""Mesh figures for docs/mesh.md and the picture docs/img/meshes.png, with the default model.
+"""Mesh figures for docs/mesh.md (results/mesh_report.json) and the picture docs/img/meshes.png, with the default model.
 
 For held-out heads (seeds 900003, 900011, 900020; truncation 1, so the world's head of the same seed
 is the truth): Chamfer distance between the model's mesh and the oracle's surface, as a fraction of
@@ -10,7 +10,7 @@ Chamfer points are the surface points cameras see (depth unprojected from 39 vie
 the oracle's scene goes on below the box (cloth) and inside the head (mouth cavity), which no mesh
 of the box's visible surface can match. PSNR leaves out the neural render's soft rim (opacity < 0.95),
 where it blends into the backdrop and the mesh has a hard edge.
-Run: .venv/bin/python scripts/mesh_report.py [--model PATH] [--json out.json]
+Run: .venv/bin/python scripts/mesh_report.py [--model PATH] [--json results/mesh_report.json]
 """
 
 import argparse
@@ -20,14 +20,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nfe_engine.bench import _chamfer
 from nfe_engine.camera import Camera
 from nfe_engine.engine import Engine
-from nfe_engine.image_io import write_png
+from nfe_engine.evaluation.bench import _chamfer
+from nfe_engine.formats.image_io import write_png
 from nfe_engine.labels import label_index
 from nfe_engine.mesh.grid import EG3D_TRIM
 from nfe_engine.mesh.render import render_mesh
-from nfe_engine.raster import rasterize
+from nfe_engine.rendering.raster import rasterize
 from nfe_engine.rendering.rays import pixel_rays
 from nfe_engine.synthetic.world import SyntheticWorld
 
@@ -77,7 +77,10 @@ def main() -> None:
         face = engine.generate(seed=seed, truncation=1.0)
         mesh = engine.mesh(face, 256, 2048)
         scene = world.scenes([world.params(seed=seed)])[0]
-        chamfer = _chamfer(_visible_points(mesh.vertices, mesh.faces, box), _visible_points(scene.vertices.numpy(), scene.faces.numpy(), box))
+        chamfer = _chamfer(
+            _visible_points(mesh.vertices, mesh.faces, box),
+            _visible_points(scene.vertices.numpy(), scene.faces.numpy(), box),
+        )
         psnrs, row = [], []
         for yaw, pitch in VIEWS:
             cam = Camera.orbit(yaw, pitch)
@@ -88,9 +91,18 @@ def main() -> None:
             plain = render_mesh(mesh, cam, SIZE, background=1.0, textured=False)
             row += [neural["rgb"], plain["rgb"], textured["rgb"]]
         rows.append(np.concatenate(row, axis=1))
-        report.append({"seed": seed, "chamfer_over_head_height": chamfer / _head_height(scene), "psnr_textured_vs_neural": psnrs,
-                       "watertight": mesh.stats["watertight"], "uv_coverage": mesh.stats["uv_coverage"],
-                       "faces": mesh.stats["faces"], "seconds": mesh.stats["seconds"], "level": mesh.stats["level"]})
+        report.append(
+            {
+                "seed": seed,
+                "chamfer_over_head_height": chamfer / _head_height(scene),
+                "psnr_textured_vs_neural": psnrs,
+                "watertight": mesh.stats["watertight"],
+                "uv_coverage": mesh.stats["uv_coverage"],
+                "faces": mesh.stats["faces"],
+                "seconds": mesh.stats["seconds"],
+                "level": mesh.stats["level"],
+            }
+        )
     write_png(args.picture, np.concatenate(rows, axis=0).astype(np.float32))
     text = json.dumps(report, indent=1)
     if args.json:

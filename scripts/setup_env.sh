@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Creates .venv (once) and installs the engine with its test dependencies into it.
-# torch==2.13.0 is pinned: on these machines that spec takes the local CPU wheel.
+# torch is installed first, at the version pyproject.toml pins: on these machines that exact spec takes the
+# local CPU wheel (any other spec downloads a CUDA build).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
@@ -11,7 +12,8 @@ fi
 stamp=.venv/.nfe-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install --quiet --upgrade pip
-    .venv/bin/python -m pip install --quiet torch==2.13.0
+    torch_spec=$(.venv/bin/python -c "import tomllib; print(next(d for d in tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies'] if d.startswith('torch==')))")
+    .venv/bin/python -m pip install --quiet "$torch_spec"
     .venv/bin/python -m pip install --quiet -e '.[test]'
     # anny and mediapipe without the heavy dependencies they declare and do not need: pyproject's [tool.nfe]
     no_deps=$(.venv/bin/python -c "import tomllib; print(' '.join(tomllib.load(open('pyproject.toml', 'rb'))['tool']['nfe']['no_deps']))")

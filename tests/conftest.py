@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from nfe_engine.config import preset
 from nfe_engine.engine import Engine
-from nfe_engine.generator import TriPlaneGenerator
+from nfe_engine.model.config import preset
+from nfe_engine.model.generator import TriPlaneGenerator
 
 
 @pytest.fixture(scope="session")

@@ -52,8 +52,15 @@ def _plain(module: str, name: str, state: dict):
 
 
 def _module_state(params=None, buffers=None, children=None) -> dict:
-    return {"training": False, "_parameters": params or collections.OrderedDict(), "_buffers": buffers or collections.OrderedDict(),
-            "_non_persistent_buffers_set": set(), "_modules": children or collections.OrderedDict(), "_init_args": (), "_init_kwargs": {}}
+    return {
+        "training": False,
+        "_parameters": params or collections.OrderedDict(),
+        "_buffers": buffers or collections.OrderedDict(),
+        "_non_persistent_buffers_set": set(),
+        "_modules": children or collections.OrderedDict(),
+        "_init_args": (),
+        "_init_kwargs": {},
+    }
 
 
 def _install_fake_modules():
@@ -75,8 +82,12 @@ def _install_fake_modules():
     EasyDict.__module__ = "dnnlib.util"
     EasyDict.__qualname__ = "EasyDict"
     util.EasyDict = EasyDict
-    for name, mod in (("torch_utils", types.ModuleType("torch_utils")), ("torch_utils.persistence", persistence),
-                      ("dnnlib", types.ModuleType("dnnlib")), ("dnnlib.util", util)):
+    for name, mod in (
+        ("torch_utils", types.ModuleType("torch_utils")),
+        ("torch_utils.persistence", persistence),
+        ("dnnlib", types.ModuleType("dnnlib")),
+        ("dnnlib.util", util),
+    ):
         sys.modules[name] = mod
     return persistence, util
 
@@ -99,15 +110,20 @@ def to_persistent(module: nn.Module, module_src: str = MODULE_SRC, extra_state: 
     kind = type(module).__name__
     if kind == "TriPlaneGenerator":  # the official generator also holds its (parameter-free) renderer
         marcher = _plain("training.volumetric_rendering.ray_marcher", "MipRayMarcher2", _module_state())
-        renderer = _plain("training.volumetric_rendering.renderer", "ImportanceRenderer",
-                          {**_module_state(children=collections.OrderedDict(ray_marcher=marcher)), "plane_axes": torch.eye(3)})
+        renderer = _plain(
+            "training.volumetric_rendering.renderer",
+            "ImportanceRenderer",
+            {**_module_state(children=collections.OrderedDict(ray_marcher=marcher)), "plane_axes": torch.eye(3)},
+        )
         sampler = _plain("training.volumetric_rendering.ray_sampler", "RaySampler", _module_state())
         children = collections.OrderedDict([("renderer", renderer), ("ray_sampler", sampler), *children.items()])
     if kind not in CLASS_NAMES and kind not in PLAIN_NAMES:  # nn.Sequential, nn.Softplus: pickled as the real classes
         clone = type(module)() if not isinstance(module, nn.Softplus) else nn.Softplus()
         clone.__dict__["_modules"] = children
         return clone
-    params = collections.OrderedDict((k, nn.Parameter(v.detach().clone(), requires_grad=False)) for k, v in module._parameters.items())
+    params = collections.OrderedDict(
+        (k, nn.Parameter(v.detach().clone(), requires_grad=False)) for k, v in module._parameters.items()
+    )
     buffers = collections.OrderedDict((k, v.detach().clone()) for k, v in module._buffers.items())
     state = _module_state(params, buffers, children)
     if kind in PLAIN_NAMES:
@@ -118,15 +134,40 @@ def to_persistent(module: nn.Module, module_src: str = MODULE_SRC, extra_state: 
     return Persistent(CLASS_NAMES[type(module).__name__], state, module_src)
 
 
-def write_network_pickle(path, generator, neural_rendering_resolution=128, module_src: str = MODULE_SRC, extra_entries=None):
+def write_network_pickle(
+    path, generator, neural_rendering_resolution=128, module_src: str = MODULE_SRC, extra_entries=None
+):
     _, util = _install_fake_modules()
-    rk = util.EasyDict(depth_resolution=48, depth_resolution_importance=48, ray_start=2.25, ray_end=3.3, box_warp=1,
-                       avg_camera_radius=2.7, avg_camera_pivot=[0, 0, 0.2], c_scale=1.0, c_gen_conditioning_zero=False,
-                       superresolution_module="training.superresolution.SuperresolutionHybrid8XDC")
-    extra = {"neural_rendering_resolution": neural_rendering_resolution, "rendering_kwargs": rk,
-             "_init_kwargs": {"z_dim": 512, "c_dim": 25, "w_dim": 512, "rendering_kwargs": rk, "conv_clamp": None, "sr_num_fp16_res": 4}}
-    data = {"G_ema": to_persistent(generator, module_src, extra), "D": Persistent("training.dual_discriminator.DualDiscriminator", {}),
-            "training_set_kwargs": util.EasyDict(resolution=512), "augment_pipe": None}
+    rk = util.EasyDict(
+        depth_resolution=48,
+        depth_resolution_importance=48,
+        ray_start=2.25,
+        ray_end=3.3,
+        box_warp=1,
+        avg_camera_radius=2.7,
+        avg_camera_pivot=[0, 0, 0.2],
+        c_scale=1.0,
+        c_gen_conditioning_zero=False,
+        superresolution_module="training.superresolution.SuperresolutionHybrid8XDC",
+    )
+    extra = {
+        "neural_rendering_resolution": neural_rendering_resolution,
+        "rendering_kwargs": rk,
+        "_init_kwargs": {
+            "z_dim": 512,
+            "c_dim": 25,
+            "w_dim": 512,
+            "rendering_kwargs": rk,
+            "conv_clamp": None,
+            "sr_num_fp16_res": 4,
+        },
+    }
+    data = {
+        "G_ema": to_persistent(generator, module_src, extra),
+        "D": Persistent("training.dual_discriminator.DualDiscriminator", {}),
+        "training_set_kwargs": util.EasyDict(resolution=512),
+        "augment_pipe": None,
+    }
     data.update(extra_entries or {})
     with open(path, "wb") as f:
         pickle.dump(data, f)

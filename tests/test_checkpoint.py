@@ -1,10 +1,10 @@
-import torch
 import pytest
+import torch
 
-from nfe_engine.checkpoint import load_model, save_model
-from nfe_engine.config import GeneratorConfig, preset
 from nfe_engine.errors import CheckpointError
-from nfe_engine.generator import TriPlaneGenerator
+from nfe_engine.formats.model_file import load_model, save_model
+from nfe_engine.model.config import GeneratorConfig, preset
+from nfe_engine.model.generator import TriPlaneGenerator
 
 
 def test_model_file_round_trip_is_bit_exact(tmp_path, tiny_generator):
@@ -32,7 +32,11 @@ def test_strict_loading_names_the_offending_keys(tmp_path, tiny_generator):
     state["superresolution.block0.conv0.bias"] = torch.zeros(3)
     state["extra.thing"] = torch.zeros(1)
     path = tmp_path / "bad.safetensors"
-    save_file(state, str(path), metadata={"format": "nfe-model", "format_version": "1", "config": tiny_generator.cfg.to_json()})
+    save_file(
+        state,
+        str(path),
+        metadata={"format": "nfe-model", "format_version": "1", "config": tiny_generator.cfg.to_json()},
+    )
     with pytest.raises(CheckpointError) as err:
         load_model(path)
     msg = str(err.value)

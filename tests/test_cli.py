@@ -7,7 +7,7 @@ import sys
 import numpy as np
 
 from nfe_engine.cli import main
-from nfe_engine.image_io import read_image
+from nfe_engine.formats.image_io import read_image
 from nfe_engine.labels import PALETTE
 
 
@@ -16,9 +16,27 @@ def test_generate_then_render_writes_all_outputs(tmp_path, capsys):
     assert main(["generate", "--model", "init:tiny", "--seed", "7", "--out", str(face), "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["outputs"]["face"] == str(face) and face.is_file()
-    args = ["render", str(face), "--model", "init:tiny", "--yaw", "25", "--pitch", "-5", "--size", "64",
-            "--out", str(tmp_path / "rgb.png"), "--labels", str(tmp_path / "labels.png"), "--depth", str(tmp_path / "depth.exr"),
-            "--raw", str(tmp_path / "raw.png"), "--json"]
+    args = [
+        "render",
+        str(face),
+        "--model",
+        "init:tiny",
+        "--yaw",
+        "25",
+        "--pitch",
+        "-5",
+        "--size",
+        "64",
+        "--out",
+        str(tmp_path / "rgb.png"),
+        "--labels",
+        str(tmp_path / "labels.png"),
+        "--depth",
+        str(tmp_path / "depth.exr"),
+        "--raw",
+        str(tmp_path / "raw.png"),
+        "--json",
+    ]
     assert main(args) == 0
     result = json.loads(capsys.readouterr().out)
     assert set(result["outputs"]) == {"rgb", "labels", "depth", "raw"} and "warnings" not in result
@@ -35,7 +53,10 @@ def test_errors_are_one_line_with_exit_code_2(tmp_path):
         return subprocess.run([sys.executable, "-m", "nfe_engine", *args], capture_output=True, text=True)
 
     for args, needle in (
-        (["render", str(tmp_path / "missing.nfe"), "--model", "init:tiny", "--out", str(tmp_path / "x.png")], "does not exist"),
+        (
+            ["render", str(tmp_path / "missing.nfe"), "--model", "init:tiny", "--out", str(tmp_path / "x.png")],
+            "does not exist",
+        ),
         (["generate", "--model", "init:tiny", "--out", str(tmp_path / "nofolder" / "f.nfe")], "does not exist"),
         (["generate", "--model", "init:nope", "--out", str(tmp_path / "f.nfe")], "accepted: ffhq512"),
         (["generate", "--seed", "abc", "--out", "f.nfe"], "expected a seed"),
@@ -58,7 +79,10 @@ def test_bad_values_and_outputs_are_refused_before_any_work(tmp_path, capsys):
         (["render", str(face), "--pitch", "90", "--out", str(tmp_path / "r.png")], "strictly between -90 and 90"),
         (["render", str(face), "--fov", "0", "--out", str(tmp_path / "r.png")], "field of view"),
         (["render", str(face), "--size", "0", "--out", str(tmp_path / "r.png")], "between 8 and 4096"),
-        (["render", str(face), "--out", str(tmp_path / "r.png"), "--labels", str(tmp_path / "none" / "l.png")], "does not exist"),
+        (
+            ["render", str(face), "--out", str(tmp_path / "r.png"), "--labels", str(tmp_path / "none" / "l.png")],
+            "does not exist",
+        ),
         (["generate", "--truncation", "nan", "--out", str(tmp_path / "g.nfe")], "truncation"),
         (["generate", "--seed", "-1", "--out", str(tmp_path / "g.nfe")], "expected a seed"),
         (["generate", "--out", str(tmp_path / "g.png")], "expected a .nfe"),
@@ -69,7 +93,10 @@ def test_bad_values_and_outputs_are_refused_before_any_work(tmp_path, capsys):
         (["mesh", str(face), "--uv-faces", "5", "--out", str(tmp_path / "m.glb")], "at least 500"),
         (["mesh", str(face), "--scale", "0", "--out", str(tmp_path / "m.glb")], "positive number"),
         (["synth", "--out", str(face)], "is a file"),
-        (["train", "nfe", "--base", str(face), "--heads", "10", "--out", str(tmp_path / "run")], "options of nfe train base"),
+        (
+            ["train", "nfe", "--base", str(face), "--heads", "10", "--out", str(tmp_path / "run")],
+            "unrecognized arguments: --heads",
+        ),
     ):
         assert main([*args, *tiny] if args[0] not in ("synth", "train") else args) == 2, args
         err = capsys.readouterr().err.strip().splitlines()
@@ -94,7 +121,10 @@ def test_a_face_from_another_model_of_the_same_shapes_renders_with_a_warning(tmp
     assert main(["generate", "--model", "init:tiny", "--out", str(face)]) == 0
     dataclasses.replace(Face.load(face), model_id="tiny:0123abcd").save(face)  # as an earlier model file made it
     capsys.readouterr()
-    assert main(["render", str(face), "--model", "init:tiny", "--size", "32", "--out", str(tmp_path / "x.png"), "--json"]) == 0
+    assert (
+        main(["render", str(face), "--model", "init:tiny", "--size", "32", "--out", str(tmp_path / "x.png"), "--json"])
+        == 0
+    )
     captured = capsys.readouterr()
     (note,) = json.loads(captured.out)["warnings"]
     assert "tiny:0123abcd" in note and "init:tiny:seed0" in note
@@ -105,9 +135,9 @@ def test_a_face_from_another_model_of_the_same_shapes_renders_with_a_warning(tmp
 
 
 def test_convert_writes_a_loadable_model(tmp_path, capsys):
-    from nfe_engine.config import preset
     from nfe_engine.engine import Engine
-    from nfe_engine.generator import TriPlaneGenerator
+    from nfe_engine.model.config import preset
+    from nfe_engine.model.generator import TriPlaneGenerator
 
     from .eg3d_pickle_writer import write_network_pickle
 

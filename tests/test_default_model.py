@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from nfe_engine.camera import Camera
-from nfe_engine.checkpoint import load_model
 from nfe_engine.engine import EMBEDDED_MODEL, Engine
 from nfe_engine.errors import NFEError
-from nfe_engine.evaluation import EMBEDDED_BASE
+from nfe_engine.evaluation.model_eval import EMBEDDED_BASE
+from nfe_engine.formats.model_file import load_model
 from nfe_engine.labels import label_index
 from nfe_engine.synthetic.world import SyntheticWorld
 
@@ -29,7 +29,9 @@ def test_default_model_is_small_and_disentangled(engine):
 
 def test_a_mask_painted_at_another_size_changes_only_what_was_painted(engine):
     face, cam = engine.generate(seed=900_001), Camera.orbit(20, 0)
-    own = engine.render(face, cam, 256, ("labels",), jitter=False)["labels"]  # the add-on's preview size, not the model's 128
+    own = engine.render(face, cam, 256, ("labels",), jitter=False)[
+        "labels"
+    ]  # the add-on's preview size, not the model's 128
     with pytest.raises(NFEError, match="nothing to edit"):  # shrunk to 128, its edges would not be the 128 render's
         engine.edit(face, cam, own, steps=1)
     painted = own.copy()
@@ -38,7 +40,9 @@ def test_a_mask_painted_at_another_size_changes_only_what_was_painted(engine):
     # the stroke (16 x 32 at 128 px) grown by 3 px, and no edge the resampling moved
     assert 0 < edited.history[-1]["roi_pixels"] <= (16 + 6) * (32 + 6)
     thin = own.copy()
-    thin[41, 96:160] = label_index("glasses")  # one pixel thick on an odd row: nearest-neighbour shrinking would drop it
+    thin[41, 96:160] = label_index(
+        "glasses"
+    )  # one pixel thick on an odd row: nearest-neighbour shrinking would drop it
     edited = engine.edit(face, cam, thin, steps=1)
     assert "glasses" in edited.history[-1]["iou"] and edited.history[-1]["roi_pixels"] <= (1 + 6) * (32 + 6)
 
@@ -101,19 +105,24 @@ def test_mesh_level_sits_where_the_rays_become_opaque(engine):
 
 
 def test_nfe_eval_protocol_on_two_heads(tmp_path):
-    from nfe_engine.evaluation import evaluate
-    from nfe_engine.training.base_data import ViewSet
+    from nfe_engine.evaluation.model_eval import evaluate
+    from nfe_engine.training.view_sets import ViewSet
 
-    result = evaluate("default", cache=tmp_path, view_set=ViewSet(first_seed=900_000, heads=2, views=2, size=64, yaw_range=35.0),
-                      parser_cache=tmp_path, parser_views=4)
+    result = evaluate(
+        "default",
+        cache=tmp_path,
+        view_set=ViewSet(first_seed=900_000, heads=2, views=2, size=64, yaw_range=35.0),
+        parser_cache=tmp_path,
+        parser_views=4,
+    )
     assert result["set"]["views"] == 4 and result["set"]["size"] == 64
     dis = result["disentanglement"]
     assert dis["label_agreement"] == 1.0 and dis["depth_change"] == 0.0  # Psi_geo never sees F_app
     masks = result["masks"]
     assert 0.0 < masks["miou"] < 1.0 and 0.0 < masks["miou_vs_teacher"] < 1.0
     assert masks["iou"]["background"] > 0.7 and masks["iou_vs_teacher"]["background"] > 0.7
-    from nfe_engine.checkpoint import read_metadata
     from nfe_engine.engine import EMBEDDED_MODEL
+    from nfe_engine.formats.model_file import read_metadata
     from nfe_engine.training.parser import teacher_of
 
     assert masks["teacher"] == teacher_of(read_metadata(EMBEDDED_MODEL)).name  # the shipped Theta that taught it

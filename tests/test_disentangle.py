@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from nfe_engine.camera import Camera
-from nfe_engine.config import preset
-from nfe_engine.decoders import DisentangledDecoder, OSGDecoder
-from nfe_engine.disentangle import AppearanceStats, denormalise, normalise
-from nfe_engine.generator import TriPlaneGenerator
+from nfe_engine.model.config import preset
+from nfe_engine.model.decoders import DisentangledDecoder, OSGDecoder
+from nfe_engine.model.disentangle import AppearanceStats, denormalise, normalise
+from nfe_engine.model.generator import TriPlaneGenerator
 
 
 def test_denormalising_with_own_statistics_gives_planes_back():
@@ -27,8 +27,12 @@ def _render(gen, ws, stats_from=None, reference=False):
         stats = stats_from
     cam = Camera.orbit(15, 5)
     return gen.render_field(
-        gen.field(normalised, stats, reference=reference), torch.from_numpy(cam.cam2world)[None],
-        torch.from_numpy(cam.intrinsics)[None], resolution=24, jitter=True, generator=torch.Generator().manual_seed(0),
+        gen.field(normalised, stats, reference=reference),
+        torch.from_numpy(cam.cam2world)[None],
+        torch.from_numpy(cam.intrinsics)[None],
+        resolution=24,
+        jitter=True,
+        generator=torch.Generator().manual_seed(0),
     )
 
 
@@ -84,7 +88,7 @@ def test_editing_ablation_decoders_let_appearance_reach_geometry(variant, tmp_pa
     """The two editing ablations: their geometry (density, labels) moves with another face's
     statistics, which the paper's decoder forbids; both fast and reference sampling agree; the variant
     and its parameter names survive a save and load."""
-    from nfe_engine.checkpoint import load_model, save_model
+    from nfe_engine.formats.model_file import load_model, save_model
 
     torch.manual_seed(0)
     g = TriPlaneGenerator(dataclasses.replace(preset("tiny"), decoder_variant=variant)).eval()
@@ -118,7 +122,9 @@ def test_unknown_decoder_variant_is_refused():
 def test_density_alone_is_the_fields_density(variant, reference):
     """`TriPlaneField.density` (what meshes sample) skips colour and labels but gives the same sigma."""
     torch.manual_seed(0)
-    cfg = dataclasses.replace(preset("tiny"), disentangled=variant is not None, **({"decoder_variant": variant} if variant else {}))
+    cfg = dataclasses.replace(
+        preset("tiny"), disentangled=variant is not None, **({"decoder_variant": variant} if variant else {})
+    )
     g = TriPlaneGenerator(cfg).eval()
     c = torch.from_numpy(Camera.frontal().label())[None]
     with torch.no_grad():

@@ -4,7 +4,7 @@ not the figures."""
 import numpy as np
 
 from nfe_engine.camera import Camera
-from nfe_engine.edit_eval import EDIT_LABELS, evaluate_edits, evaluate_inversion, fraction_grid_iou
+from nfe_engine.evaluation.edit_eval import EDIT_LABELS, evaluate_edits, evaluate_inversion, fraction_grid_iou
 from nfe_engine.labels import label_index
 from nfe_engine.synthetic.world import SyntheticWorld
 
@@ -14,9 +14,13 @@ def test_edit_target_is_the_models_mask_with_the_oracles_change(tiny_engine):
     (case,) = cases
     world = SyntheticWorld()
     cam = Camera.orbit(summary["yaw"], 0.0)
-    truth = world.render([world.params(case.seed), world.params(case.seed, edits=("add_glasses",))], [cam, cam], 64)["labels"]
+    truth = world.render([world.params(case.seed), world.params(case.seed, edits=("add_glasses",))], [cam, cam], 64)[
+        "labels"
+    ]
     glasses = label_index("glasses")
-    changed = (truth[0] != truth[1]) & ((truth[0] == glasses) | (truth[1] == glasses))  # only the edit's labels are painted
+    changed = (truth[0] != truth[1]) & (
+        (truth[0] == glasses) | (truth[1] == glasses)
+    )  # only the edit's labels are painted
     assert changed.sum() >= 10 and case.figures["changed_pixels"] == changed.sum()
     assert np.array_equal(case.target[changed], truth[1][changed])
     assert np.array_equal(case.target[~changed], case.source_mask[~changed])
@@ -34,7 +38,7 @@ def test_inversion_measures_input_and_side_views(tiny_engine):
 
 
 def test_an_opened_mouth_paints_the_mouth_and_the_moved_lip_but_not_the_hair():
-    from nfe_engine.edit_eval import _changed
+    from nfe_engine.evaluation.edit_eval import _changed
 
     L = label_index
     before = np.array([[L("lip"), L("skin"), L("hair"), L("skin")]])
@@ -44,7 +48,7 @@ def test_an_opened_mouth_paints_the_mouth_and_the_moved_lip_but_not_the_hair():
 
 
 def test_iou_of_two_empty_masks_is_undefined_and_left_out_of_means():
-    from nfe_engine.edit_eval import _iou, _mean
+    from nfe_engine.evaluation.edit_eval import _iou, _mean
 
     empty, one = np.zeros((2, 2), bool), np.eye(2, dtype=bool)
     assert _iou(empty, empty) is None and _iou(one, one) == 1.0 and _iou(one, empty) == 0.0
@@ -52,7 +56,7 @@ def test_iou_of_two_empty_masks_is_undefined_and_left_out_of_means():
 
 
 def test_a_grown_or_moved_part_is_painted_whole_where_the_edited_head_has_it():
-    from nfe_engine.edit_eval import paint_target
+    from nfe_engine.evaluation.edit_eval import paint_target
 
     L = label_index
     model = np.array([[L("skin"), L("skin"), L("nose"), L("skin"), L("nose")]])  # a faint nose, one pixel astray
@@ -61,7 +65,9 @@ def test_a_grown_or_moved_part_is_painted_whole_where_the_edited_head_has_it():
     assert paint_target(model, before, after, "bigger_nose").tolist() == [[L("nose")] * 3 + [L("skin")] * 2]
     hair = np.array([[L("hair"), L("skin"), L("skin"), L("skin"), L("skin")]])
     longer = np.array([[L("hair"), L("hair"), L("skin"), L("skin"), L("skin")]])
-    assert paint_target(model, hair, longer, "hair_longer").tolist() == [[L("skin"), L("hair"), L("nose"), L("skin"), L("nose")]]
+    assert paint_target(model, hair, longer, "hair_longer").tolist() == [
+        [L("skin"), L("hair"), L("nose"), L("skin"), L("nose")]
+    ]
 
 
 def test_fraction_grid_iou_is_how_far_a_coarse_ray_grid_blurs_a_shape():

@@ -8,10 +8,10 @@ import pytest
 
 from nfe_engine.camera import Camera
 from nfe_engine.cli import main
-from nfe_engine.editing import Cancelled, edit_warnings, painted_iou
-from nfe_engine.errors import NFEError
+from nfe_engine.editing.mask_edit import edit_warnings, painted_iou
+from nfe_engine.errors import Cancelled, NFEError
 from nfe_engine.face import Face
-from nfe_engine.image_io import colourise_labels, write_png
+from nfe_engine.formats.image_io import colourise_labels, write_png
 from nfe_engine.labels import label_index
 
 CAM = Camera.orbit(20, 5)
@@ -43,11 +43,21 @@ def test_edit_moves_the_mask_toward_the_target_and_records_history(tiny_engine):
     face = tiny_engine.generate(seed=3)
     before, target = _target(tiny_engine, face)
     losses = []
-    edited = tiny_engine.edit(face, CAM, target, steps=4, size=64, lr=0.05, progress=lambda s, n, l: losses.append(l["ce"]))
+    edited = tiny_engine.edit(
+        face,
+        CAM,
+        target,
+        steps=4,
+        size=64,
+        lr=0.05,
+        progress=lambda s, n, step_losses: losses.append(step_losses["ce"]),
+    )
     assert len(losses) == 4 and losses[-1] < losses[0]
     assert edited.history[-1]["op"] == "edit" and edited.history[-1]["steps"] == 4
     assert "hair" in edited.history[-1]["labels"]
-    assert set(edited.history[-1]["iou"]) == {"hair", "lip"} and all(0 <= v <= 1 for v in edited.history[-1]["iou"].values())
+    assert set(edited.history[-1]["iou"]) == {"hair", "lip"} and all(
+        0 <= v <= 1 for v in edited.history[-1]["iou"].values()
+    )
     assert edited.appearance.mean.equal(face.appearance.mean) and edited.appearance.std.equal(face.appearance.std)
     assert not edited.ws.equal(face.ws)
     again = tiny_engine.edit(edited, CAM, target, steps=1, size=64)  # edits stack up in the history
@@ -101,7 +111,9 @@ def test_painted_iou_and_the_warning_for_what_an_edit_could_not_draw():
     roi[1, 0] = False  # the spill is outside the region, so not counted
     assert painted_iou(target, before, after, roi)["hair"] == 0.75
     (note,) = edit_warnings({"op": "edit", "iou": iou})
-    before[1, :] = target[1, :] = hair  # hair already there beside the stroke, and the edit drew nothing: 0, not the old hair's share
+    before[1, :] = target[1, :] = (
+        hair  # hair already there beside the stroke, and the edit drew nothing: 0, not the old hair's share
+    )
     assert painted_iou(target, before, before, np.ones((4, 4), bool)) == {"hair": 0.0, "nose": 0.0}
     assert "nose at IoU 0.00" in note and edit_warnings({"op": "edit"}) == []
 
@@ -114,17 +126,78 @@ def test_cli_edit_and_style(tmp_path, tiny_engine, capsys):
     big = np.repeat(np.repeat(target, 3, axis=0), 3, axis=1)  # another size: resized with nearest
     write_png(tmp_path / "mask.png", colourise_labels(big))
     capsys.readouterr()
-    assert main(["edit", str(tmp_path / "a.nfe"), "--model", "init:tiny", "--mask", str(tmp_path / "mask.png"), "--yaw", "10",
-                 "--steps", "2", "--out", str(tmp_path / "edited.nfe"), "--json"]) == 0
+    assert (
+        main(
+            [
+                "edit",
+                str(tmp_path / "a.nfe"),
+                "--model",
+                "init:tiny",
+                "--mask",
+                str(tmp_path / "mask.png"),
+                "--yaw",
+                "10",
+                "--steps",
+                "2",
+                "--out",
+                str(tmp_path / "edited.nfe"),
+                "--json",
+            ]
+        )
+        == 0
+    )
     result = json.loads(capsys.readouterr().out)
     assert result["edit"] == Face.load(tmp_path / "edited.nfe").history[-1] and result["edit"]["op"] == "edit"
     assert result.get("warnings", []) == edit_warnings(result["edit"])
-    assert main(["style", str(tmp_path / "a.nfe"), "--model", "init:tiny", "--appearance", str(tmp_path / "b.nfe"), "--mix", "0.5",
-                 "--out", str(tmp_path / "s.nfe")]) == 0
+    assert (
+        main(
+            [
+                "style",
+                str(tmp_path / "a.nfe"),
+                "--model",
+                "init:tiny",
+                "--appearance",
+                str(tmp_path / "b.nfe"),
+                "--mix",
+                "0.5",
+                "--out",
+                str(tmp_path / "s.nfe"),
+            ]
+        )
+        == 0
+    )
     assert Face.load(tmp_path / "s.nfe").history[-1]["mix"] == 0.5
-    assert main(["style", str(tmp_path / "a.nfe"), "--model", "init:tiny", "--appearance", str(tmp_path / "b.nfe"), "--mix", "2",
-                 "--out", str(tmp_path / "s2.nfe")]) == 2
+    assert (
+        main(
+            [
+                "style",
+                str(tmp_path / "a.nfe"),
+                "--model",
+                "init:tiny",
+                "--appearance",
+                str(tmp_path / "b.nfe"),
+                "--mix",
+                "2",
+                "--out",
+                str(tmp_path / "s2.nfe"),
+            ]
+        )
+        == 2
+    )
     write_png(tmp_path / "bad.png", np.full((8, 8, 3), 0.5, np.float32))
-    assert main(["edit", str(tmp_path / "a.nfe"), "--model", "init:tiny", "--mask", str(tmp_path / "bad.png"),
-                 "--out", str(tmp_path / "e2.nfe")]) == 2
+    assert (
+        main(
+            [
+                "edit",
+                str(tmp_path / "a.nfe"),
+                "--model",
+                "init:tiny",
+                "--mask",
+                str(tmp_path / "bad.png"),
+                "--out",
+                str(tmp_path / "e2.nfe"),
+            ]
+        )
+        == 2
+    )
     assert not (tmp_path / "e2.nfe").exists()

@@ -7,10 +7,10 @@ import subprocess
 import pytest
 import torch
 
-from nfe_engine.config import preset
-from nfe_engine.eg3d_pickle import import_generator
 from nfe_engine.errors import CheckpointError
-from nfe_engine.generator import TriPlaneGenerator
+from nfe_engine.formats.eg3d_pickle import import_generator
+from nfe_engine.model.config import preset
+from nfe_engine.model.generator import TriPlaneGenerator
 
 from .eg3d_pickle_writer import write_network_pickle
 
@@ -68,11 +68,14 @@ class _Evil:
         return (self.fn, self.args)
 
 
-@pytest.mark.parametrize("make", [
-    lambda s: _Evil(os.system, (f"touch {s}",)),
-    lambda s: _Evil(eval, (f"open({str(s)!r}, 'w')",)),
-    lambda s: _Evil(subprocess.Popen, (["touch", str(s)],)),
-])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda s: _Evil(os.system, (f"touch {s}",)),
+        lambda s: _Evil(eval, (f"open({str(s)!r}, 'w')",)),
+        lambda s: _Evil(subprocess.Popen, (["touch", str(s)],)),
+    ],
+)
 def test_malicious_pickles_are_refused_and_run_nothing(tmp_path, make):
     sentinel = tmp_path / "sentinel"
     path = tmp_path / "evil.pkl"
@@ -86,7 +89,11 @@ def test_malicious_pickles_are_refused_and_run_nothing(tmp_path, make):
 def test_malicious_object_hidden_inside_a_network_is_refused(tmp_path, eg3d_source):
     sentinel = tmp_path / "sentinel"
     path = tmp_path / "evil.pkl"
-    write_network_pickle(path, TriPlaneGenerator(preset("tiny")), extra_entries={"augment_pipe": _Evil(os.system, (f"touch {sentinel}",))})
+    write_network_pickle(
+        path,
+        TriPlaneGenerator(preset("tiny")),
+        extra_entries={"augment_pipe": _Evil(os.system, (f"touch {sentinel}",))},
+    )
     with pytest.raises(CheckpointError, match="system"):
         import_generator(path)
     assert not sentinel.exists()
@@ -114,8 +121,7 @@ def test_wrong_shapes_and_missing_network_are_reported(tmp_path):
 
 def test_pickle_cannot_alter_functions_of_the_process(tmp_path):
     # BUILD on an allowed global would set attributes of the real torch function for every later load
-    evil = (b"\x80\x04\x8c\x0ctorch._utils\x8c\x12_rebuild_tensor_v2\x93N}\x8c\x0c__defaults__"
-            b"\x8c\x05POWND\x85s\x86b0}.")
+    evil = b"\x80\x04\x8c\x0ctorch._utils\x8c\x12_rebuild_tensor_v2\x93N}\x8c\x0c__defaults__\x8c\x05POWND\x85s\x86b0}."
     path = tmp_path / "build.pkl"
     path.write_bytes(evil)
     defaults = torch._utils._rebuild_tensor_v2.__defaults__

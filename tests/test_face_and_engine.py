@@ -36,7 +36,9 @@ def test_new_views_and_appearances_reuse_cached_planes(tiny_engine):
 
 def test_render_outputs_have_documented_shapes_and_ranges(tiny_engine):
     face = tiny_engine.generate(seed=3)
-    out = tiny_engine.render(face, Camera.orbit(15, 5), size=96, outputs=("rgb", "rgb_raw", "labels", "logits", "depth", "opacity"))
+    out = tiny_engine.render(
+        face, Camera.orbit(15, 5), size=96, outputs=("rgb", "rgb_raw", "labels", "logits", "depth", "opacity")
+    )
     assert out["rgb"].shape == (96, 96, 3) and out["rgb"].dtype == np.float32
     assert 0 <= out["rgb"].min() and out["rgb"].max() <= 1
     assert out["rgb_raw"].shape == (32, 32, 3)
@@ -52,7 +54,10 @@ def test_render_is_deterministic_per_seed_and_without_jitter(tiny_engine):
     a = tiny_engine.render(face, cam, seed=5)["rgb"]
     assert np.array_equal(a, tiny_engine.render(face, cam, seed=5)["rgb"])
     assert not np.array_equal(a, tiny_engine.render(face, cam, seed=6)["rgb"])
-    assert np.array_equal(tiny_engine.render(face, cam, jitter=False, seed=1)["rgb"], tiny_engine.render(face, cam, jitter=False, seed=2)["rgb"])
+    assert np.array_equal(
+        tiny_engine.render(face, cam, jitter=False, seed=1)["rgb"],
+        tiny_engine.render(face, cam, jitter=False, seed=2)["rgb"],
+    )
 
 
 def test_geometry_outputs_unchanged_by_another_faces_appearance(tiny_engine):
@@ -73,9 +78,13 @@ def test_face_file_round_trip_is_bit_exact(tmp_path, tiny_engine):
     face.save(path)
     back = Face.load(path)
     assert torch.equal(back.ws, face.ws)
-    assert torch.equal(back.appearance.mean, face.appearance.mean) and torch.equal(back.appearance.std, face.appearance.std)
+    assert torch.equal(back.appearance.mean, face.appearance.mean) and torch.equal(
+        back.appearance.std, face.appearance.std
+    )
     assert (back.model_id, back.seed, back.truncation, back.history) == (face.model_id, 8, 0.5, face.history)
-    assert np.array_equal(tiny_engine.render(back, Camera.frontal())["rgb"], tiny_engine.render(face, Camera.frontal())["rgb"])
+    assert np.array_equal(
+        tiny_engine.render(back, Camera.frontal())["rgb"], tiny_engine.render(face, Camera.frontal())["rgb"]
+    )
 
 
 def test_failed_save_keeps_the_previous_file(tmp_path, tiny_engine, monkeypatch):
@@ -130,7 +139,11 @@ def test_damaged_face_files_are_refused_with_what_is_wrong(tmp_path, tiny_engine
 
     def damaged(name, meta_changes=None, **tensor_changes):
         out = tmp_path / name
-        save_file({k: v.contiguous() for k, v in {**tensors, **tensor_changes}.items()}, str(out), metadata={**meta, **(meta_changes or {})})
+        save_file(
+            {k: v.contiguous() for k, v in {**tensors, **tensor_changes}.items()},
+            str(out),
+            metadata={**meta, **(meta_changes or {})},
+        )
         return out
 
     cases = [
@@ -142,8 +155,13 @@ def test_damaged_face_files_are_refused_with_what_is_wrong(tmp_path, tiny_engine
     for bad, needle in cases:
         with pytest.raises(NFEError, match=needle):
             Face.load(bad)
-    narrow = Face.load(damaged("narrow.nfe", appearance_mean=tensors["appearance_mean"][..., :16],
-                               appearance_std=tensors["appearance_std"][..., :16]))
+    narrow = Face.load(
+        damaged(
+            "narrow.nfe",
+            appearance_mean=tensors["appearance_mean"][..., :16],
+            appearance_std=tensors["appearance_std"][..., :16],
+        )
+    )
     with pytest.raises(NFEError, match="16 channels per plane"):
         tiny_engine.check_face(narrow)
 

@@ -4,11 +4,13 @@ import pytest
 import torch
 
 from nfe_engine.camera import Camera
-from nfe_engine.config import preset
-from nfe_engine.generator import TriPlaneGenerator
+from nfe_engine.model.config import preset
+from nfe_engine.model.generator import TriPlaneGenerator
 
 
-@pytest.mark.parametrize("name,z,w,num_ws,plane_res,out_res", [("tiny", 128, 128, 10, 64, 128), ("ffhq512", 512, 512, 14, 256, 512)])
+@pytest.mark.parametrize(
+    "name,z,w,num_ws,plane_res,out_res", [("tiny", 128, 128, 10, 64, 128), ("ffhq512", 512, 512, 14, 256, 512)]
+)
 def test_every_stage_has_the_documented_shape(name, z, w, num_ws, plane_res, out_res):
     torch.manual_seed(0)
     g = TriPlaneGenerator(preset(name)).eval()
@@ -26,8 +28,12 @@ def test_every_stage_has_the_documented_shape(name, z, w, num_ws, plane_res, out
         sigma, feats = field(torch.rand(2, 50, 3) - 0.5)
         assert sigma.shape == (2, 50, 1) and feats.shape == (2, 50, field.feature_channels)
         r = 16  # a small neural render keeps the ffhq512 case quick; the SR resizes it to its input size
-        out = g.render_field(field, torch.from_numpy(cam.cam2world)[None].expand(2, -1, -1),
-                             torch.from_numpy(cam.intrinsics)[None].expand(2, -1, -1), resolution=r)
+        out = g.render_field(
+            field,
+            torch.from_numpy(cam.cam2world)[None].expand(2, -1, -1),
+            torch.from_numpy(cam.intrinsics)[None].expand(2, -1, -1),
+            resolution=r,
+        )
         assert out["feature_image"].shape == (2, 32, r, r)
         assert out["rgb_raw"].shape == (2, 3, r, r)
         assert out["depth"].shape == out["opacity"].shape == (2, 1, r, r)

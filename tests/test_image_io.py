@@ -4,8 +4,17 @@ import numpy as np
 import pytest
 
 from nfe_engine.errors import NFEError
-from nfe_engine.image_io import (colourise_labels, linear_to_srgb, read_image, read_label_mask, srgb_to_linear,
-                                 write_exr, write_jpeg, write_png, write_render)
+from nfe_engine.formats.image_io import (
+    colourise_labels,
+    linear_to_srgb,
+    read_image,
+    read_label_mask,
+    srgb_to_linear,
+    write_exr,
+    write_jpeg,
+    write_png,
+    write_render,
+)
 
 
 def test_png_8_and_16_bit_and_exr_round_trips(tmp_path):
@@ -52,7 +61,7 @@ def test_label_masks_round_trip_snap_and_refuse_unknown_colours(tmp_path):
 
 
 def test_outputs_written_together_land_all_or_none_with_the_usual_permissions(tmp_path):
-    from nfe_engine.image_io import atomic_group, check_output
+    from nfe_engine.formats.image_io import atomic_group, check_output
 
     pixels = np.full((4, 4, 3), 0.5, np.float32)
     with pytest.raises(RuntimeError):
@@ -79,16 +88,23 @@ def test_outputs_written_together_land_all_or_none_with_the_usual_permissions(tm
             write_png(claim(tmp_path / "d.png"), np.zeros((0, 0, 3), np.uint8))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "b.json"]
     (tmp_path / "dir.png").mkdir()
-    for path, needle in ((tmp_path / "dir.png", "it is a folder"), (tmp_path / "a.png" / "x.png", "is not a folder"),
-                         (tmp_path / "none" / "x.png", "does not exist"), (tmp_path / "x.jpg", "expected a .png")):
+    for path, needle in (
+        (tmp_path / "dir.png", "it is a folder"),
+        (tmp_path / "a.png" / "x.png", "is not a folder"),
+        (tmp_path / "none" / "x.png", "does not exist"),
+        (tmp_path / "x.jpg", "expected a .png"),
+    ):
         with pytest.raises(NFEError, match=needle):
             check_output(path, (".png",))
 
 
 def test_render_outputs_are_written_in_their_formats_all_or_none(tmp_path):
     rng = np.random.default_rng(1)
-    result = {"rgb": rng.random((6, 6, 3)).astype(np.float32), "labels": rng.integers(0, 15, (6, 6)).astype(np.uint8),
-              "depth": rng.random((6, 6)).astype(np.float32)}
+    result = {
+        "rgb": rng.random((6, 6, 3)).astype(np.float32),
+        "labels": rng.integers(0, 15, (6, 6)).astype(np.uint8),
+        "depth": rng.random((6, 6)).astype(np.float32),
+    }
     paths = {"rgb": tmp_path / "rgb.png", "labels": tmp_path / "labels.png", "depth": tmp_path / "depth.exr"}
     assert write_render(result, paths) == {k: str(v) for k, v in paths.items()}
     assert np.array_equal(read_label_mask(paths["labels"]), result["labels"])

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from nfe_engine.camera import Camera
+from nfe_engine.editing.inversion import align, as_rgb_float, estimate_pose, ffhq_quad, find_landmarks
 from nfe_engine.errors import NFEError
 from nfe_engine.face import Face
-from nfe_engine.image_io import read_image
-from nfe_engine.inversion import align, as_rgb_float, estimate_pose, ffhq_quad, find_landmarks
+from nfe_engine.formats.image_io import read_image
 
 HOPPER = Path(matplotlib.get_data_path()) / "sample_data" / "grace_hopper.jpg"
 
@@ -51,7 +51,9 @@ def test_no_face_and_several_faces(hopper):
 
 def test_invert_with_tuning_round_trips(tiny_engine, hopper, tmp_path):
     steps = []
-    face, info = tiny_engine.invert(hopper, w_steps=2, wplus_steps=1, tune_steps=1, progress=lambda s, n, stage, l: steps.append(stage))
+    face, info = tiny_engine.invert(
+        hopper, w_steps=2, wplus_steps=1, tune_steps=1, progress=lambda s, n, stage, step_losses: steps.append(stage)
+    )
     assert steps == ["w", "w", "w+", "tuning"]
     assert face.tuning and face.history[0]["op"] == "invert" and info["aligned"].shape == (128, 128, 3)
     face.save(tmp_path / "hopper.nfe")
@@ -63,8 +65,12 @@ def test_invert_with_tuning_round_trips(tiny_engine, hopper, tmp_path):
     b = tiny_engine.render(untuned, cam, 64, ("rgb",), jitter=False)["rgb"]
     assert np.abs(a - b).max() > 1e-4  # the tuning changes the generator for this face only
     name = next(iter(again.tuning))
-    misfit = Face(again.ws, again.appearance, again.model_id, tuning={**again.tuning, name: again.tuning[name][..., :1]})
-    with pytest.raises(NFEError, match=f"tuning does not fit this model: {name} is"):  # a file of another model's shapes
+    misfit = Face(
+        again.ws, again.appearance, again.model_id, tuning={**again.tuning, name: again.tuning[name][..., :1]}
+    )
+    with pytest.raises(
+        NFEError, match=f"tuning does not fit this model: {name} is"
+    ):  # a file of another model's shapes
         tiny_engine.render(misfit, cam, 32)
     (tmp_path / "hopper.nfe.tuning.safetensors").unlink()
     with pytest.raises(NFEError, match="missing"):
@@ -87,8 +93,9 @@ def test_framed_image_skips_detection_and_keeps_the_crop(tiny_engine):
     assert info["yaw"] == 20.0 and info["pitch"] == 0.0 and info["estimated_pose"] is None
     assert face.history[-1]["framed"] is True
     size = tiny_engine.cfg.image_resolution
-    expected = torch.nn.functional.interpolate(torch.from_numpy(image).permute(2, 0, 1)[None], size=(size, size), mode="bilinear",
-                                               align_corners=False)
+    expected = torch.nn.functional.interpolate(
+        torch.from_numpy(image).permute(2, 0, 1)[None], size=(size, size), mode="bilinear", align_corners=False
+    )
     assert np.allclose(info["aligned"], expected[0].permute(1, 2, 0).numpy(), atol=1e-4)  # the whole image, resized
     with pytest.raises(NFEError, match="square"):
         tiny_engine.invert(image[:80], framed=True, w_steps=1, wplus_steps=0, tune_steps=0)

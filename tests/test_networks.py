@@ -11,7 +11,9 @@ from nfe_engine.networks.layers import modulated_conv2d, modulated_conv2d_refere
 def test_upfirdn2d_fast_equals_reference(up, padding, down):
     x = torch.randn(2, 5, 9, 7)
     f = setup_filter([1, 3, 3, 1])
-    torch.testing.assert_close(upfirdn2d(x, f, up, down, padding, gain=3.0), upfirdn2d_reference(x, f, up, down, padding, gain=3.0))
+    torch.testing.assert_close(
+        upfirdn2d(x, f, up, down, padding, gain=3.0), upfirdn2d_reference(x, f, up, down, padding, gain=3.0)
+    )
 
 
 def test_upfirdn2d_falls_back_for_non_separable_filter():
@@ -58,7 +60,9 @@ def test_synthesis_layer_fast_equals_reference(up, clamp, noise):
     x = torch.randn(2, 8, 12 // up, 12 // up)
     w = torch.randn(2, 16)
     with torch.no_grad():
-        torch.testing.assert_close(layer(x, w, noise, reference=False), layer(x, w, noise, reference=True), rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(
+            layer(x, w, noise, reference=False), layer(x, w, noise, reference=True), rtol=1e-4, atol=1e-5
+        )
     # with gradients recorded the fast path stays out of place and differentiable
     x.requires_grad_(True)
     layer(x, w, noise).sum().backward()
@@ -74,4 +78,6 @@ def test_synthesis_and_superresolution_fast_equal_reference(tiny_generator):
         assert fast.shape == (2, 3, 32, 64, 64)
         torch.testing.assert_close(fast, ref, rtol=1e-3, atol=1e-3 * ref.abs().max().item())
         feats = torch.randn(2, 32, 32, 32)
-        torch.testing.assert_close(g.superresolve(feats, ws), g.superresolve(feats, ws, reference=True), rtol=1e-3, atol=1e-3)
+        torch.testing.assert_close(
+            g.superresolve(feats, ws), g.superresolve(feats, ws, reference=True), rtol=1e-3, atol=1e-3
+        )

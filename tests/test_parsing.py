@@ -8,7 +8,7 @@ import torch
 
 from nfe_engine.errors import CheckpointError
 from nfe_engine.labels import CELEBAMASK_TO_LABEL
-from nfe_engine.parsing import BiSeNet, celebamask_to_labels, load_bisenet_pth
+from nfe_engine.networks.face_parser import BiSeNet, celebamask_to_labels, load_bisenet_pth
 
 # a sample of the public face-parsing checkpoint's keys and shapes (zllrunning/face-parsing.PyTorch)
 PUBLIC_KEYS = {
@@ -34,7 +34,14 @@ def test_architecture_has_the_public_keys_and_shapes():
     state = BiSeNet(19).state_dict()
     for key, shape in PUBLIC_KEYS.items():
         assert tuple(state[key].shape) == shape, key
-    assert sum(v.numel() for k, v in state.items() if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))) == 13_300_416
+    assert (
+        sum(
+            v.numel()
+            for k, v in state.items()
+            if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))
+        )
+        == 13_300_416
+    )
 
 
 def test_public_checkpoint_loads_with_weights_only(tmp_path):

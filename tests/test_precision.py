@@ -5,15 +5,17 @@ import contextlib
 import pytest
 import torch
 
-from nfe_engine.bench import _training_steps, gradient
 from nfe_engine.camera import Camera
-from nfe_engine.checkpoint import load_model
 from nfe_engine.engine import EMBEDDED_MODEL
 from nfe_engine.errors import NFEError
-from nfe_engine.precision import resolve_precision, training_autocast
+from nfe_engine.evaluation.bench import _training_steps, gradient
+from nfe_engine.formats.model_file import load_model
+from nfe_engine.model.precision import resolve_precision, training_autocast
 
-native_bf16 = pytest.mark.skipif(resolve_precision("auto", "cpu") != "bf16" or not EMBEDDED_MODEL.is_file(),
-                                 reason="this CPU has no native bf16, or this build has no embedded model")
+native_bf16 = pytest.mark.skipif(
+    resolve_precision("auto", "cpu") != "bf16" or not EMBEDDED_MODEL.is_file(),
+    reason="this CPU has no native bf16, or this build has no embedded model",
+)
 
 
 def test_precision_names():

@@ -4,7 +4,7 @@ import torch
 import trimesh
 
 from nfe_engine.camera import Camera
-from nfe_engine.raster import downsample_mode, interpolate, rasterize
+from nfe_engine.rendering.raster import downsample_mode, interpolate, rasterize
 
 
 def _sphere(radius=0.3):

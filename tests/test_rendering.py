@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from nfe_engine.camera import Camera
-from nfe_engine.config import RenderingConfig
+from nfe_engine.model.config import RenderingConfig
 from nfe_engine.rendering.ray_marcher import march
 from nfe_engine.rendering.rays import pixel_rays
 from nfe_engine.rendering.renderer import render_rays

@@ -1,6 +1,6 @@
 import torch
 
-from nfe_engine.triplane import prepare_planes, sample_from_planes, sample_from_planes_reference
+from nfe_engine.model.triplane import prepare_planes, sample_from_planes, sample_from_planes_reference
 
 
 def test_fast_sampling_equals_reference_including_outside_box():

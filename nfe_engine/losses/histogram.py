@@ -21,8 +21,18 @@ EPS = 1e-6
 
 # The official per-label weights w_i of L_Sim (eye, earring and necklace are left out).
 PART_WEIGHTS = {
-    "background": 1 / 15, "skin": 3 / 15, "brow": 1 / 75, "glasses": 1 / 75, "ear": 1 / 75, "nose": 1 / 15,
-    "mouth": 1 / 75, "lip": 1 / 15, "neck": 1 / 15, "cloth": 1 / 15, "hair": 5 / 15, "hat": 1 / 15,
+    "background": 1 / 15,
+    "skin": 3 / 15,
+    "brow": 1 / 75,
+    "glasses": 1 / 75,
+    "ear": 1 / 75,
+    "nose": 1 / 15,
+    "mouth": 1 / 75,
+    "lip": 1 / 15,
+    "neck": 1 / 15,
+    "cloth": 1 / 15,
+    "hair": 5 / 15,
+    "hat": 1 / 15,
 }
 
 
@@ -60,7 +70,9 @@ def hellinger(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.sqrt((d**2).sum(dim=1) + 1e-12) / (2**0.5)
 
 
-def part_histogram_loss(images: torch.Tensor, labels: torch.Tensor, reference: int = 0, weights: dict | None = None) -> torch.Tensor:
+def part_histogram_loss(
+    images: torch.Tensor, labels: torch.Tensor, reference: int = 0, weights: dict | None = None
+) -> torch.Tensor:
     """L_Sim's inner sum: sum_i w_i sum_j H(hist(I_j masked by label i), hist(I_k masked by label i)).
 
     images (B, 3, H, W) in [0, 1] rendered with the appearance of sample `reference` (k); labels (B, H, W)

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .. import weights
+from ..formats.pretrained import LPIPS_VGG, require
 
 _CFG = [64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512]
 _TAPS = {1, 3, 6, 9, 12}  # conv indices whose ReLU outputs are compared
@@ -58,9 +58,9 @@ class LPIPS(nn.Module):
         self.requires_grad_(False).eval()
 
     @classmethod
-    def pretrained(cls) -> "LPIPS":
+    def pretrained(cls) -> LPIPS:
         """The fetched LPIPS-VGG weights (error naming `nfe weights fetch` when absent)."""
-        return cls(weights.require(weights.LPIPS_VGG.name))
+        return cls(require(LPIPS_VGG.name))
 
     def features(self, x: torch.Tensor) -> list[torch.Tensor]:
         """x (N, 3, H, W) in [-1, 1] -> its unit-normalised VGG taps: made once for a side that stays fixed

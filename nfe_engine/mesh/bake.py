@@ -9,7 +9,9 @@ import torch
 import torch.nn.functional as F
 
 
-def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, size: int, budget: int = 1 << 22) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def rasterize_uv(
+    uvs: np.ndarray, faces: np.ndarray, size: int, budget: int = 1 << 22
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """-> texel rows, cols (K,) of covered texels, their face index (K,) and barycentrics (K, 3).
     Texture row 0 is the top (v = 1); a texel on an edge two faces share goes to the lower face index.
 
@@ -34,7 +36,9 @@ def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, size: int, budget: int = 1 
     start = 0
     while start < n:
         ex = extent[order[start:]]
-        padded = (ex[:, 0] * ex[:, 1]).cummax(0).values * torch.arange(1, len(ex) + 1)  # box texels of a chunk ending there
+        padded = (ex[:, 0] * ex[:, 1]).cummax(0).values * torch.arange(
+            1, len(ex) + 1
+        )  # box texels of a chunk ending there
         stop = start + max(1, int((padded <= budget).sum()))
         sel = order[start:stop]
         k = coef[sel]
@@ -82,17 +86,31 @@ def dilate(covered: np.ndarray, pixels: int, *textures: np.ndarray) -> list[np.n
 
 
 # views of the multi-view bake: a ring at eye level, rings above and below, one from the top
-BAKE_VIEWS = tuple((float(y), 0.0) for y in range(-90, 91, 30)) + tuple((float(y), p) for p in (-30.0, 30.0) for y in (-60, 0, 60)) + ((0.0, 60.0),)
+BAKE_VIEWS = (
+    tuple((float(y), 0.0) for y in range(-90, 91, 30))
+    + tuple((float(y), p) for p in (-30.0, 30.0) for y in (-60, 0, 60))
+    + ((0.0, 60.0),)
+)
 
 
-def project_views(engine, face, points: np.ndarray, normals: np.ndarray, size: int, mesh_vertices: np.ndarray, mesh_faces: np.ndarray,
-                  views=BAKE_VIEWS, tolerance: float = 0.01, sharpness: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+def project_views(
+    engine,
+    face,
+    points: np.ndarray,
+    normals: np.ndarray,
+    size: int,
+    mesh_vertices: np.ndarray,
+    mesh_faces: np.ndarray,
+    views=BAKE_VIEWS,
+    tolerance: float = 0.01,
+    sharpness: float = 4.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Colour of surface points from super-resolved renders: each view's pixel where the point projects,
     if the point is visible there (its distance to the camera within `tolerance` of the mesh's own depth
     in that view, rasterised at 4x the render size), weighted by cos(angle between normal and view
     ray)^sharpness. -> colours (K, 3), weight sums (K,)."""
     from ..camera import Camera
-    from ..raster import project, rasterize
+    from ..rendering.raster import project, rasterize
 
     p = torch.from_numpy(np.ascontiguousarray(points, np.float32))
     n = torch.from_numpy(np.ascontiguousarray(normals, np.float32))
@@ -104,9 +122,16 @@ def project_views(engine, face, points: np.ndarray, normals: np.ndarray, size: i
         c2w = torch.from_numpy(cam.cam2world).float()
         xy, z = project(p, c2w, torch.from_numpy(cam.intrinsics).float(), size)
         grid = (xy / size * 2 - 1)[None, None]  # pixel centres at +0.5: align_corners=False
-        rgb = F.grid_sample(torch.from_numpy(out["rgb"]).permute(2, 0, 1)[None].float(), grid, align_corners=False)[0, :, 0].T
-        frag = rasterize(torch.from_numpy(mesh_vertices).float(), torch.from_numpy(mesh_faces).long(), c2w,
-                         torch.from_numpy(cam.intrinsics).float(), 4 * size)
+        rgb = F.grid_sample(torch.from_numpy(out["rgb"]).permute(2, 0, 1)[None].float(), grid, align_corners=False)[
+            0, :, 0
+        ].T
+        frag = rasterize(
+            torch.from_numpy(mesh_vertices).float(),
+            torch.from_numpy(mesh_faces).long(),
+            c2w,
+            torch.from_numpy(cam.intrinsics).float(),
+            4 * size,
+        )
         zbuf = torch.where(frag.triangle >= 0, frag.depth, torch.full_like(frag.depth, 1e9))
         zbuf = -F.max_pool2d(-zbuf[None, None], 3, stride=1, padding=1)[0, 0]  # nearest surface around the pixel
         depth = F.grid_sample(zbuf[None, None], grid, mode="nearest", align_corners=False)[0, 0, 0]

@@ -35,7 +35,9 @@ class MeshConfig:
     max_faces: int | None = None  # decimate the final mesh to this budget (default: keep all)
     uv_faces: int = 20000  # the unwrapped (and textured) mesh is decimated to this
     texture_size: int = 2048
-    bake: str = "views"  # "views": project super-resolved renders (see bake.project_views); "decoder": the field's colour
+    bake: str = (
+        "views"  # "views": project super-resolved renders (see bake.project_views); "decoder": the field's colour
+    )
     bake_render_size: int | None = None  # size of the renders projected (default: the model's output)
     scale: float = 1.0
     chunk: int = 1 << 18
@@ -93,7 +95,9 @@ def calibrate_level(engine, face, field_, resolution: int = 32, samples: int = 1
         inside = torch.from_numpy((out["opacity"] > 0.95).reshape(-1))
         if not inside.any():
             continue
-        origins, dirs = pixel_rays(torch.from_numpy(cam.cam2world)[None], torch.from_numpy(cam.intrinsics)[None], resolution)
+        origins, dirs = pixel_rays(
+            torch.from_numpy(cam.cam2world)[None], torch.from_numpy(cam.intrinsics)[None], resolution
+        )
         o, d = origins[0][inside], dirs[0][inside]
         pts = (o[:, None] + d[:, None] * t[None, :, None]).reshape(-1, 3)
         with torch.no_grad():
@@ -108,13 +112,22 @@ def calibrate_level(engine, face, field_, resolution: int = 32, samples: int = 1
     return float(np.median(levels))
 
 
-def _colours(engine, face, field_, points: np.ndarray, normals: np.ndarray, cfg: MeshConfig, mesh) -> tuple[np.ndarray, np.ndarray]:
+def _colours(
+    engine, face, field_, points: np.ndarray, normals: np.ndarray, cfg: MeshConfig, mesh
+) -> tuple[np.ndarray, np.ndarray]:
     """Colour (K, 3) and label (K,) at surface points: the decoders', with colour from the renders
     where views see the point (blended by the view weight), when cfg.bake == "views"."""
     colours, labels = _query(field_, points, cfg.chunk)
     if cfg.bake == "views":
-        viewed, weight = bake.project_views(engine, face, points, normals, cfg.bake_render_size or engine.cfg.image_resolution,
-                                            np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int64))
+        viewed, weight = bake.project_views(
+            engine,
+            face,
+            points,
+            normals,
+            cfg.bake_render_size or engine.cfg.image_resolution,
+            np.asarray(mesh.vertices, np.float32),
+            np.asarray(mesh.faces, np.int64),
+        )
         t = np.clip(weight / 0.25, 0, 1)[:, None]
         colours = t * viewed + (1 - t) * colours
     return colours.astype(np.float32), labels
@@ -126,7 +139,9 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
     if not g.disentangled:
         raise NFEError(f"model {engine.model_id} has no geometry decoder; meshes need one (for labels)")
     if cfg.bake not in ("views", "decoder"):
-        raise NFEError(f"bake must be 'views' (project the renders) or 'decoder' (the field's colour), got {cfg.bake!r}")
+        raise NFEError(
+            f"bake must be 'views' (project the renders) or 'decoder' (the field's colour), got {cfg.bake!r}"
+        )
     if not 32 <= cfg.resolution <= 1024:
         raise NFEError(f"mesh resolution must be between 32 and 1024, got {cfg.resolution}")
     if cfg.texture_size and not 64 <= cfg.texture_size <= 8192:
@@ -175,9 +190,16 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         texel_normals = np.einsum("kj,kjd->kd", bary, normals[f[fids]])
         texel_normals /= np.linalg.norm(texel_normals, axis=1, keepdims=True).clip(1e-9)
         # texels and vertices in one pass: the bake views are rendered and rasterised once
-        colours, labels = _colours(engine, face, field_, np.concatenate([points, np.asarray(mesh.vertices)]),
-                                   np.concatenate([texel_normals, normals]), cfg, mesh)
-        vertex_colours, vertex_labels = colours[len(points):], labels[len(points):]
+        colours, labels = _colours(
+            engine,
+            face,
+            field_,
+            np.concatenate([points, np.asarray(mesh.vertices)]),
+            np.concatenate([texel_normals, normals]),
+            cfg,
+            mesh,
+        )
+        vertex_colours, vertex_labels = colours[len(points) :], labels[len(points) :]
         colours, labels = colours[: len(points)], labels[: len(points)]
         size = cfg.texture_size
         texture = np.zeros((size, size, 3), np.float32)
@@ -193,8 +215,28 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         coverage = 0.0
         vertex_colours, vertex_labels = _colours(engine, face, field_, np.asarray(mesh.vertices), normals, cfg, mesh)
     t_end = time.perf_counter()
-    stats = {**counts, "level": level, "faces": int(len(mesh.faces)), "vertices": int(len(mesh.vertices)), "watertight": watertight,
-             "uv_coverage": coverage, "seconds": {"grid": round(t_grid - t0, 2), "surface": round(t_surface - t_grid, 2),
-                                                  "uv": round(t_uv - t_surface, 2), "bake": round(t_end - t_uv, 2)}}
-    return HeadMesh(np.asarray(mesh.vertices, np.float32) * cfg.scale, np.asarray(mesh.faces, np.int64),
-                    normals, uvs, texture, label_texture, vertex_colours, vertex_labels, stats)
+    stats = {
+        **counts,
+        "level": level,
+        "faces": int(len(mesh.faces)),
+        "vertices": int(len(mesh.vertices)),
+        "watertight": watertight,
+        "uv_coverage": coverage,
+        "seconds": {
+            "grid": round(t_grid - t0, 2),
+            "surface": round(t_surface - t_grid, 2),
+            "uv": round(t_uv - t_surface, 2),
+            "bake": round(t_end - t_uv, 2),
+        },
+    }
+    return HeadMesh(
+        np.asarray(mesh.vertices, np.float32) * cfg.scale,
+        np.asarray(mesh.faces, np.int64),
+        normals,
+        uvs,
+        texture,
+        label_texture,
+        vertex_colours,
+        vertex_labels,
+        stats,
+    )

@@ -47,8 +47,16 @@ def dense_grid(density: DensityFn, resolution: int, box: float = 1.0, chunk: int
     return out
 
 
-def coarse_to_fine_grid(density: DensityFn, resolution: int, box: float = 1.0, level: float = EG3D_LEVEL, coarse: int = 64,
-                        margin: float = 0.0, dilation: int = 1, chunk: int = 1 << 18) -> tuple[np.ndarray, dict]:
+def coarse_to_fine_grid(
+    density: DensityFn,
+    resolution: int,
+    box: float = 1.0,
+    level: float = EG3D_LEVEL,
+    coarse: int = 64,
+    margin: float = 0.0,
+    dilation: int = 1,
+    chunk: int = 1 << 18,
+) -> tuple[np.ndarray, dict]:
     """-> grid (R, R, R) indexed [x, y, z], and counts of what was evaluated.
 
     A coarse cell is active when the values at its corners straddle [level - margin, level + margin]
@@ -59,7 +67,9 @@ def coarse_to_fine_grid(density: DensityFn, resolution: int, box: float = 1.0, l
     coarse = int(np.ceil((resolution - 1) / block)) + 1  # coarse node c sits on fine index c * block
     axis_c = -box / 2 + torch.arange(coarse, dtype=torch.float32) * (block * box / (resolution - 1))
     cx, cy, cz = torch.meshgrid(axis_c, axis_c, axis_c, indexing="ij")
-    coarse_vals = _evaluate(density, torch.stack([cx, cy, cz], -1).reshape(-1, 3), chunk).reshape(coarse, coarse, coarse)
+    coarse_vals = _evaluate(density, torch.stack([cx, cy, cz], -1).reshape(-1, 3), chunk).reshape(
+        coarse, coarse, coarse
+    )
     hi = F.max_pool3d(coarse_vals[None, None], 2, stride=1)[0, 0]
     lo = -F.max_pool3d(-coarse_vals[None, None], 2, stride=1)[0, 0]
     active = (hi > level - margin) & (lo < level + margin)  # (coarse-1)^3 cells
@@ -74,9 +84,16 @@ def coarse_to_fine_grid(density: DensityFn, resolution: int, box: float = 1.0, l
     for i in range(0, idx.shape[0], chunk):
         part = idx[i : i + chunk]
         x, yz = part // resolution**2, part % resolution**2
-        flat[part] = _evaluate(density, torch.stack([axis[x], axis[yz // resolution], axis[yz % resolution]], -1), chunk)
-    stats = {"coarse_evaluated": int(coarse**3), "fine_evaluated": int(idx.shape[0]), "dense": int(resolution**3),
-             "active_cells": int(active.sum()), "cell": block}
+        flat[part] = _evaluate(
+            density, torch.stack([axis[x], axis[yz // resolution], axis[yz % resolution]], -1), chunk
+        )
+    stats = {
+        "coarse_evaluated": int(coarse**3),
+        "fine_evaluated": int(idx.shape[0]),
+        "dense": int(resolution**3),
+        "active_cells": int(active.sum()),
+        "cell": block,
+    }
     return grid.numpy(), stats
 
 

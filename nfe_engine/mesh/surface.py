@@ -19,8 +19,13 @@ def marching_cubes(grid: np.ndarray, level: float, box: float = 1.0) -> tuple[np
     return verts.astype(np.float32), faces.astype(np.int64)
 
 
-def clean(verts: np.ndarray, faces: np.ndarray, keep_fraction: float = 0.01, max_gap: float = 0.05,
-          border: tuple[float, float] | None = None) -> trimesh.Trimesh:
+def clean(
+    verts: np.ndarray,
+    faces: np.ndarray,
+    keep_fraction: float = 0.01,
+    max_gap: float = 0.05,
+    border: tuple[float, float] | None = None,
+) -> trimesh.Trimesh:
     """Merge duplicate vertices, drop degenerate faces and the floaters: the largest component stays,
     and beside it the separate parts near it (glasses, earrings), which are components of at least
     `keep_fraction` of its area, within `max_gap` (world units) of it, and not mostly the trim's cut:
@@ -32,8 +37,14 @@ def clean(verts: np.ndarray, faces: np.ndarray, keep_fraction: float = 0.01, max
     parts = sorted(mesh.split(only_watertight=False), key=lambda p: -p.area)
     if len(parts) > 1:
         main = parts[0]
-        mesh = trimesh.util.concatenate([main] + [p for p in parts[1:] if p.area >= keep_fraction * main.area
-                                                  and not _mostly_cut(p, border) and _gap(p, main) <= max_gap])
+        mesh = trimesh.util.concatenate(
+            [main]
+            + [
+                p
+                for p in parts[1:]
+                if p.area >= keep_fraction * main.area and not _mostly_cut(p, border) and _gap(p, main) <= max_gap
+            ]
+        )
     mesh.remove_unreferenced_vertices()
     _orient_outward(mesh)
     return mesh
@@ -73,7 +84,9 @@ def decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
     import fast_simplification
 
     reduction = 1.0 - max_faces / len(mesh.faces)
-    v, f = fast_simplification.simplify(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32), reduction)
+    v, f = fast_simplification.simplify(
+        np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32), reduction
+    )
     out = trimesh.Trimesh(v, f, process=True)
     out.update_faces(out.nondegenerate_faces())
     out.remove_unreferenced_vertices()

@@ -28,7 +28,9 @@ def _parametrize(verts: np.ndarray, faces: np.ndarray, resolution: int) -> tuple
     return vmapping.astype(np.int64), indices.astype(np.int64), uvs.astype(np.float32)
 
 
-def unwrap(mesh: trimesh.Trimesh, texture_size: int = 2048, timeout: float = 300.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def unwrap(
+    mesh: trimesh.Trimesh, texture_size: int = 2048, timeout: float = 300.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """-> vertices (V', 3) (split along seams), faces (F, 3), uvs (V', 2) in [0, 1] (v up), vmapping (V',)
     index of each new vertex in `mesh.vertices`."""
     verts = np.ascontiguousarray(mesh.vertices, np.float32)
@@ -37,13 +39,23 @@ def unwrap(mesh: trimesh.Trimesh, texture_size: int = 2048, timeout: float = 300
         src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
         np.savez(src, verts=verts, faces=faces, size=np.int64(texture_size))
         try:
-            proc = subprocess.run([sys.executable, "-m", "nfe_engine.mesh.uv", str(src), str(dst)], capture_output=True,
-                                  text=True, timeout=timeout, check=False)
+            proc = subprocess.run(
+                [sys.executable, "-m", "nfe_engine.mesh.uv", str(src), str(dst)],
+                capture_output=True,
+                text=True,
+                timeout=timeout,
+                check=False,
+            )
         except subprocess.TimeoutExpired as exc:
-            raise NFEError(f"UV unwrapping did not finish in {timeout:.0f} s ({len(faces)} faces); lower the face budget (--uv-faces)") from exc
+            raise NFEError(
+                f"UV unwrapping did not finish in {timeout:.0f} s ({len(faces)} faces); "
+                "lower the face budget (--uv-faces)"
+            ) from exc
         if proc.returncode != 0 or not dst.exists():
-            raise NFEError(f"the UV unwrapper (xatlas) failed on this mesh ({len(faces)} faces, exit {proc.returncode}); "
-                           f"try another --uv-faces budget. {proc.stderr.strip()[-300:]}")
+            raise NFEError(
+                f"the UV unwrapper (xatlas) failed on this mesh ({len(faces)} faces, exit {proc.returncode}); "
+                f"try another --uv-faces budget. {proc.stderr.strip()[-300:]}"
+            )
         out = np.load(dst)
         vmapping, indices, uvs = out["vmapping"], out["indices"], out["uvs"]
     return verts[vmapping], indices, uvs, vmapping

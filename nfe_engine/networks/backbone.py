@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..config import PLANE_CHANNELS, MappingConfig, SynthesisConfig
-from ..precision import full_precision
+from ..model.config import PLANE_CHANNELS, MappingConfig, SynthesisConfig
+from ..model.precision import full_precision
 from .layers import FullyConnectedLayer, SynthesisBlock
 
 
@@ -24,11 +24,19 @@ class MappingNetwork(nn.Module):
         self.embed = FullyConnectedLayer(cfg.c_dim, cfg.w_dim)
         widths = [cfg.z_dim + cfg.w_dim] + [cfg.w_dim] * cfg.num_layers
         for i in range(cfg.num_layers):
-            setattr(self, f"fc{i}", FullyConnectedLayer(widths[i], widths[i + 1], activation="lrelu", lr_multiplier=cfg.lr_multiplier))
+            setattr(
+                self,
+                f"fc{i}",
+                FullyConnectedLayer(widths[i], widths[i + 1], activation="lrelu", lr_multiplier=cfg.lr_multiplier),
+            )
         self.register_buffer("w_avg", torch.zeros(cfg.w_dim))
 
     def forward(
-        self, z: torch.Tensor, c: torch.Tensor, truncation_psi: float = 1.0, truncation_cutoff: int | None = None,
+        self,
+        z: torch.Tensor,
+        c: torch.Tensor,
+        truncation_psi: float = 1.0,
+        truncation_cutoff: int | None = None,
         update_w_avg: bool = False,
     ) -> torch.Tensor:
         with full_precision(z.device):  # ws float32 also under training's autocast (it costs nothing)

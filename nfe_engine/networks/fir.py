@@ -50,7 +50,12 @@ def separable_taps(f: torch.Tensor) -> torch.Tensor | None:
 
 
 def upfirdn2d(
-    x: torch.Tensor, f: torch.Tensor, up: int = 1, down: int = 1, padding=(0, 0, 0, 0), gain: float = 1.0,
+    x: torch.Tensor,
+    f: torch.Tensor,
+    up: int = 1,
+    down: int = 1,
+    padding=(0, 0, 0, 0),
+    gain: float = 1.0,
     bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Fast FIR resampling with the same arguments and result as `upfirdn2d_reference` (plus an optional

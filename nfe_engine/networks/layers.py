@@ -25,7 +25,14 @@ LRELU_GAIN = math.sqrt(2.0)
 class FullyConnectedLayer(nn.Module):
     """Equalised learning rate FC: weights stored / lr_multiplier, scaled by lr_multiplier/sqrt(fan_in) at run time."""
 
-    def __init__(self, in_features: int, out_features: int, activation: str = "linear", lr_multiplier: float = 1.0, bias_init: float = 0.0):
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        activation: str = "linear",
+        lr_multiplier: float = 1.0,
+        bias_init: float = 0.0,
+    ):
         super().__init__()
         self.activation = activation
         self.weight = nn.Parameter(torch.randn(out_features, in_features) / lr_multiplier)
@@ -57,7 +64,11 @@ def _conv_up2_reference(x: torch.Tensor, w: torch.Tensor, f: torch.Tensor, group
 
 
 def modulated_conv2d_reference(
-    x: torch.Tensor, weight: torch.Tensor, styles: torch.Tensor, up: int = 1, demodulate: bool = True,
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    styles: torch.Tensor,
+    up: int = 1,
+    demodulate: bool = True,
     resample_filter: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Fused modulated convolution. x: (N, I, H, W); weight: (O, I, k, k); styles: (N, I) -> (N, O, H*up, W*up)."""
@@ -76,8 +87,14 @@ def modulated_conv2d_reference(
 
 
 def modulated_conv2d(
-    x: torch.Tensor, weight: torch.Tensor, styles: torch.Tensor, up: int = 1, demodulate: bool = True,
-    resample_filter: torch.Tensor | None = None, bias: torch.Tensor | None = None, gain: float = 1.0,
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    styles: torch.Tensor,
+    up: int = 1,
+    demodulate: bool = True,
+    resample_filter: torch.Tensor | None = None,
+    bias: torch.Tensor | None = None,
+    gain: float = 1.0,
 ) -> torch.Tensor:
     """Same result as `modulated_conv2d_reference` (times `gain`, plus `bias` (O,) when given).
 
@@ -114,7 +131,15 @@ def _lrelu_clamp(x: torch.Tensor, clamp: float | None) -> torch.Tensor:
 class SynthesisLayer(nn.Module):
     """Modulated 3x3 convolution (optionally up-sampling x2), noise input, bias and leaky ReLU."""
 
-    def __init__(self, in_channels: int, out_channels: int, w_dim: int, resolution: int, up: int = 1, conv_clamp: float | None = None):
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        w_dim: int,
+        resolution: int,
+        up: int = 1,
+        conv_clamp: float | None = None,
+    ):
         super().__init__()
         self.resolution = resolution
         self.up = up
@@ -126,7 +151,9 @@ class SynthesisLayer(nn.Module):
         self.noise_strength = nn.Parameter(torch.zeros([]))
         self.bias = nn.Parameter(torch.zeros(out_channels))
 
-    def forward(self, x: torch.Tensor, w: torch.Tensor, noise_mode: str = "const", reference: bool = False) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, w: torch.Tensor, noise_mode: str = "const", reference: bool = False
+    ) -> torch.Tensor:
         """x: (N, I, R/up, R/up); w: (N, w_dim) -> (N, O, R, R)."""
         styles = self.affine(w)
         if reference:
@@ -175,9 +202,18 @@ class ToRGBLayer(nn.Module):
 
 
 class SynthesisBlock(nn.Module):
-    """One resolution of the skip-architecture synthesis: (const | conv0 up x2), conv1, torgb added to the up-sampled image."""
+    """One resolution of the skip-architecture synthesis: (const | conv0 up x2), conv1, torgb added to the
+    up-sampled image."""
 
-    def __init__(self, in_channels: int, out_channels: int, w_dim: int, resolution: int, img_channels: int, conv_clamp: float | None = None):
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        w_dim: int,
+        resolution: int,
+        img_channels: int,
+        conv_clamp: float | None = None,
+    ):
         super().__init__()
         self.in_channels = in_channels
         self.resolution = resolution
@@ -195,7 +231,12 @@ class SynthesisBlock(nn.Module):
         self.compute_dtype = torch.float32
 
     def forward(
-        self, x: torch.Tensor | None, img: torch.Tensor | None, ws: torch.Tensor, noise_mode: str = "const", reference: bool = False
+        self,
+        x: torch.Tensor | None,
+        img: torch.Tensor | None,
+        ws: torch.Tensor,
+        noise_mode: str = "const",
+        reference: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """x: (N, I, R/2, R/2) or None; img: (N, C, R/2, R/2) or None; ws: (N, num_conv+1, w_dim) -> x, img at R."""
         ws = ws.to(torch.float32)

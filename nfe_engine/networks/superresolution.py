@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import PLANE_CHANNELS, SuperresolutionConfig
+from ..model.config import PLANE_CHANNELS, SuperresolutionConfig
 from .layers import SynthesisBlock
 
 
@@ -24,7 +24,8 @@ class Superresolution(nn.Module):
         self.block1 = SynthesisBlock(c0, c1, w_dim, 4 * r, 3, conv_clamp=cfg.conv_clamp)
 
     def forward(self, feature_image: torch.Tensor, ws: torch.Tensor, reference: bool = False) -> torch.Tensor:
-        """feature_image: (N, 32, r, r) with RGB in [-1, 1] in channels 0..2; ws: (N, num_ws, w_dim) -> (N, 3, 4R, 4R)."""
+        """feature_image: (N, 32, r, r) with RGB in [-1, 1] in channels 0..2; ws: (N, num_ws, w_dim)
+        -> (N, 3, 4R, 4R)."""
         rgb = feature_image[:, :3]
         x = feature_image
         size = self.cfg.input_resolution

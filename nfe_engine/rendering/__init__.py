@@ -1,1 +1,2 @@
-"""Volume rendering: rays from cameras, stratified + importance sampling, MipRayMarcher2 compositing."""
+"""Rendering: rays from cameras, stratified + importance sampling, MipRayMarcher2 compositing (volume rendering),
+and a batched triangle rasteriser for the synthetic world and mesh previews."""

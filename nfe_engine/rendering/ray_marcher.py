@@ -18,7 +18,8 @@ import torch.nn.functional as F
 
 
 def interval_weights(densities: torch.Tensor, depths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """densities (raw), depths: (N, R, S, 1), sorted along S -> weights (N, R, S-1, 1), midpoint depths (N, R, S-1, 1)."""
+    """densities (raw), depths: (N, R, S, 1), sorted along S -> weights (N, R, S-1, 1), midpoint depths
+    (N, R, S-1, 1)."""
     deltas = depths[:, :, 1:] - depths[:, :, :-1]
     densities_mid = F.softplus((densities[:, :, :-1] + densities[:, :, 1:]) / 2 - 1)
     depths_mid = (depths[:, :, :-1] + depths[:, :, 1:]) / 2
@@ -36,7 +37,9 @@ def composite_depth(weights: torch.Tensor, depths_mid: torch.Tensor) -> torch.Te
     return torch.where(total > 0, depth, torch.full_like(depth, float("inf")))
 
 
-def march(features: torch.Tensor, densities: torch.Tensor, depths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def march(
+    features: torch.Tensor, densities: torch.Tensor, depths: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Reference. features: (N, R, S, C); densities (raw): (N, R, S, 1); depths: (N, R, S, 1) sorted along S.
 
     Returns composited features (N, R, C), depth (N, R, 1; unclamped, see `composite_depth`) and

@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import torch
 
-from ..config import RenderingConfig
-from ..precision import full_precision
+from ..model.config import RenderingConfig
+from ..model.precision import full_precision
 from .ray_marcher import composite_depth, interval_weights, march, sample_weights
 from .sampling import importance_depths, merge_sorted, stratified_depths
 
@@ -50,7 +50,9 @@ def _render_chunk(field: Field, origins, dirs, cfg: RenderingConfig, jitter: boo
         s = depths.shape[2]
         return sigma.reshape(n, r, s, 1), feats.reshape(n, r, s, feats.shape[-1])
 
-    coarse = stratified_depths(n, r, cfg.ray_start, cfg.ray_end, cfg.depth_resolution, jitter, generator, origins.device)
+    coarse = stratified_depths(
+        n, r, cfg.ray_start, cfg.ray_end, cfg.depth_resolution, jitter, generator, origins.device
+    )
     frozen = cfg.depth_resolution_importance > 0 and not _COARSE_GRAD.get()
     with torch.set_grad_enabled(torch.is_grad_enabled() and not frozen):
         sets = [(coarse, *query(coarse))]
@@ -85,8 +87,14 @@ def _composite(sets: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]], refe
 
 
 def render_rays(
-    field: Field, origins: torch.Tensor, dirs: torch.Tensor, cfg: RenderingConfig, jitter: bool = True,
-    generator: torch.Generator | None = None, ray_chunk: int | None = None, reference: bool = False,
+    field: Field,
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    cfg: RenderingConfig,
+    jitter: bool = True,
+    generator: torch.Generator | None = None,
+    ray_chunk: int | None = None,
+    reference: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """origins, dirs: (N, R, 3) -> features (N, R, C), depth (N, R, 1), opacity (N, R, 1).
 

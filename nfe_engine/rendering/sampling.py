@@ -11,8 +11,14 @@ import torch.nn.functional as F
 
 
 def stratified_depths(
-    n: int, rays: int, start: float, end: float, count: int, jitter: bool = True,
-    generator: torch.Generator | None = None, device=None,
+    n: int,
+    rays: int,
+    start: float,
+    end: float,
+    count: int,
+    jitter: bool = True,
+    generator: torch.Generator | None = None,
+    device=None,
 ) -> torch.Tensor:
     """(N, R, count, 1) depths: linspace(start, end) plus uniform jitter of one bin (EG3D's quirk: may exceed `end`)."""
     depths = torch.linspace(start, end, count, device=device).reshape(1, 1, count, 1).repeat(n, rays, 1, 1)
@@ -22,7 +28,9 @@ def stratified_depths(
     return depths
 
 
-def _sample_pdf(bins: torch.Tensor, weights: torch.Tensor, count: int, jitter: bool, generator, eps: float = 1e-5) -> torch.Tensor:
+def _sample_pdf(
+    bins: torch.Tensor, weights: torch.Tensor, count: int, jitter: bool, generator, eps: float = 1e-5
+) -> torch.Tensor:
     rays, num = weights.shape
     weights = weights + eps
     pdf = weights / weights.sum(-1, keepdim=True)
@@ -45,7 +53,11 @@ def _sample_pdf(bins: torch.Tensor, weights: torch.Tensor, count: int, jitter: b
 
 @torch.no_grad()
 def importance_depths(
-    depths: torch.Tensor, weights: torch.Tensor, count: int, jitter: bool = True, generator: torch.Generator | None = None
+    depths: torch.Tensor,
+    weights: torch.Tensor,
+    count: int,
+    jitter: bool = True,
+    generator: torch.Generator | None = None,
 ) -> torch.Tensor:
     """depths: (N, R, S, 1) coarse samples; weights: (N, R, S-1, 1) their interval weights -> (N, R, count, 1).
 
@@ -60,7 +72,9 @@ def importance_depths(
     return _sample_pdf(mids, w[:, 1:-1], count, jitter, generator).reshape(n, r, count, 1)
 
 
-def merge_sorted(depths_a: torch.Tensor, values_a: list[torch.Tensor], depths_b: torch.Tensor, values_b: list[torch.Tensor]):
+def merge_sorted(
+    depths_a: torch.Tensor, values_a: list[torch.Tensor], depths_b: torch.Tensor, values_b: list[torch.Tensor]
+):
     """Concatenate two sample sets (N, R, S_*, .) along S and sort by depth; returns depths, [values...]."""
     depths = torch.cat([depths_a, depths_b], dim=-2)
     depths, order = torch.sort(depths, dim=-2)

@@ -57,11 +57,15 @@ class AnnyHead:
         try:
             import anny
         except ImportError:
-            raise NFEError("the synthetic world needs the `anny` package: run `scripts/setup_env.sh` "
-                           "(it installs anny==0.6.2 without its optional GPU dependencies)") from None
+            raise NFEError(
+                "the synthetic world needs the `anny` package: run `scripts/setup_env.sh` "
+                "(it installs anny==0.6.2 without its optional GPU dependencies)"
+            ) from None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            model = anny.Anny(rig="makehuman-head", topology="head", local_changes="all", facial_actions="all", skinning_method="lbs")
+            model = anny.Anny(
+                rig="makehuman-head", topology="head", local_changes="all", facial_actions="all", skinning_method="lbs"
+            )
         self.model = model.to(dtype=torch.float32)
         self.phenotype_labels = list(self.model.phenotype_labels)
         self.local_change_labels = list(self.model.local_change_labels)
@@ -74,7 +78,12 @@ class AnnyHead:
     def forward(self, phenotype: torch.Tensor, local_changes: torch.Tensor, facial_actions: torch.Tensor) -> dict:
         """phenotype (B, 6) in 0..1, local_changes (B, 256) in -1..1, facial_actions (B, 52) in 0..1 ->
         vertices (B, V, 3) and eyes (B, 2, 3) (left, right eyeball centres), engine frame, metres."""
-        out = self.model(phenotype_kwargs=phenotype, local_changes_kwargs=local_changes, facial_actions=facial_actions, return_bone_ends=True)
+        out = self.model(
+            phenotype_kwargs=phenotype,
+            local_changes_kwargs=local_changes,
+            facial_actions=facial_actions,
+            return_bone_ends=True,
+        )
         verts = out["vertices"] @ ANNY_TO_ENGINE.T
         eyes = out["bone_heads"][:, list(self._eye_bones)] @ ANNY_TO_ENGINE.T
         return {"vertices": verts, "eyes": eyes}
@@ -90,7 +99,11 @@ class AnnyHead:
         for name in names:
             x = torch.zeros(1, len(labels))
             x[0, labels.index(name)] = 1.0
-            args = (torch.full((1, 6), 0.5), torch.zeros(1, 256), x) if facial else (torch.full((1, 6), 0.5), x, torch.zeros(1, 52))
+            args = (
+                (torch.full((1, 6), 0.5), torch.zeros(1, 256), x)
+                if facial
+                else (torch.full((1, 6), 0.5), x, torch.zeros(1, 52))
+            )
             d = (self.forward(*args)["vertices"][0] - base).norm(dim=-1)
             best = torch.maximum(best, d / d.max().clamp(min=1e-12))
         return best
@@ -101,6 +114,7 @@ class AnnyHead:
 
         m = self.model
         faces = m.faces.long()
+
         def seg(names):
             return get_face_segmentation_mask(m, names).cpu()
 
@@ -114,7 +128,13 @@ class AnnyHead:
         def mask(name):
             from PIL import Image
 
-            img = np.asarray(Image.open(get_anny_root_dir() / "data" / "mpfb2" / "textures" / f"{name}.jpg").convert("L"), dtype=np.float32) / 255
+            img = (
+                np.asarray(
+                    Image.open(get_anny_root_dir() / "data" / "mpfb2" / "textures" / f"{name}.jpg").convert("L"),
+                    dtype=np.float32,
+                )
+                / 255
+            )
             h, w = img.shape
             u = np.clip(np.round(uv[:, 0] * w).astype(int), 0, w - 1)
             v = np.clip(np.round((1 - uv[:, 1]) * h).astype(int), 0, h - 1)

@@ -15,7 +15,13 @@ from ..camera import Camera
 from .params import HeadParams
 from .world import SyntheticWorld
 
-RARE_PARTS = (("add_glasses", 0.3), ("add_earrings", 0.25), ("add_necklace", 0.25), ("add_hat", 0.15), ("open_mouth", 0.25))
+RARE_PARTS = (
+    ("add_glasses", 0.3),
+    ("add_earrings", 0.25),
+    ("add_necklace", 0.25),
+    ("add_hat", 0.15),
+    ("open_mouth", 0.25),
+)
 TRAIN_FIRST_SEED = 1_000_000
 HELD_OUT_FIRST_SEED = 900_000
 

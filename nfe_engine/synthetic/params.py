@@ -28,18 +28,52 @@ _HAIR_CDF = (0.04, 0.12, 0.42, 0.62, 0.86, 0.93, 1.0)
 
 # Anny local changes that shape the head, face and neck, one latent coordinate each (value = 0.7 * (2u - 1)).
 SHAPE_CHANGES = (
-    "head-scale-vert-incr", "head-scale-horiz-incr", "head-scale-depth-incr", "head-back-scale-depth-incr", "head-fat-incr",
-    "forehead-scale-vert-incr", "forehead-trans-forward", "forehead-temple-incr",
-    "nose-trans-forward", "nose-trans-up", "nose-scale-vert-incr", "nose-scale-horiz-incr", "nose-scale-depth-incr",
-    "nose-point-width-incr", "nose-hump-incr", "nose-point-up", "nose-flaring-incr", "nose-nostrils-width-incr",
-    "mouth-scale-horiz-incr", "mouth-scale-vert-incr", "mouth-upperlip-volume-incr", "mouth-lowerlip-volume-incr",
-    "mouth-cupidsbow-incr", "mouth-trans-forward", "mouth-angles-up",
-    "chin-prominent-incr", "chin-width-incr", "chin-height-incr", "chin-jaw-drop-incr", "chin-bones-incr",
-    "l-cheek-bones-incr", "r-cheek-bones-incr", "l-cheek-volume-incr", "r-cheek-volume-incr",
-    "l-eye-scale-incr", "r-eye-scale-incr", "l-eye-trans-up", "r-eye-trans-up",
-    "eyebrows-trans-up", "eyebrows-angle-up",
-    "l-ear-scale-incr", "r-ear-scale-incr", "l-ear-flap-incr", "r-ear-flap-incr",
-    "neck-scale-horiz-incr", "measure-neck-circ-incr",
+    "head-scale-vert-incr",
+    "head-scale-horiz-incr",
+    "head-scale-depth-incr",
+    "head-back-scale-depth-incr",
+    "head-fat-incr",
+    "forehead-scale-vert-incr",
+    "forehead-trans-forward",
+    "forehead-temple-incr",
+    "nose-trans-forward",
+    "nose-trans-up",
+    "nose-scale-vert-incr",
+    "nose-scale-horiz-incr",
+    "nose-scale-depth-incr",
+    "nose-point-width-incr",
+    "nose-hump-incr",
+    "nose-point-up",
+    "nose-flaring-incr",
+    "nose-nostrils-width-incr",
+    "mouth-scale-horiz-incr",
+    "mouth-scale-vert-incr",
+    "mouth-upperlip-volume-incr",
+    "mouth-lowerlip-volume-incr",
+    "mouth-cupidsbow-incr",
+    "mouth-trans-forward",
+    "mouth-angles-up",
+    "chin-prominent-incr",
+    "chin-width-incr",
+    "chin-height-incr",
+    "chin-jaw-drop-incr",
+    "chin-bones-incr",
+    "l-cheek-bones-incr",
+    "r-cheek-bones-incr",
+    "l-cheek-volume-incr",
+    "r-cheek-volume-incr",
+    "l-eye-scale-incr",
+    "r-eye-scale-incr",
+    "l-eye-trans-up",
+    "r-eye-trans-up",
+    "eyebrows-trans-up",
+    "eyebrows-angle-up",
+    "l-ear-scale-incr",
+    "r-ear-scale-incr",
+    "l-ear-flap-incr",
+    "r-ear-flap-incr",
+    "neck-scale-horiz-incr",
+    "measure-neck-circ-incr",
 )
 NOSE_SIZE_CHANGES = ("nose-scale-vert-incr", "nose-scale-horiz-incr", "nose-scale-depth-incr", "nose-volume-incr")
 
@@ -58,7 +92,7 @@ class HeadParams:
     def to_json(self) -> dict:
         return {"geometry": self.geometry, "appearance": self.appearance}
 
-    def copy(self) -> "HeadParams":
+    def copy(self) -> HeadParams:
         return copy.deepcopy(self)
 
 
@@ -80,8 +114,12 @@ def params_from_latent(z) -> HeadParams:
     nxt = lambda it: float(next(it))  # noqa: E731
     geo: dict = {}
     geo["phenotype"] = {
-        "gender": nxt(g), "age": 0.55 + 0.45 * nxt(g), "muscle": nxt(g), "weight": 0.2 + 0.6 * nxt(g),
-        "height": nxt(g), "proportions": nxt(g),
+        "gender": nxt(g),
+        "age": 0.55 + 0.45 * nxt(g),
+        "muscle": nxt(g),
+        "weight": 0.2 + 0.6 * nxt(g),
+        "height": nxt(g),
+        "proportions": nxt(g),
     }
     geo["local_changes"] = {name: 0.7 * (2 * nxt(g) - 1) for name in SHAPE_CHANGES}
     jaw, smile, brow_raise, which = nxt(g), nxt(g), nxt(g), nxt(g)
@@ -107,14 +145,26 @@ def params_from_latent(z) -> HeadParams:
     geo["hat"] = {"present": nxt(g) < 0.1, "depth": nxt(g)}
     geo["cloth"] = {"collar": nxt(g), "shoulders": nxt(g)}
     app: dict = {
-        "skin_tone": nxt(a), "skin_hue": nxt(a), "lip_tint": nxt(a),
-        "hair_colour": nxt(a), "hair_grey": max(0.0, (nxt(a) - 0.85) / 0.15), "brow_darkness": nxt(a),
+        "skin_tone": nxt(a),
+        "skin_hue": nxt(a),
+        "lip_tint": nxt(a),
+        "hair_colour": nxt(a),
+        "hair_grey": max(0.0, (nxt(a) - 0.85) / 0.15),
+        "brow_darkness": nxt(a),
         "iris": nxt(a),
-        "cloth_hue": nxt(a), "cloth_saturation": nxt(a), "cloth_value": nxt(a),
-        "glasses_hue": nxt(a), "glasses_value": nxt(a), "metal": nxt(a),
-        "hat_hue": nxt(a), "hat_value": nxt(a),
-        "background_hue": nxt(a), "background_saturation": nxt(a), "background_value": nxt(a),
-        "texture": 0.06 * nxt(a), "texture_phase": [nxt(a), nxt(a), nxt(a)],
+        "cloth_hue": nxt(a),
+        "cloth_saturation": nxt(a),
+        "cloth_value": nxt(a),
+        "glasses_hue": nxt(a),
+        "glasses_value": nxt(a),
+        "metal": nxt(a),
+        "hat_hue": nxt(a),
+        "hat_value": nxt(a),
+        "background_hue": nxt(a),
+        "background_saturation": nxt(a),
+        "background_value": nxt(a),
+        "texture": 0.06 * nxt(a),
+        "texture_phase": [nxt(a), nxt(a), nxt(a)],
     }
     return HeadParams(geo, app)
 

@@ -16,8 +16,25 @@ import torch
 from ..labels import label_index
 from .shapes import ellipse_path, ellipsoid, grid_faces, tube, vertex_normals
 
-L = {name: label_index(name) for name in ("skin", "brow", "eye", "glasses", "ear", "earring", "nose", "mouth", "lip",
-                                          "neck", "necklace", "cloth", "hair", "hat")}
+L = {
+    name: label_index(name)
+    for name in (
+        "skin",
+        "brow",
+        "eye",
+        "glasses",
+        "ear",
+        "earring",
+        "nose",
+        "mouth",
+        "lip",
+        "neck",
+        "necklace",
+        "cloth",
+        "hair",
+        "hat",
+    )
+}
 
 
 def _smoothstep(a, b, x):
@@ -77,7 +94,9 @@ def _radial_function(points: torch.Tensor, centre: torch.Tensor, rows: int = 25,
     grid = torch.zeros(rows * cols).scatter_reduce_(0, ti * cols + pi_, r, reduce="amax").reshape(rows, cols)
     for _ in range(6):  # fill empty bins from their neighbours
         padded = torch.cat([grid[:, -1:], grid, grid[:, :1]], dim=1)[None, None]
-        dil = torch.nn.functional.max_pool2d(torch.nn.functional.pad(padded, (0, 0, 1, 1), mode="replicate"), 3, 1)[0, 0]
+        dil = torch.nn.functional.max_pool2d(torch.nn.functional.pad(padded, (0, 0, 1, 1), mode="replicate"), 3, 1)[
+            0, 0
+        ]
         grid = torch.where(grid > 0, grid, dil)
     padded = torch.cat([grid[:, -1:], grid, grid[:, :1]], dim=1)[None, None]
     smooth = torch.nn.functional.avg_pool2d(torch.nn.functional.pad(padded, (0, 0, 1, 1), mode="replicate"), 3, 1)[0, 0]
@@ -86,7 +105,13 @@ def _radial_function(points: torch.Tensor, centre: torch.Tensor, rows: int = 25,
 
 def _part(verts, faces, label: int, colour: torch.Tensor, normals=None):
     normals = normals if normals is not None else vertex_normals(verts, faces)
-    return (verts, faces, torch.full((len(faces),), label, dtype=torch.long), colour.expand(len(faces), 3).clone(), normals)
+    return (
+        verts,
+        faces,
+        torch.full((len(faces),), label, dtype=torch.long),
+        colour.expand(len(faces), 3).clone(),
+        normals,
+    )
 
 
 def _outward(verts, faces, centre):
@@ -94,7 +119,15 @@ def _outward(verts, faces, centre):
     return -n if (n * (verts - centre)).sum(-1).mean() < 0 else n
 
 
-HAIR_THICKNESS = {"none": 0.0, "buzz": 0.003, "short": 0.012, "bob": 0.015, "long": 0.016, "bun": 0.008, "ponytail": 0.008}
+HAIR_THICKNESS = {
+    "none": 0.0,
+    "buzz": 0.003,
+    "short": 0.012,
+    "bob": 0.015,
+    "long": 0.016,
+    "bun": 0.008,
+    "ponytail": 0.008,
+}
 
 
 def _cap(ctx: HeadContext, theta_line, thickness, rows: int = 20, cols: int = 48):
@@ -148,18 +181,28 @@ def hair_parts(hair: dict, ctx: HeadContext, col) -> list:
         c = ctx.centre + _directions(torch.tensor(0.32 * pi), torch.tensor(pi)) * (r_top + 0.03 * ctx.scale)
         parts.append(_part(*ellipsoid(c, [0.034 * ctx.scale] * 3), L["hair"], col["hair"]))
     if style == "ponytail":
-        c = ctx.centre + _directions(torch.tensor(0.55 * pi), torch.tensor(pi)) * (r_top + 0.015 * ctx.scale) - torch.tensor([0, 0.07 * ctx.scale, 0])
-        parts.append(_part(*ellipsoid(c, [0.024 * ctx.scale, 0.09 * ctx.scale, 0.028 * ctx.scale]), L["hair"], col["hair"]))
+        c = (
+            ctx.centre
+            + _directions(torch.tensor(0.55 * pi), torch.tensor(pi)) * (r_top + 0.015 * ctx.scale)
+            - torch.tensor([0, 0.07 * ctx.scale, 0])
+        )
+        parts.append(
+            _part(*ellipsoid(c, [0.024 * ctx.scale, 0.09 * ctx.scale, 0.028 * ctx.scale]), L["hair"], col["hair"])
+        )
     return parts
 
 
 def hat_parts(g: dict, ctx: HeadContext, col) -> list:
     edge = (0.36 + 0.08 * g["hat"]["depth"]) * math.pi
     extra = HAIR_THICKNESS[g["hair"]["style"]] * g["hair"]["volume"] + 0.012
-    verts, pp, rows, cols = _cap(ctx, lambda p: torch.full_like(p, edge), lambda t, p: torch.full_like(t, extra), rows=16)
+    verts, pp, rows, cols = _cap(
+        ctx, lambda p: torch.full_like(p, edge), lambda t, p: torch.full_like(t, extra), rows=16
+    )
     faces = grid_faces(rows, cols, wrap_cols=True)
     brim_path = verts.reshape(rows, cols, 3)[-1]
-    parts = [_part(verts.reshape(-1, 3), faces, L["hat"], col["hat"], _outward(verts.reshape(-1, 3), faces, ctx.centre))]
+    parts = [
+        _part(verts.reshape(-1, 3), faces, L["hat"], col["hat"], _outward(verts.reshape(-1, 3), faces, ctx.centre))
+    ]
     bv, bf = tube(brim_path, 0.006 * ctx.scale, closed=True)
     parts.append(_part(bv, bf, L["hat"], col["hat"]))
     return parts
@@ -178,9 +221,18 @@ def glasses_parts(glasses: dict, ctx: HeadContext, col) -> list:
         parts.append(tube(ellipse_path(q, [a, 0.0, 0.0], [0.0, b, 0.0]), r, closed=True))
     left, right = rims  # +x is the head's left
     y = float(left[1]) + 0.3 * b
-    parts.append(tube(torch.stack([torch.tensor([float(right[0]) + a * 0.95, y, float(right[2])]),
-                                   torch.tensor([0.0, y + 0.15 * b, float(right[2]) + 0.004 * s]),
-                                   torch.tensor([float(left[0]) - a * 0.95, y, float(left[2])])]), r))
+    parts.append(
+        tube(
+            torch.stack(
+                [
+                    torch.tensor([float(right[0]) + a * 0.95, y, float(right[2])]),
+                    torch.tensor([0.0, y + 0.15 * b, float(right[2]) + 0.004 * s]),
+                    torch.tensor([float(left[0]) - a * 0.95, y, float(left[2])]),
+                ]
+            ),
+            r,
+        )
+    )
     near_eyes = ctx.skull[(ctx.skull[:, 1] - y).abs() < 0.015 * s]
     side_x = float(near_eyes[:, 0].abs().max()) + 0.004 * s
     for q, sign in ((left, 1.0), (right, -1.0)):

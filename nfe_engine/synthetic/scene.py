@@ -19,7 +19,7 @@ from ..camera import FFHQ_FOCAL, FRONTAL_PIVOT, FRONTAL_RADIUS
 from .anny_head import AnnyHead, anny_head
 from .colours import colours
 from .params import HeadParams
-from .parts import L, HeadContext, cloth_parts, earring_parts, glasses_parts, hair_parts, hat_parts
+from .parts import HeadContext, L, cloth_parts, earring_parts, glasses_parts, hair_parts, hat_parts
 from .shapes import merge, vertex_normals
 
 CROP_UNITS = (FRONTAL_RADIUS - FRONTAL_PIVOT[2]) / FFHQ_FOCAL  # what the frontal camera sees at the pivot
@@ -42,6 +42,8 @@ class Scene:
     background: torch.Tensor  # (3,)
     texture: float
     texture_phase: torch.Tensor  # (3,)
+    # faces of each part in order (Anny's head first): which triangles form one surface
+    part_faces: tuple[int, ...] = ()
 
 
 class HeadAssembler:
@@ -76,7 +78,9 @@ class HeadAssembler:
     # -- building ----------------------------------------------------------------------------------
     def _anny_inputs(self, params: list[HeadParams]):
         h = self.head
-        pheno = torch.tensor([[p.geometry["phenotype"][n] for n in h.phenotype_labels] for p in params], dtype=torch.float32)
+        pheno = torch.tensor(
+            [[p.geometry["phenotype"][n] for n in h.phenotype_labels] for p in params], dtype=torch.float32
+        )
         local = torch.zeros(len(params), len(h.local_change_labels))
         faces = torch.zeros(len(params), len(h.facial_action_labels))
         for i, p in enumerate(params):
@@ -131,5 +135,17 @@ class HeadAssembler:
         face_albedo = torch.cat([pa for _, _, _, pa, _ in parts])
         eye_front = torch.zeros(len(fs), dtype=torch.bool)
         eye_front[: len(topo.faces)] = topo.eye_front
-        return Scene(vs, fs, face_labels, face_albedo, normals, eye_front, e, col["iris"], col["background"],
-                     float(p.appearance["texture"]), torch.tensor(p.appearance["texture_phase"]))
+        return Scene(
+            vs,
+            fs,
+            face_labels,
+            face_albedo,
+            normals,
+            eye_front,
+            e,
+            col["iris"],
+            col["background"],
+            float(p.appearance["texture"]),
+            torch.tensor(p.appearance["texture_phase"]),
+            tuple(len(pf) for _, pf, *_ in parts),
+        )

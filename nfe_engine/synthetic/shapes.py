@@ -23,7 +23,9 @@ def grid_faces(rows: int, cols: int, wrap_cols: bool = False) -> torch.Tensor:
     return quads
 
 
-def tube(path: torch.Tensor, radius: float | torch.Tensor, segments: int = 8, closed: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def tube(
+    path: torch.Tensor, radius: float | torch.Tensor, segments: int = 8, closed: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A tube of `radius` swept along a polyline path (P, 3): rings of `segments` vertices."""
     p = path
     tangent = torch.zeros_like(p)
@@ -61,7 +63,9 @@ def ellipsoid(centre, radii, rows: int = 12, cols: int = 16) -> tuple[torch.Tens
     phi = torch.linspace(0, 2 * math.pi, cols + 1)[:-1]
     th, ph = torch.meshgrid(theta, phi, indexing="ij")
     unit = torch.stack([torch.sin(th) * torch.cos(ph), torch.cos(th), torch.sin(th) * torch.sin(ph)], dim=-1)
-    verts = (unit * torch.as_tensor(radii, dtype=torch.float32) + torch.as_tensor(centre, dtype=torch.float32)).reshape(-1, 3)
+    verts = (unit * torch.as_tensor(radii, dtype=torch.float32) + torch.as_tensor(centre, dtype=torch.float32)).reshape(
+        -1, 3
+    )
     return verts, grid_faces(rows, cols, wrap_cols=True)
 
 

@@ -16,8 +16,8 @@ import torch
 
 from ..camera import Camera
 from ..labels import NUM_LABELS, label_index
+from ..rendering.raster import downsample_mean, downsample_mode, interpolate, rasterize
 from .params import HeadParams, apply_edit, combine, params_from_latent
-from ..raster import downsample_mean, downsample_mode, interpolate, rasterize
 from .scene import AMBIENT, LIGHT, HeadAssembler, Scene
 
 _EYE = label_index("eye")
@@ -29,7 +29,9 @@ def world_latent(seed: int, z_dim: int = 128) -> np.ndarray:
     return np.random.RandomState(seed).randn(1, z_dim)
 
 
-def _shade(scene: Scene, tri: torch.Tensor, covered: torch.Tensor, normals: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+def shade(
+    scene: Scene, tri: torch.Tensor, covered: torch.Tensor, normals: torch.Tensor, pos: torch.Tensor
+) -> torch.Tensor:
     t = tri.clamp(min=0)
     albedo = scene.albedo[t]
     eye = covered & scene.eye_front[t]
@@ -54,11 +56,13 @@ def _shade(scene: Scene, tri: torch.Tensor, covered: torch.Tensor, normals: torc
 def render_scene(scene: Scene, camera: Camera, size: int, supersample: int = 2) -> dict[str, torch.Tensor]:
     """One head from one camera -> rgb (H, W, 3), labels (H, W), depth (H, W), opacity (H, W)."""
     s = supersample
-    frag = rasterize(scene.vertices, scene.faces, torch.from_numpy(camera.cam2world), torch.from_numpy(camera.intrinsics), size * s)
+    frag = rasterize(
+        scene.vertices, scene.faces, torch.from_numpy(camera.cam2world), torch.from_numpy(camera.intrinsics), size * s
+    )
     covered = frag.triangle >= 0
     normals = interpolate(frag, scene.faces, scene.normals)
     pos = interpolate(frag, scene.faces, scene.vertices)
-    rgb = downsample_mean(_shade(scene, frag.triangle, covered, normals, pos), s)
+    rgb = downsample_mean(shade(scene, frag.triangle, covered, normals, pos), s)
     cov = downsample_mean(covered.float()[..., None], s)[..., 0]
     depth_sum = downsample_mean(frag.depth[..., None], s)[..., 0]
     depth = torch.where(cov > 0, depth_sum / cov.clamp(min=1e-9), torch.zeros_like(cov))
@@ -74,14 +78,20 @@ class SyntheticWorld:
         self.assembler = HeadAssembler()
 
     @staticmethod
-    def params(seed: int | None = None, z=None, edits: tuple[str, ...] = (), appearance_of: int | HeadParams | None = None) -> HeadParams:
+    def params(
+        seed: int | None = None, z=None, edits: tuple[str, ...] = (), appearance_of: int | HeadParams | None = None
+    ) -> HeadParams:
         if z is None:
             if seed is None:
                 raise ValueError("give a seed or a latent")
             z = world_latent(seed)
         p = params_from_latent(z)
         if appearance_of is not None:
-            other = appearance_of if isinstance(appearance_of, HeadParams) else params_from_latent(world_latent(appearance_of))
+            other = (
+                appearance_of
+                if isinstance(appearance_of, HeadParams)
+                else params_from_latent(world_latent(appearance_of))
+            )
             p = combine(geometry_of=p, appearance_of=other)
         for name in edits:
             p = apply_edit(p, name)
@@ -91,7 +101,9 @@ class SyntheticWorld:
         return self.assembler.build(params)
 
     @torch.no_grad()
-    def render(self, params: list[HeadParams], cameras: list[Camera], size: int = 128, supersample: int = 2) -> dict[str, np.ndarray]:
+    def render(
+        self, params: list[HeadParams], cameras: list[Camera], size: int = 128, supersample: int = 2
+    ) -> dict[str, np.ndarray]:
         """B heads, B cameras -> rgb (B, H, W, 3) float32 in [0, 1], labels (B, H, W) uint8,
         depth (B, H, W) float32 (ray distance in engine units, 0 = nothing hit), opacity (B, H, W)."""
         if len(params) != len(cameras):

@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -26,45 +26,36 @@ import torch
 import torch.nn.functional as F
 
 from ..camera import Camera, PoseDistribution
-from ..config import preset
-from ..generator import TriPlaneGenerator
+from ..labels import NUM_LABELS
 from ..losses.lpips import LPIPS
-from ..precision import resolve_precision, training_autocast
+from ..model.config import preset
+from ..model.generator import TriPlaneGenerator
+from ..model.precision import resolve_precision, training_autocast
 from ..rendering.renderer import coarse_gradients
 from ..synthetic.world import world_latent
-from .base_data import ViewSet, render_view_set
-from .loop import Deadline, all_reduce_mean, end_distributed, finish_run, init_distributed, optimiser_step, save_checkpoint, set_cosine_lr, start_run, stop_together
+from .configs import TRAIN_HEADS, TRAIN_VIEWS, BaseTrainConfig
+from .loop import (
+    Deadline,
+    all_reduce_mean,
+    end_distributed,
+    finish_run,
+    init_distributed,
+    optimiser_step,
+    save_checkpoint,
+    set_cosine_lr,
+    start_run,
+    stop_together,
+)
+from .view_sets import ViewSet, render_view_set
 
-TRAIN_SET = ViewSet(first_seed=1_000_000, heads=2000, views=4, size=128, yaw_range=40.0)
+TRAIN_SET = ViewSet(first_seed=1_000_000, heads=TRAIN_HEADS, views=TRAIN_VIEWS, size=128, yaw_range=40.0)
 EVAL_SET = ViewSet(first_seed=900_000, heads=50, views=2, size=128, yaw_range=35.0)
 TRAIN_DATA, EVAL_DATA = "out/base_data", "out/eval_data"  # where the commands cache their renders by default
 
 
-@dataclass
-class BaseTrainConfig:
-    preset: str = "tiny"
-    heads: int = TRAIN_SET.heads
-    views: int = TRAIN_SET.views
-    batch: int = 4
-    steps: int = 4000
-    lr: float = 2e-3
-    betas: tuple[float, float] = (0.9, 0.99)
-    swap_prob: float = 0.5
-    lpips_size: int = 64  # LPIPS on the SR image resized to this (VGG at 128^2 costs 4x)
-    weights: dict = field(default_factory=lambda: {"l1_raw": 1.0, "l1": 1.0, "lpips": 1.0, "depth": 5.0, "opacity": 1.0})
-    seed: int = 0
-    checkpoint_every: int = 100
-    init: str | None = None  # start from this model file's weights (e.g. the shipped base) instead of random ones
-    # The mapping's FC layers carry EG3D's lr_multiplier 0.01 (made for a GAN that sees 25 M images);
-    # a regression of a few thousand heads then never moves it, and what z says beyond pose (backdrop,
-    # colours, shapes) is not learned. This factor on its learning rate undoes that (100 = as the rest).
-    mapping_lr_scale: float = 100.0
-    until: int | None = None  # stop at this step (the schedule still runs over `steps`); None: at `steps`
-    precision: str = "auto"  # the forward pass under bf16 autocast where the CPU has native bf16 (precision.py)
-    coarse_grad: bool = True  # False: differentiate only the importance pass (rendering/renderer.py `coarse_gradients`)
-
-
-def _targets(data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int, white_back: bool = False) -> dict[str, torch.Tensor]:
+def view_targets(
+    data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int, white_back: bool = False
+) -> dict[str, torch.Tensor]:
     """The batch's supervision. The raw target is the world's render premultiplied by its coverage onto
     what the field shows where rays hit nothing: black, or white for a `white_back` field."""
     views = data["rgb"].shape[1]
@@ -80,19 +71,38 @@ def _targets(data: dict[str, np.ndarray], idx: np.ndarray, raw_size: int, white_
         "opacity_raw": F.avg_pool2d(opacity, factor),
         "depth_raw": F.avg_pool2d(depth * opacity, factor) / F.avg_pool2d(opacity, factor).clamp(min=1e-6),
         "covered_raw": (F.avg_pool2d(opacity, factor) > 0.99).float(),
+        "labels_raw": _mode_pool(torch.from_numpy(data["labels"][h, v]), factor),  # the world's, at the neural size
         "camera": torch.from_numpy(data["cameras"][h, v]),
         "z": torch.from_numpy(np.stack([world_latent(int(s)).reshape(-1) for s in data["seeds"][h]])).float(),
     }
 
 
-def base_losses(G: TriPlaneGenerator, t: dict[str, torch.Tensor], lpips: LPIPS | None, cfg: BaseTrainConfig,
-                cond: torch.Tensor, generator: torch.Generator | None = None, update_w_avg: bool = True) -> tuple[torch.Tensor, dict]:
+def _mode_pool(labels: torch.Tensor, factor: int) -> torch.Tensor:
+    """(B, S, S) labels -> (B, S / factor, S / factor) long: the most frequent label of each block."""
+    one_hot = F.one_hot(labels.long(), NUM_LABELS).permute(0, 3, 1, 2).float()
+    return F.avg_pool2d(one_hot, factor).argmax(1)
+
+
+def base_losses(
+    G: TriPlaneGenerator,
+    t: dict[str, torch.Tensor],
+    lpips: LPIPS | None,
+    cfg: BaseTrainConfig,
+    cond: torch.Tensor,
+    generator: torch.Generator | None = None,
+    update_w_avg: bool = True,
+) -> tuple[torch.Tensor, dict]:
     """Weighted sum of the stage-1 losses for one batch, and each term."""
     ws = G.backbone.mapping(t["z"], cond, update_w_avg=update_w_avg)
     normalised, stats = G.normalised_planes(ws)
     cam = t["camera"]
-    out = G.render_field(G.field(normalised, stats), cam[:, :16].reshape(-1, 4, 4), cam[:, 16:].reshape(-1, 3, 3),
-                         jitter=True, generator=generator)
+    out = G.render_field(
+        G.field(normalised, stats),
+        cam[:, :16].reshape(-1, 4, 4),
+        cam[:, 16:].reshape(-1, 3, 3),
+        jitter=True,
+        generator=generator,
+    )
     image = G.superresolve(out["feature_image"], ws)
     terms = {
         "l1_raw": (out["rgb_raw"] - t["raw"]).abs().mean(),
@@ -109,7 +119,7 @@ def base_losses(G: TriPlaneGenerator, t: dict[str, torch.Tensor], lpips: LPIPS |
     return total, {k: float(v.detach()) for k, v in terms.items()}
 
 
-def _conditioning(cams: torch.Tensor, rng: np.random.Generator, swap_prob: float) -> torch.Tensor:
+def pose_conditioning(cams: torch.Tensor, rng: np.random.Generator, swap_prob: float) -> torch.Tensor:
     """EG3D's generator pose conditioning: the rendering camera, or a random FFHQ-like pose."""
     swap = rng.random(cams.shape[0]) < swap_prob
     if not swap.any():
@@ -120,8 +130,15 @@ def _conditioning(cams: torch.Tensor, rng: np.random.Generator, swap_prob: float
     return cond
 
 
-def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str | os.PathLike, device: str = "cpu",
-               max_minutes: float | None = None, resume: bool = True, log=print) -> dict:
+def train_base(
+    cfg: BaseTrainConfig,
+    out_dir: str | os.PathLike,
+    data_dir: str | os.PathLike,
+    device: str = "cpu",
+    max_minutes: float | None = None,
+    resume: bool = True,
+    log=print,
+) -> dict:
     """Train (or resume) stage 1; writes checkpoint.pt, log.jsonl, loss_curve.png and base.safetensors in out_dir."""
     started = time.time()  # a STOP file touched from now on stops the run, during the setup too
     rank, world, dev = init_distributed(device)
@@ -130,9 +147,11 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     vs = ViewSet(TRAIN_SET.first_seed, cfg.heads, cfg.views, TRAIN_SET.size, TRAIN_SET.yaw_range)
     data = render_view_set(vs, data_dir, log=log if rank == 0 else None)
     torch.manual_seed(cfg.seed)
-    G = TriPlaneGenerator(dataclasses.replace(preset(cfg.preset), disentangled=False)).to(dev).train()  # EG3D's structure
+    G = (
+        TriPlaneGenerator(dataclasses.replace(preset(cfg.preset), disentangled=False)).to(dev).train()
+    )  # EG3D's structure
     if cfg.init:
-        from ..checkpoint import check_state_dict, load_model
+        from ..formats.model_file import check_state_dict, load_model
 
         start, _ = load_model(cfg.init)
         check_state_dict(G, start.state_dict(), cfg.init)
@@ -140,8 +159,21 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, dev))  # recorded as it ran
     G.set_precision(cfg.precision)  # with training_autocast below: bf16 where it is safe
     lpips = LPIPS.pretrained().to(dev) if cfg.weights.get("lpips", 0) > 0 else None
-    model, opt, rng, step, progress = start_run(out_dir, "G", G, base_losses, cfg.lr, cfg.betas, cfg.seed, rank, world, resume, min(cfg.steps, cfg.until or cfg.steps), log,
-                                                lr_scale={"backbone.mapping.fc": cfg.mapping_lr_scale})
+    model, opt, rng, step, progress = start_run(
+        out_dir,
+        "G",
+        G,
+        base_losses,
+        cfg.lr,
+        cfg.betas,
+        cfg.seed,
+        rank,
+        world,
+        resume,
+        min(cfg.steps, cfg.until or cfg.steps),
+        log,
+        lr_scale={"backbone.mapping.fc": cfg.mapping_lr_scale},
+    )
     ckpt = out_dir / "checkpoint.pt"
     deadline = Deadline(max_minutes, out_dir, started)
     skipped = 0  # steps with a non-finite loss or gradient
@@ -151,8 +183,8 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
     while step < min(cfg.steps, cfg.until or cfg.steps) and not stop_together(deadline):
         set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         idx = rng.integers(0, n_views, cfg.batch)
-        t = {k: v.to(dev) for k, v in _targets(data, idx, raw_size, G.cfg.rendering.white_back).items()}
-        cond = _conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
+        t = {k: v.to(dev) for k, v in view_targets(data, idx, raw_size, G.cfg.rendering.white_back).items()}
+        cond = pose_conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
         with training_autocast(dev, cfg.precision), coarse_gradients(cfg.coarse_grad):
             loss, terms = model(t, lpips, cfg, cond)
         skipped += not optimiser_step(loss, opt)
@@ -160,8 +192,18 @@ def train_base(cfg: BaseTrainConfig, out_dir: str | os.PathLike, data_dir: str |
         progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
         if step % cfg.checkpoint_every == 0:
             save_checkpoint(ckpt, step, {"G": G}, {"G": opt}, rng, {"config": asdict(cfg)})
-    finish_run(out_dir, step, {"G": G}, {"G": opt}, rng, asdict(cfg), "base.safetensors", G,
-               f"nfe train base --preset {cfg.preset}", "base")
+    finish_run(
+        out_dir,
+        step,
+        {"G": G},
+        {"G": opt},
+        rng,
+        asdict(cfg),
+        "base.safetensors",
+        G,
+        f"nfe train base --preset {cfg.preset}",
+        "base",
+    )
     end_distributed()
     return {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "model": str(out_dir / "base.safetensors")}
 
@@ -178,25 +220,3 @@ def render_views(G: TriPlaneGenerator, data: dict[str, np.ndarray], idx: np.ndar
     if out["image"].shape[-1] != size:
         out["image"] = F.interpolate(out["image"], size=(size, size), mode="area")
     return out
-
-
-def evaluate_base(G: TriPlaneGenerator, data: dict[str, np.ndarray], batch: int = 8) -> dict:
-    """PSNR (dB, SR RGB vs the world's render), raw-RGB PSNR (premultiplied target) and depth error on
-    covered pixels as a fraction of the rendering depth range (ray_end - ray_start)."""
-    G = G.eval()
-    heads, views = data["rgb"].shape[:2]
-    raw_size = G.cfg.rendering.neural_rendering_resolution
-    mse, mse_raw, depth_err, covered = [], [], 0.0, 0.0
-    for start in range(0, heads * views, batch):
-        idx = np.arange(start, min(start + batch, heads * views))
-        t = _targets(data, idx, raw_size, G.cfg.rendering.white_back)
-        out = render_views(G, data, idx)
-        mse.append(((out["image"].clamp(-1, 1) - t["rgb"]) / 2).square().mean((1, 2, 3)))
-        mse_raw.append(((out["rgb_raw"].clamp(-1, 1) - t["raw"]) / 2).square().mean((1, 2, 3)))
-        depth_err += float(((out["depth"] - t["depth_raw"]).abs() * t["covered_raw"]).sum())
-        covered += float(t["covered_raw"].sum())
-    psnr = -10 * torch.log10(torch.cat(mse))
-    psnr_raw = -10 * torch.log10(torch.cat(mse_raw))
-    depth_range = G.cfg.rendering.ray_end - G.cfg.rendering.ray_start
-    return {"psnr": float(psnr.mean()), "psnr_raw": float(psnr_raw.mean()),
-            "depth_error": depth_err / max(covered, 1) / depth_range, "views": int(heads * views)}

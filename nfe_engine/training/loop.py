@@ -21,8 +21,7 @@ import torch.distributed as dist
 from torch import nn
 
 from ..errors import NFEError
-from ..image_io import atomic_path
-
+from ..formats.image_io import atomic_path
 
 # -------------------------------------------------------------------------------------------------
 # processes
@@ -68,12 +67,14 @@ def all_reduce_mean(values: dict[str, float], world: int) -> dict[str, float]:
     return dict(zip(values, (t / world).tolist()))
 
 
-def stop_together(deadline: "Deadline") -> bool:
+def stop_together(deadline: Deadline) -> bool:
     """`deadline.expired()` agreed by every process: clocks differ, a STOP file appears between two
     processes' looks, and a process that left the loop alone would leave the others waiting in the
     next step's gradient all-reduce."""
     expired = deadline.expired()
-    if not dist.is_initialized() or (deadline.end is None and deadline.stop_file is None):  # every process runs to the same step
+    if not dist.is_initialized() or (
+        deadline.end is None and deadline.stop_file is None
+    ):  # every process runs to the same step
         return expired
     return bool(_all_reduce(torch.tensor([float(expired)]), dist.ReduceOp.MAX).item())
 
@@ -91,8 +92,14 @@ def end_distributed() -> None:
 
 # -------------------------------------------------------------------------------------------------
 # checkpoints
-def save_checkpoint(path: str | os.PathLike, step: int, modules: dict[str, nn.Module], optimisers: dict[str, torch.optim.Optimizer],
-                    rng: np.random.Generator, extra: dict | None = None) -> None:
+def save_checkpoint(
+    path: str | os.PathLike,
+    step: int,
+    modules: dict[str, nn.Module],
+    optimisers: dict[str, torch.optim.Optimizer],
+    rng: np.random.Generator,
+    extra: dict | None = None,
+) -> None:
     """Every process calls it at the same step: under torchrun it gathers each process's RNG states (a
     collective), and rank 0 writes the file."""
     own = {"torch_rng": torch.get_rng_state(), "numpy_rng": json.dumps(rng.bit_generator.state)}
@@ -166,9 +173,21 @@ def set_cosine_lr(opt: torch.optim.Optimizer, lr: float, step: int, total_steps:
     return now
 
 
-def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, betas: tuple[float, float], seed: int, rank: int,
-              world: int, resume: bool, total_steps: int, log,
-              lr_scale: dict[str, float] | None = None) -> tuple[nn.Module, torch.optim.Optimizer, np.random.Generator, int, Progress]:
+def start_run(
+    out_dir: Path,
+    name: str,
+    net: nn.Module,
+    loss_fn,
+    lr: float,
+    betas: tuple[float, float],
+    seed: int,
+    rank: int,
+    world: int,
+    resume: bool,
+    total_steps: int,
+    log,
+    lr_scale: dict[str, float] | None = None,
+) -> tuple[nn.Module, torch.optim.Optimizer, np.random.Generator, int, Progress]:
     """Optimiser over the trainable parameters (per-name lr factors, `param_groups`), per-rank RNG,
     resume from out_dir/checkpoint.pt, progress.
     Returns (the loss module, DDP-wrapped under torchrun; optimiser; rng; step; progress)."""
@@ -183,34 +202,56 @@ def start_run(out_dir: Path, name: str, net: nn.Module, loss_fn, lr: float, beta
         try:
             step, _, exact = load_checkpoint(out_dir / "checkpoint.pt", {name: net}, {name: opt}, rng, rank, world)
         except ValueError as exc:  # torch: the optimiser's parameter groups differ from the checkpoint's
-            raise NFEError(f"{out_dir / 'checkpoint.pt'} was written with other learning-rate groups ({exc}); "
-                           "start a new run (--no-resume, or another --out; --init takes its weights)") from None
+            raise NFEError(
+                f"{out_dir / 'checkpoint.pt'} was written with other learning-rate groups ({exc}); "
+                "start a new run (--no-resume, or another --out; --init takes its weights)"
+            ) from None
         for group, scale in zip(opt.param_groups, scales):  # this run's factors, not the checkpoint's
             group["lr_scale"] = scale
         log(f"resumed at step {step}")
-    if rank and not exact:  # a fresh run seeded every rank alike, or a checkpoint without this rank's states: its own stream
+    if (
+        rank and not exact
+    ):  # a fresh run seeded every rank alike, or a checkpoint without this rank's states: its own stream
         rng = np.random.default_rng([seed, rank, step])
         torch.manual_seed(int(rng.integers(2**62)))
     return model, opt, rng, step, Progress(total_steps, out_dir / "log.jsonl", step, enabled=rank == 0)
 
 
-def finish_run(out_dir: Path, step: int, modules: dict[str, nn.Module], optimisers: dict[str, torch.optim.Optimizer],
-               rng: np.random.Generator, config: dict, model_name: str, generator: nn.Module, source: str, stage: str) -> Path:
+def finish_run(
+    out_dir: Path,
+    step: int,
+    modules: dict[str, nn.Module],
+    optimisers: dict[str, torch.optim.Optimizer],
+    rng: np.random.Generator,
+    config: dict,
+    model_name: str,
+    generator: nn.Module,
+    source: str,
+    stage: str,
+) -> Path:
     """End of a run: last checkpoint (every process calls it, `save_checkpoint`), then on rank 0 the model
     file and the loss curve. Returns the model's path."""
-    from ..checkpoint import save_model
+    from ..formats.model_file import save_model
 
     save_checkpoint(out_dir / "checkpoint.pt", step, modules, optimisers, rng, {"config": config})
     if dist.is_initialized() and dist.get_rank():
         return out_dir / model_name
-    save_model(out_dir / model_name, generator.eval(), source=source, extra={"stage": stage, "steps": step, "config": config})
+    save_model(
+        out_dir / model_name, generator.eval(), source=source, extra={"stage": stage, "steps": step, "config": config}
+    )
     if (out_dir / "log.jsonl").exists():
         loss_curve_png(out_dir / "log.jsonl", out_dir / "loss_curve.png")
     return out_dir / model_name
 
 
-def load_checkpoint(path: str | os.PathLike, modules: dict[str, nn.Module], optimisers: dict[str, torch.optim.Optimizer],
-                    rng: np.random.Generator, rank: int = 0, world: int = 1) -> tuple[int, dict, bool]:
+def load_checkpoint(
+    path: str | os.PathLike,
+    modules: dict[str, nn.Module],
+    optimisers: dict[str, torch.optim.Optimizer],
+    rng: np.random.Generator,
+    rank: int = 0,
+    world: int = 1,
+) -> tuple[int, dict, bool]:
     """Restore modules, optimisers and RNGs in place: process `rank` of `world` takes its own RNG states
     where the checkpoint has them for that many processes, else rank 0's. Returns (step, extra, whether
     this process's own states were restored)."""
@@ -235,8 +276,15 @@ def load_checkpoint(path: str | os.PathLike, modules: dict[str, nn.Module], opti
 class Progress:
     """One line per `every` steps (losses, s/step, ETA) on stderr and one JSON record per line in `log_path`."""
 
-    def __init__(self, total: int, log_path: str | os.PathLike | None, start_step: int = 0, every: int = 10,
-                 enabled: bool = True, stream=None):
+    def __init__(
+        self,
+        total: int,
+        log_path: str | os.PathLike | None,
+        start_step: int = 0,
+        every: int = 10,
+        enabled: bool = True,
+        stream=None,
+    ):
         self.total, self.every, self.enabled = total, every, enabled
         self.log_path = Path(log_path) if log_path else None
         self.stream = stream or sys.stderr
@@ -259,7 +307,10 @@ class Progress:
         print(f"step {step}/{self.total} | {text} | {rate:.2f} s/step | ETA {_hms(eta)}", file=self.stream, flush=True)
         if self.log_path:
             with open(self.log_path, "a") as f:
-                f.write(json.dumps({"step": step, "time": round(elapsed, 1), **{k: round(v, 6) for k, v in mean.items()}}) + "\n")
+                f.write(
+                    json.dumps({"step": step, "time": round(elapsed, 1), **{k: round(v, 6) for k, v in mean.items()}})
+                    + "\n"
+                )
 
     def log_event(self, record: dict) -> None:
         if self.enabled and self.log_path:
@@ -292,7 +343,9 @@ class Deadline:
             return False
 
 
-def loss_curve_png(log_path: str | os.PathLike, png_path: str | os.PathLike, size: tuple[int, int] = (720, 400)) -> None:
+def loss_curve_png(
+    log_path: str | os.PathLike, png_path: str | os.PathLike, size: tuple[int, int] = (720, 400)
+) -> None:
     """Plot every loss of a JSONL log against its step (log scale) with Pillow; one colour per loss."""
     from PIL import Image, ImageDraw
 
@@ -306,15 +359,27 @@ def loss_curve_png(log_path: str | os.PathLike, png_path: str | os.PathLike, siz
     draw.rectangle([left, top, right, bottom], outline=(0, 0, 0))
     if records and keys:
         steps = np.array([r["step"] for r in records], dtype=float)
-        colours = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127)]
+        colours = [
+            (31, 119, 180),
+            (255, 127, 14),
+            (44, 160, 44),
+            (214, 39, 40),
+            (148, 103, 189),
+            (140, 86, 75),
+            (227, 119, 194),
+            (127, 127, 127),
+        ]
         vals = {k: np.log10(np.clip([r.get(k, np.nan) for r in records], 1e-6, None)) for k in keys}
         lo = min(np.nanmin(v) for v in vals.values())
         hi = max(np.nanmax(v) for v in vals.values())
         hi = hi if hi > lo else lo + 1
         sx = (right - left) / max(steps.max() - steps.min(), 1)
         for i, k in enumerate(keys):
-            pts = [(left + (s - steps.min()) * sx, bottom - (v - lo) / (hi - lo) * (bottom - top))
-                   for s, v in zip(steps, vals[k]) if np.isfinite(v)]
+            pts = [
+                (left + (s - steps.min()) * sx, bottom - (v - lo) / (hi - lo) * (bottom - top))
+                for s, v in zip(steps, vals[k])
+                if np.isfinite(v)
+            ]
             colour = colours[i % len(colours)]
             if len(pts) > 1:
                 draw.line(pts, fill=colour, width=2)

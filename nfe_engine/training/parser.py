@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -22,34 +22,30 @@ import torch.nn.functional as F
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
+from .. import weights
 from ..errors import CheckpointError, NFEError
-from ..image_io import atomic_path
-from ..labels import LABEL_NAMES, NUM_LABELS
-from ..parsing import DETAIL_LEVELS, IMAGENET_MEAN, IMAGENET_STD, BiSeNet, FaceParser
+from ..evaluation.parser_eval import evaluate_parser
+from ..formats.image_io import atomic_path
+from ..labels import NUM_LABELS
+from ..networks.face_parser import DETAIL_LEVELS, IMAGENET_MEAN, IMAGENET_STD, BiSeNet, FaceParser
+from .configs import ParserTrainConfig
 from .loop import set_cosine_lr
 
 PARSER_FORMAT = "nfe-parser"
-EMBEDDED_PARSER = Path(__file__).resolve().parent.parent / "models" / "parser.safetensors"
+EMBEDDED_PARSER = weights.PARSER
 # Θ adapted to the embedded base's images (`nfe train parser --base`): the default model's stage-2 teacher
-EMBEDDED_TEACHER = EMBEDDED_PARSER.with_name("teacher.safetensors")
-
-
-@dataclass
-class ParserTrainConfig:
-    width: float = 0.25
-    size: int = 256
-    batch: int = 16
-    steps: int = 6000
-    lr: float = 2e-3
-    aux_weight: float = 0.4
-    seed: int = 0
-    detail: int = 2  # decoder stages: 2 to full resolution, 1 to 1/2, 0 the public BiSeNet's 1/8 output
-    init: str | None = None  # start from this parser file's weights (a detail decoder it lacks starts fresh)
+EMBEDDED_TEACHER = weights.TEACHER
 
 
 def save_parser(path: str | os.PathLike, net: BiSeNet, input_size: int, extra: dict | None = None) -> None:
-    meta = {"format": PARSER_FORMAT, "n_classes": str(net.n_classes), "width": str(net.width), "input_size": str(input_size),
-            "detail": str(net.detail_level), "extra": json.dumps(extra or {})}
+    meta = {
+        "format": PARSER_FORMAT,
+        "n_classes": str(net.n_classes),
+        "width": str(net.width),
+        "input_size": str(input_size),
+        "detail": str(net.detail_level),
+        "extra": json.dumps(extra or {}),
+    }
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
@@ -59,18 +55,23 @@ def load_parser(path: str | os.PathLike = EMBEDDED_PARSER) -> FaceParser:
     """Our parser file, or the public BiSeNet `.pth` (19 classes) when the path ends in .pth."""
     path = Path(path)
     if path.suffix == ".pth":
-        from ..parsing import load_bisenet_pth
+        from ..networks.face_parser import load_bisenet_pth
 
         return load_bisenet_pth(path)
     if not path.is_file():
-        raise CheckpointError(f"face parser {path} does not exist" + (" (train it with `nfe train parser`)" if path == EMBEDDED_PARSER else ""))
+        raise CheckpointError(
+            f"face parser {path} does not exist"
+            + (" (train it with `nfe train parser`)" if path == EMBEDDED_PARSER else "")
+        )
     with safe_open(str(path), framework="pt") as f:
         meta = f.metadata() or {}
     if meta.get("format") != PARSER_FORMAT:
         raise CheckpointError(f"{path} is not a face-parser file (format {meta.get('format')!r})")
     level = meta.get("detail", "0")
     if level not in {str(v) for v in DETAIL_LEVELS}:
-        raise CheckpointError(f"{path} has detail level {level!r}; this version reads {', '.join(map(str, DETAIL_LEVELS))}")
+        raise CheckpointError(
+            f"{path} has detail level {level!r}; this version reads {', '.join(map(str, DETAIL_LEVELS))}"
+        )
     net = BiSeNet(int(meta["n_classes"]), float(meta["width"]), detail=int(level))
     net.load_state_dict(load_file(str(path)), strict=True)
     return FaceParser(net, input_size=int(meta["input_size"]))
@@ -79,17 +80,22 @@ def load_parser(path: str | os.PathLike = EMBEDDED_PARSER) -> FaceParser:
 def teacher_of(model_meta: dict[str, str]) -> Path | None:
     """Which shipped Θ taught a stage-2 model (the `parser_digest` its training recorded): the embedded
     teacher or parser file, or None when neither did (or the file does not say)."""
-    from ..checkpoint import file_digest, training_config
+    from ..formats.model_file import file_digest, training_config
 
     digest = training_config(model_meta).get("parser_digest")
-    return next((p for p in (EMBEDDED_TEACHER, EMBEDDED_PARSER) if digest and p.is_file() and file_digest(p) == digest), None)
+    return next(
+        (p for p in (EMBEDDED_TEACHER, EMBEDDED_PARSER) if digest and p.is_file() and file_digest(p) == digest), None
+    )
 
 
 def _init_from(net: BiSeNet, path: str | os.PathLike) -> None:
     """Copy a parser file's weights into `net`; only the detail decoder may be missing from it."""
     start = load_parser(path).net
     if start.n_classes != net.n_classes or start.width != net.width:
-        raise NFEError(f"{path} is a parser of width {start.width} with {start.n_classes} classes; this run trains width {net.width}, {net.n_classes} classes")
+        raise NFEError(
+            f"{path} is a parser of width {start.width} with {start.n_classes} classes; "
+            f"this run trains width {net.width}, {net.n_classes} classes"
+        )
     missing, unexpected = net.load_state_dict(start.state_dict(), strict=False)
     if unexpected or any(not k.startswith("detail.") for k in missing):
         raise NFEError(f"{path} does not fit this parser: missing {missing[:3]}, unexpected {unexpected[:3]}")
@@ -133,9 +139,16 @@ def class_weights(labels: np.ndarray) -> torch.Tensor:
     return torch.tensor(w, dtype=torch.float32)
 
 
-def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, out: str | os.PathLike,
-                 max_minutes: float | None = None, log=print, eval_data: tuple[np.ndarray, np.ndarray] | None = None,
-                 eval_generator: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+def train_parser(
+    rgb: np.ndarray,
+    labels: np.ndarray,
+    cfg: ParserTrainConfig,
+    out: str | os.PathLike,
+    max_minutes: float | None = None,
+    log=print,
+    eval_data: tuple[np.ndarray, np.ndarray] | None = None,
+    eval_generator: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict:
     """rgb (N, H, W, 3) uint8, labels (N, H, W) -> trains, writes `out`, returns the training record
     (`eval`: on `eval_data`, the world's held-out renders; `eval_generator`: on a base's images of held-out heads)."""
     torch.manual_seed(cfg.seed)
@@ -153,7 +166,9 @@ def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, ou
         lr = set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         x, y = _batch(rgb, labels, rng.integers(0, len(rgb), cfg.batch), rng, cfg.size)
         main, aux = net(x, aux=True)
-        loss = F.cross_entropy(main, y, weight=weights) + cfg.aux_weight * sum(F.cross_entropy(a, y, weight=weights) for a in aux)
+        loss = F.cross_entropy(main, y, weight=weights) + cfg.aux_weight * sum(
+            F.cross_entropy(a, y, weight=weights) for a in aux
+        )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -162,7 +177,10 @@ def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, ou
             eta = elapsed / step * (cfg.steps - step)
             value = float(loss.detach())
             record["log"].append({"step": step, "loss": round(value, 4), "lr": lr, "elapsed_s": round(elapsed, 1)})
-            log(f"parser step {step}/{cfg.steps} loss {value:.4f} lr {lr:.2e} elapsed {elapsed / 60:.1f} min eta {eta / 60:.1f} min")
+            log(
+                f"parser step {step}/{cfg.steps} loss {value:.4f} lr {lr:.2e} "
+                f"elapsed {elapsed / 60:.1f} min eta {eta / 60:.1f} min"
+            )
         if max_minutes is not None and elapsed > max_minutes * 60:
             log(f"parser: stopping at step {step} after {max_minutes} minutes")
             break
@@ -177,25 +195,6 @@ def train_parser(rgb: np.ndarray, labels: np.ndarray, cfg: ParserTrainConfig, ou
     return record
 
 
-@torch.no_grad()
-def evaluate_parser(parser: FaceParser, rgb: np.ndarray, labels: np.ndarray, batch: int = 16) -> dict:
-    """Per-label IoU over the whole set (intersection and union summed over images) and their mean
-    over the labels that occur in the set."""
-    inter = np.zeros(NUM_LABELS)
-    union = np.zeros(NUM_LABELS)
-    for i in range(0, len(rgb), batch):
-        x = torch.from_numpy(rgb[i : i + batch]).permute(0, 3, 1, 2).float() / 255.0
-        pred = parser.labels(x).numpy()
-        y = labels[i : i + batch]
-        for c in range(NUM_LABELS):
-            p, t = pred == c, y == c
-            inter[c] += np.logical_and(p, t).sum()
-            union[c] += np.logical_or(p, t).sum()
-    present = union > 0
-    iou = {LABEL_NAMES[c]: float(inter[c] / union[c]) for c in range(NUM_LABELS) if present[c]}
-    return {"miou": float(np.mean(list(iou.values()))), "iou": iou, "images": int(len(rgb))}
-
-
 def load_views_npz(paths) -> tuple[np.ndarray, np.ndarray]:
     parts = [np.load(p) for p in paths]
     if not parts:
@@ -203,7 +202,9 @@ def load_views_npz(paths) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate([p["rgb"] for p in parts]), np.concatenate([p["labels"] for p in parts])
 
 
-def cached_views(first_seed: int, count: int, size: int, cache: str | os.PathLike, name: str, log=None) -> tuple[np.ndarray, np.ndarray]:
+def cached_views(
+    first_seed: int, count: int, size: int, cache: str | os.PathLike, name: str, log=None
+) -> tuple[np.ndarray, np.ndarray]:
     """`count` synthetic views from `first_seed` at size² (rgb (N, S, S, 3) uint8, labels (N, S, S)),
     rendered once into `cache` in files of 500 views (`name`_first_count_size.npz) and read from there after."""
     from ..synthetic.dataset import render_views, sample_views
@@ -258,21 +259,29 @@ def resized_views(rgb: np.ndarray, labels: np.ndarray, size: int, chunk: int = 2
     out_rgb = np.empty((len(rgb), size, size, 3), np.uint8)
     out_labels = np.empty((len(rgb), size, size), labels.dtype)
     for i in range(0, len(rgb), chunk):
-        x, y = _resize(torch.from_numpy(rgb[i : i + chunk]).permute(0, 3, 1, 2).float(), torch.from_numpy(labels[i : i + chunk].astype(np.int64)), size)
+        x, y = _resize(
+            torch.from_numpy(rgb[i : i + chunk]).permute(0, 3, 1, 2).float(),
+            torch.from_numpy(labels[i : i + chunk].astype(np.int64)),
+            size,
+        )
         out_rgb[i : i + chunk] = x.round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
         out_labels[i : i + chunk] = y.numpy().astype(labels.dtype)
     return out_rgb, out_labels
 
 
-def cached_generator_views(base: str | os.PathLike, view_set, data_dir: str | os.PathLike, cache: str | os.PathLike,
-                           log=None) -> tuple[np.ndarray, np.ndarray]:
+def cached_generator_views(
+    base: str | os.PathLike, view_set, data_dir: str | os.PathLike, cache: str | os.PathLike, log=None
+) -> tuple[np.ndarray, np.ndarray]:
     """`generator_views` of `view_set` (rendered by the world into `data_dir` first where missing) for the
     model file `base`, computed once into `cache` (named by the file's digest)."""
-    from ..checkpoint import file_digest, load_model
-    from .base_data import render_view_set
+    from ..formats.model_file import file_digest, load_model
+    from .view_sets import render_view_set
 
     vs = view_set
-    path = Path(cache) / f"generator_{file_digest(base)}_{vs.first_seed}_{vs.heads}_v{vs.views}_s{vs.size}_y{vs.yaw_range:g}.npz"
+    path = (
+        Path(cache)
+        / f"generator_{file_digest(base)}_{vs.first_seed}_{vs.heads}_v{vs.views}_s{vs.size}_y{vs.yaw_range:g}.npz"
+    )
     if not path.exists():
         rgb, labels = generator_views(load_model(base)[0], render_view_set(view_set, data_dir, log=log), log=log)
         path.parent.mkdir(parents=True, exist_ok=True)

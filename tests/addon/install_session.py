@@ -22,9 +22,15 @@ t0 = time.time()
 report["install"] = sorted(bpy.ops.nfe.install_engine())
 report["install_seconds"] = round(time.time() - t0, 1)
 report["python"] = prefs.python
-report["python_in_user_folder"] = prefs.python.startswith(bpy.utils.extension_path_user("bl_ext.user_default.nerf_face_editing", path=""))
-probe = subprocess.run([prefs.python, "-c", "import anny, mediapipe, nfe_engine; print(nfe_engine.__file__)"],
-                       capture_output=True, text=True, cwd=os.path.dirname(prefs.python))
+report["python_in_user_folder"] = prefs.python.startswith(
+    bpy.utils.extension_path_user("bl_ext.user_default.nerf_face_editing", path="")
+)
+probe = subprocess.run(
+    [prefs.python, "-c", "import anny, mediapipe, nfe_engine; print(nfe_engine.__file__)"],
+    capture_output=True,
+    text=True,
+    cwd=os.path.dirname(prefs.python),
+)
 report["imports"] = probe.returncode == 0
 report["engine_outside_source"] = not probe.stdout.strip().startswith(os.path.realpath(source))
 bpy.ops.nfe.generate(seed=3, truncation=0.7)

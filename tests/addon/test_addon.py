@@ -16,7 +16,9 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def addon_zip():
     pytest.importorskip("bpy")
-    proc = subprocess.run(["bash", str(ROOT / "scripts" / "build_addon.sh")], capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        ["bash", str(ROOT / "scripts" / "build_addon.sh")], capture_output=True, text=True, check=False
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     return next((ROOT / "dist").glob("nerf_face_editing-*.zip"))
 
@@ -25,37 +27,69 @@ def _session(addon_zip, tmp_path, model, *flags):
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
     work = tmp_path / "work"
     work.mkdir()
-    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "addon" / "blender_session.py"), str(addon_zip), model, str(work), *flags],
-                          capture_output=True, text=True, env=env, timeout=900, check=False)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "tests" / "addon" / "blender_session.py"),
+            str(addon_zip),
+            model,
+            str(work),
+            *flags,
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+        check=False,
+    )
     line = next((x for x in proc.stdout.splitlines() if x.startswith("REPORT ")), None)
     assert proc.returncode == 0 and line, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return {**json.loads(line[len("REPORT "):]), "stdout": proc.stdout}
+    return {**json.loads(line[len("REPORT ") :]), "stdout": proc.stdout}
 
 
 def test_labels_travel_from_the_engine(addon_zip):
     import zipfile
 
     with zipfile.ZipFile(addon_zip) as z:
-        assert z.read("labels.py") == (ROOT / "nfe_engine" / "labels.py").read_bytes()
+        for shared in ("labels.py", "conventions.py"):
+            assert z.read(shared) == (ROOT / "nfe_engine" / shared).read_bytes()
         assert "blender_manifest.toml" in z.namelist()
-        assert not any("torch" in z.read(n).decode(errors="ignore") and n.endswith(".py") and "import torch" in z.read(n).decode()
-                       for n in z.namelist() if n.endswith(".py"))
+        assert not any(
+            "torch" in z.read(n).decode(errors="ignore") and n.endswith(".py") and "import torch" in z.read(n).decode()
+            for n in z.namelist()
+            if n.endswith(".py")
+        )
 
 
 def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     r = _session(addon_zip, tmp_path, "init:tiny")
-    assert r["operators"] == ["apply_edit", "cancel", "generate", "import_mesh", "install_engine", "invert_photo", "orbit_camera",
-                              "paint_mask", "preview", "remove_face", "restart_engine", "style_transfer"]
+    assert r["operators"] == [
+        "apply_edit",
+        "cancel",
+        "generate",
+        "import_mesh",
+        "install_engine",
+        "invert_photo",
+        "orbit_camera",
+        "paint_mask",
+        "preview",
+        "remove_face",
+        "restart_engine",
+        "style_transfer",
+    ]
     assert r["orbit_camera"] == ["NFE Camera.001", True, True] and r["orbit_cameras"] == ["NFE Camera.001"]
     assert r["after_remove"] == [True, True, True, True]  # its file stays (Undo brings the face back)
     assert r["inverted"] == "grace_hopper"
     assert "no face" in r["failed_job"] and r["failed_job_unchanged"]  # a failed job changes nothing
     assert r["faces"] == ["Face 7"] and r["preview"] and r["background_fit"] == "FIT"
+    # the engine's model and device first, a face's row (its name, renamed by double-click) last
     assert r["panel"][:3] == ["model", "device", "nfe.restart_engine"] and "History: generate 7" in r["panel"]
-    assert r["panel"][-1] == "name"  # a face's row: its name, renamed by double-click and "nfe.apply_edit" in r["panel"]  # the engine's model and device
+    assert r["panel"][-1] == "name"
     assert "engine renders perspective cameras" in r["ortho"]
     assert r["other_scene_face"] == [["Face 7"], True, True]  # its own file and thumbnail; the first scene's kept
-    assert r["edited"] and r["history"] == ["generate", "edit"] and r["history_line"] == "History: generate 7 > edit hair"
+    assert (
+        r["edited"] and r["history"] == ["generate", "edit"] and r["history_line"] == "History: generate 7 > edit hair"
+    )
     assert r["refreshed"] == ["thumbnail_Face_7@2", "preview_Face_7@2", "preview_Face_7@2"]
     assert r["copy_thumbnail_kept"] == [True, True]  # a copied scene's face keeps its own thumbnail
     assert "not label colours" in r["bad_mask"] and r["bad_mask_unchanged"]
@@ -64,7 +98,9 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert all(exists and beside for _, exists, beside in r["reopened"]) and len(r["reopened"]) == 5
     assert r["inverted_preview_after_reopen"] and not r["busy_after_reopen"]
     assert r["preview_after_reopen"] and r["preview_size_after_save"] == [48, 48]
-    assert r["taken_file_kept"] and r["face_9_path"] == "Face_9_2.nfe"  # Save As never overwrites a file beside the .blend
+    assert (
+        r["taken_file_kept"] and r["face_9_path"] == "Face_9_2.nfe"
+    )  # Save As never overwrites a file beside the .blend
     # the painted mask travels inside the .blend: the pixels the edit saved and a stroke painted after it
     assert r["mask_after_reopen"] == [True, r["first_pixel"], [round(v, 2) for v in (51 / 255, 204 / 255, 51 / 255)]]
     assert r["edit_after_reopen"]  # straight after reopening, Apply Edit edits to the packed strokes
@@ -72,7 +108,9 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     assert r["renamed_scene_found"]
     # each camera's background keeps the render it showed (a later render of that face writes the same file)
     assert r["first_camera_preview"] == r["first_camera_preview_after_reopen"] == [64, 64]
-    assert r["preview_of_old_face"] and re.search(r"Warning: \S+ was made with model tiny:0123abcd", r["stdout"])  # a warning report
+    assert r["preview_of_old_face"] and re.search(
+        r"Warning: \S+ was made with model tiny:0123abcd", r["stdout"]
+    )  # a warning report
 
 
 def test_import_mesh_with_the_default_model(addon_zip, tmp_path):
@@ -100,11 +138,17 @@ def test_install_engine_makes_a_working_engine(addon_zip, tmp_path):
     the engine installed from this project (not run from it), anny and mediapipe importable, and the
     add-on generating a face with it."""
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
-    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "addon" / "install_session.py"), str(addon_zip), str(ROOT)],
-                          capture_output=True, text=True, env=env, timeout=900, check=False)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "tests" / "addon" / "install_session.py"), str(addon_zip), str(ROOT)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+        check=False,
+    )
     line = next((x for x in proc.stdout.splitlines() if x.startswith("REPORT ")), None)
     assert proc.returncode == 0 and line, proc.stdout[-3000:] + proc.stderr[-3000:]
-    r = json.loads(line[len("REPORT "):])
+    r = json.loads(line[len("REPORT ") :])
     assert r["install"] == ["FINISHED"] and r["python_in_user_folder"]
     assert r["imports"] and r["engine_outside_source"]
     assert r["faces"] == ["Face 3"]

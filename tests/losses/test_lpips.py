@@ -5,7 +5,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nfe_engine import weights
+from nfe_engine.formats import pretrained as weights
 from nfe_engine.errors import CheckpointError, NFEError
 from nfe_engine.losses.lpips import LPIPS
 
@@ -21,7 +21,9 @@ def lpips():
 def image():
     g = torch.Generator().manual_seed(0)
     x = torch.linspace(-1, 1, 96)
-    base = torch.stack([torch.sin(4 * x)[None, :] * torch.cos(3 * x)[:, None], x[None, :].expand(96, 96), x[:, None].expand(96, 96)])
+    base = torch.stack(
+        [torch.sin(4 * x)[None, :] * torch.cos(3 * x)[:, None], x[None, :].expand(96, 96), x[:, None].expand(96, 96)]
+    )
     return (0.8 * base + 0.1 * torch.randn(3, 96, 96, generator=g)).clamp(-1, 1)[None]
 
 
@@ -52,19 +54,31 @@ def test_gradient_reaches_inputs(lpips, image):
 def test_flax_conversion_transposes_kernels(tmp_path, monkeypatch):
     monkeypatch.setenv("NFE_DATA_DIR", str(tmp_path))
     rng = np.random.default_rng(0)
-    tree = {"VGG16_0": {f"Conv_{i}": {"kernel": rng.normal(size=(3, 3, ci, co)).astype(np.float32),
-                                      "bias": rng.normal(size=co).astype(np.float32)}
-                        for i, (ci, co) in enumerate([(3, 64), (64, 64), (64, 128), (128, 128), (128, 256), (256, 256),
-                                                      (256, 256), (256, 512)] + [(512, 512)] * 5)},
-            **{f"NetLinLayer_{i}": {"Conv_0": {"kernel": rng.normal(size=(1, 1, c, 1)).astype(np.float32)}}
-               for i, c in enumerate((64, 128, 256, 512, 512))}}
+    tree = {
+        "VGG16_0": {
+            f"Conv_{i}": {
+                "kernel": rng.normal(size=(3, 3, ci, co)).astype(np.float32),
+                "bias": rng.normal(size=co).astype(np.float32),
+            }
+            for i, (ci, co) in enumerate(
+                [(3, 64), (64, 64), (64, 128), (128, 128), (128, 256), (256, 256), (256, 256), (256, 512)]
+                + [(512, 512)] * 5
+            )
+        },
+        **{
+            f"NetLinLayer_{i}": {"Conv_0": {"kernel": rng.normal(size=(1, 1, c, 1)).astype(np.float32)}}
+            for i, c in enumerate((64, 128, 256, 512, 512))
+        },
+    }
     path = tmp_path / "vgg16.ckpt"
     path.write_bytes(pickle.dumps(tree, protocol=3))
     weights.convert_pickle(path, "lpips_vgg16")
     model = LPIPS.pretrained()
     k = tree["VGG16_0"]["Conv_2"]["kernel"]
     assert torch.equal(model.net.convs[2].weight, torch.from_numpy(k.transpose(3, 2, 0, 1).copy()))
-    assert torch.equal(model.lins[4].weight.flatten(), torch.from_numpy(tree["NetLinLayer_4"]["Conv_0"]["kernel"].flatten()))
+    assert torch.equal(
+        model.lins[4].weight.flatten(), torch.from_numpy(tree["NetLinLayer_4"]["Conv_0"]["kernel"].flatten())
+    )
 
 
 def test_missing_weights_name_the_command(tmp_path, monkeypatch):

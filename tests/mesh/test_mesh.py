@@ -14,7 +14,11 @@ def blob(points: torch.Tensor) -> torch.Tensor:
     r = points.norm(dim=-1)
     sphere = 10 + 200 * (0.25 - r)
     slab = 10 + 400 * (0.02 - torch.maximum((points[:, 1] - 0.05).abs(), (points[:, 0].abs() - 0.3).clamp(min=0)))
-    slab = torch.where(points[:, 2] > 0.26, torch.minimum(slab, 10 + 400 * (0.02 - (points[:, 2] - 0.3).abs())), torch.full_like(slab, -50))
+    slab = torch.where(
+        points[:, 2] > 0.26,
+        torch.minimum(slab, 10 + 400 * (0.02 - (points[:, 2] - 0.3).abs())),
+        torch.full_like(slab, -50),
+    )
     return torch.maximum(sphere, slab)
 
 
@@ -71,11 +75,20 @@ def test_clean_drops_pieces_far_away_or_cut_by_the_trim():
         offset += len(pv)
     kept = surface.clean(np.concatenate(verts), np.concatenate(faces), border=(0.42, 0.005))
     assert len(kept.split(only_watertight=False)) == 2 and kept.vertices[:, 1].max() < 0.3  # sphere and slab
-    top = surface.clean(np.concatenate([v, near_cut.vertices]).astype(np.float32),
-                        np.concatenate([f, near_cut.faces + len(v)]), border=(0.28, 0.005))
+    top = surface.clean(
+        np.concatenate([v, near_cut.vertices]).astype(np.float32),
+        np.concatenate([f, near_cut.faces + len(v)]),
+        border=(0.28, 0.005),
+    )
     assert top.vertices[:, 1].max() < 0.26
-    assert len(surface.clean(np.concatenate([v, near_cut.vertices]).astype(np.float32),
-                             np.concatenate([f, near_cut.faces + len(v)])).split(only_watertight=False)) == 3  # no border: kept
+    assert (
+        len(
+            surface.clean(
+                np.concatenate([v, near_cut.vertices]).astype(np.float32), np.concatenate([f, near_cut.faces + len(v)])
+            ).split(only_watertight=False)
+        )
+        == 3
+    )  # no border: kept
 
 
 def test_unwrap_bake_and_dilate():
@@ -115,21 +128,43 @@ def _head_mesh():
     mesh = surface.decimate(surface.clean(v, f, keep_fraction=1.0), 1000)
     verts, faces, uvs, vmap = uv.unwrap(mesh, 128)
     n = len(verts)
-    return HeadMesh(verts, faces, np.asarray(mesh.vertex_normals, np.float32)[vmap], uvs, np.full((128, 128, 3), 0.5, np.float32),
-                    np.full((128, 128), 2, np.uint8), np.full((n, 3), 0.25, np.float32), np.full(n, 3, np.uint8))
+    return HeadMesh(
+        verts,
+        faces,
+        np.asarray(mesh.vertex_normals, np.float32)[vmap],
+        uvs,
+        np.full((128, 128, 3), 0.5, np.float32),
+        np.full((128, 128), 2, np.uint8),
+        np.full((n, 3), 0.25, np.float32),
+        np.full(n, 3, np.uint8),
+    )
 
 
 def test_export_glb_obj_ply(tmp_path):
     m = _head_mesh()
     written = export(m, tmp_path / "head.glb")
-    assert (tmp_path / "head_labels.png").exists() and len(written) == 3
+    assert (tmp_path / "head_labels.png").exists()
+    assert written == {
+        name: str(tmp_path / file)
+        for name, file in (
+            ("mesh", "head.glb"),
+            ("vertex_labels", "head_vertex_labels.npz"),
+            ("label_texture", "head_labels.png"),
+        )
+    }
     sidecar = np.load(tmp_path / "head_vertex_labels.npz")
     assert sidecar["labels"].shape == (len(m.vertices),) and np.allclose(sidecar["vertices"], m.vertices)
     scene = trimesh.load(tmp_path / "head.glb")
     geom = next(iter(scene.geometry.values()))
     assert len(geom.faces) == len(m.faces) and geom.visual.uv is not None
     written = export(m, tmp_path / "head.obj")
-    assert {p.split("/")[-1] for p in written} >= {"head.obj", "head.mtl", "head.png", "head_labels.png"}
+    assert {name: p.split("/")[-1] for name, p in written.items()} == {
+        "mesh": "head.obj",
+        "material": "head.mtl",
+        "texture": "head.png",
+        "label_texture": "head_labels.png",
+        "vertex_labels": "head_vertex_labels.npz",
+    }
     export(m, tmp_path / "other head.obj")  # beside it: its own texture, not head.obj's overwritten
     export(m, tmp_path / "other_head.obj")  # nor the one of a name spelled alike
     assert "map_Kd head.png" in (tmp_path / "head.mtl").read_text()

@@ -45,8 +45,12 @@ def test_labels_are_consistent_with_depth_and_opacity(world):
 def test_every_label_is_reachable(world):
     seen = set()
     necklace_seed = next(s for s in range(200) if params_from_latent(world_latent(s)).geometry["necklace"]["present"])
-    configs = [world.params(seed=1, edits=("add_glasses", "add_earrings", "open_mouth")),
-               world.params(seed=necklace_seed), world.params(seed=3, edits=("add_hat",)), world.params(seed=4)]
+    configs = [
+        world.params(seed=1, edits=("add_glasses", "add_earrings", "open_mouth")),
+        world.params(seed=necklace_seed),
+        world.params(seed=3, edits=("add_hat",)),
+        world.params(seed=4),
+    ]
     for p in configs:
         for yaw in (0, 45):
             seen |= set(np.unique(_render(world, p, yaw)["labels"]).tolist())
@@ -70,16 +74,19 @@ def test_combine_is_the_latent_splice():
     assert spliced.to_json() == combined.to_json()
 
 
-@pytest.mark.parametrize("edit,labels,grows", [
-    ("add_glasses", {"glasses"}, True),
-    ("bigger_nose", {"nose"}, True),
-    ("smaller_nose", {"nose"}, False),
-    ("thicker_brows", {"brow"}, True),
-    ("add_hat", {"hat"}, True),
-    ("add_earrings", {"earring"}, True),
-    ("hair_longer", {"hair"}, True),
-    ("open_mouth", {"mouth", "lip", "skin", "neck", "background", "cloth", "hair"}, None),
-])
+@pytest.mark.parametrize(
+    "edit,labels,grows",
+    [
+        ("add_glasses", {"glasses"}, True),
+        ("bigger_nose", {"nose"}, True),
+        ("smaller_nose", {"nose"}, False),
+        ("thicker_brows", {"brow"}, True),
+        ("add_hat", {"hat"}, True),
+        ("add_earrings", {"earring"}, True),
+        ("hair_longer", {"hair"}, True),
+        ("open_mouth", {"mouth", "lip", "skin", "neck", "background", "cloth", "hair"}, None),
+    ],
+)
 def test_oracle_edits_change_only_the_intended_labels(world, edit, labels, grows):
     seed = 8
     base = world.params(seed=seed, edits=("remove_glasses", "remove_hat", "remove_earrings", "close_mouth"))
@@ -103,15 +110,34 @@ def test_oracle_edits_change_only_the_intended_labels(world, edit, labels, grows
 
 def test_head_is_framed_like_ffhq(world):
     scene = world.scenes([world.params(seed=2)])[0]
-    head = scene.vertices[: 4538]
+    head = scene.vertices[:4538]
     assert head.abs().max() < 0.5  # inside EG3D's box
     eyes = scene.eyes.mean(0)
     assert abs(float(eyes[0])) < 0.01 and 0.0 < float(eyes[1]) < 0.06  # eyes centred, just above the middle
 
 
 def test_synth_cli_writes_the_four_files(tmp_path, capsys):
-    assert main(["synth", "--seed", "3", "--edit", "add_glasses", "--appearance-of", "4", "--yaw", "20", "--size", "64",
-                 "--out", str(tmp_path), "--json"]) == 0
+    assert (
+        main(
+            [
+                "synth",
+                "--seed",
+                "3",
+                "--edit",
+                "add_glasses",
+                "--appearance-of",
+                "4",
+                "--yaw",
+                "20",
+                "--size",
+                "64",
+                "--out",
+                str(tmp_path),
+                "--json",
+            ]
+        )
+        == 0
+    )
     result = json.loads(capsys.readouterr().out)
     assert {p.name for p in tmp_path.iterdir()} == {"rgb.png", "labels.png", "depth.exr", "params.json"}
     record = json.loads((tmp_path / "params.json").read_text())

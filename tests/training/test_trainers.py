@@ -9,17 +9,27 @@ import numpy as np
 import pytest
 import torch
 
-from nfe_engine.checkpoint import file_digest, load_model, save_model
-from nfe_engine.config import preset
 from nfe_engine.engine import Engine
 from nfe_engine.errors import CheckpointError, NFEError
-from nfe_engine.generator import TriPlaneGenerator
-from nfe_engine.training.base import BaseTrainConfig, evaluate_base, train_base
-from nfe_engine.training.base_data import ViewSet, render_view_set
-from nfe_engine.training.loop import (Deadline, Progress, load_checkpoint, loss_curve_png, param_groups, save_checkpoint, set_cosine_lr,
-                                      start_run, stop_together)
-from nfe_engine.training.nfe import NFETrainConfig, disentangled_copy, train_nfe
+from nfe_engine.evaluation.base_eval import evaluate_base
+from nfe_engine.formats.model_file import file_digest, load_model, save_model
+from nfe_engine.model.config import preset
+from nfe_engine.model.generator import TriPlaneGenerator
+from nfe_engine.training.base import BaseTrainConfig, train_base
+from nfe_engine.training.finetune import FinetuneConfig, disentangled_copy, train_finetune
+from nfe_engine.training.loop import (
+    Deadline,
+    Progress,
+    load_checkpoint,
+    loss_curve_png,
+    param_groups,
+    save_checkpoint,
+    set_cosine_lr,
+    start_run,
+    stop_together,
+)
 from nfe_engine.training.parser import EMBEDDED_PARSER
+from nfe_engine.training.view_sets import ViewSet, render_view_set
 
 
 def test_checkpoint_round_trip_restores_rng_and_optimiser(tmp_path):
@@ -53,7 +63,9 @@ def test_mapping_learns_at_the_scaled_rate():
     opt = torch.optim.Adam(groups, lr=1.0)
     by_scale = {g["lr_scale"]: {id(p) for p in g["params"]} for g in opt.param_groups}
     mapping = G.backbone.mapping
-    assert by_scale[100.0] == {id(p) for p in mapping.parameters()} - {id(p) for p in mapping.embed.parameters()}  # embed: lr_mul 1
+    assert by_scale[100.0] == {id(p) for p in mapping.parameters()} - {
+        id(p) for p in mapping.embed.parameters()
+    }  # embed: lr_mul 1
     trainable = {id(p) for p in G.parameters() if p.requires_grad}
     assert set().union(*by_scale.values()) == trainable and sum(map(len, by_scale.values())) == len(trainable)
     assert set_cosine_lr(opt, 2e-3, 50, 100) == pytest.approx(1e-3)
@@ -90,8 +102,12 @@ def test_base_training_runs_resumes_and_saves(tmp_path, tiny_views):
     assert r2["steps"] == 2  # --until: stopped at 2 of a 4-step schedule
     steps = [json.loads(x)["step"] for x in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert steps == [1, 2]
-    with pytest.raises(NFEError, match="other learning-rate groups"):  # one group (factor 1) in the checkpoint, two asked
-        train_base(dataclasses.replace(cfg, steps=3, mapping_lr_scale=1.0), tmp_path / "one", tiny_views, log=lambda m: None)
+    with pytest.raises(
+        NFEError, match="other learning-rate groups"
+    ):  # one group (factor 1) in the checkpoint, two asked
+        train_base(
+            dataclasses.replace(cfg, steps=3, mapping_lr_scale=1.0), tmp_path / "one", tiny_views, log=lambda m: None
+        )
         train_base(dataclasses.replace(cfg, steps=4), tmp_path / "one", tiny_views, log=lambda m: None)
     assert (tmp_path / "loss_curve.png").exists()
     G, meta = load_model(tmp_path / "base.safetensors")
@@ -122,11 +138,11 @@ def test_nfe_training_makes_a_model_with_labels(tmp_path):
     torch.manual_seed(0)
     G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False))
     save_model(tmp_path / "base.safetensors", G)
-    cfg = NFETrainConfig(steps=1, checkpoint_every=1)
+    cfg = FinetuneConfig(steps=1, checkpoint_every=1)
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "STOP").touch()
     os.utime(tmp_path / "run" / "STOP", (time.time() - 60,) * 2)  # left from an earlier stop: the run goes on
-    result = train_nfe(cfg, tmp_path / "base.safetensors", tmp_path / "run", log=lambda m: None)
+    result = train_finetune(cfg, tmp_path / "base.safetensors", tmp_path / "run", log=lambda m: None)
     assert result["steps"] == 1
     engine = Engine.load(tmp_path / "run" / "nfe.safetensors")
     face = engine.generate(seed=3)
@@ -135,11 +151,17 @@ def test_nfe_training_makes_a_model_with_labels(tmp_path):
     _, meta = load_model(tmp_path / "run" / "nfe.safetensors")
     assert json.loads(meta["extra"])["config"]["parser_digest"] == file_digest(EMBEDDED_PARSER)  # which Theta taught it
     with pytest.raises(CheckpointError, match="does not exist"):
-        train_nfe(dataclasses.replace(cfg, parser=str(tmp_path / "missing.safetensors")), tmp_path / "base.safetensors", tmp_path / "run4")
+        train_finetune(
+            dataclasses.replace(cfg, parser=str(tmp_path / "missing.safetensors")),
+            tmp_path / "base.safetensors",
+            tmp_path / "run4",
+        )
     with pytest.raises(NFEError, match="ablation"):
-        train_nfe(NFETrainConfig(steps=1, ablations=("nonsense",)), tmp_path / "base.safetensors", tmp_path / "run2")
+        train_finetune(
+            FinetuneConfig(steps=1, ablations=("nonsense",)), tmp_path / "base.safetensors", tmp_path / "run2"
+        )
     with pytest.raises(NFEError, match="already a NeRFFaceEditing model"):
-        train_nfe(cfg, tmp_path / "run" / "nfe.safetensors", tmp_path / "run3")
+        train_finetune(cfg, tmp_path / "run" / "nfe.safetensors", tmp_path / "run3")
 
 
 def test_nfe_training_with_an_editing_ablation_decoder(tmp_path):
@@ -148,38 +170,59 @@ def test_nfe_training_with_an_editing_ablation_decoder(tmp_path):
     torch.manual_seed(0)
     G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False))
     save_model(tmp_path / "base.safetensors", G)
-    run = train_nfe(NFETrainConfig(steps=1, lr=0.0, ablations=("label-branch",)), tmp_path / "base.safetensors", tmp_path / "lb",
-                    log=lambda m: None)
-    Gt, _ = load_model(run["model"])
-    assert Gt.cfg.decoder_variant == "label-branch" and torch.equal(Gt.decoder.net[2].weight, G.decoder.net[2].weight)
+    run = train_finetune(
+        FinetuneConfig(steps=1, lr=0.0, ablations=("label-branch",)),
+        tmp_path / "base.safetensors",
+        tmp_path / "lb",
+        log=lambda m: None,
+    )
+    G_tuned, _ = load_model(run["model"])
+    assert G_tuned.cfg.decoder_variant == "label-branch" and torch.equal(
+        G_tuned.decoder.net[2].weight, G.decoder.net[2].weight
+    )
     with pytest.raises(NFEError, match="'label-branch' decoder"):
-        train_nfe(NFETrainConfig(steps=1, init=run["model"]), tmp_path / "base.safetensors", tmp_path / "x", log=lambda m: None)
+        train_finetune(
+            FinetuneConfig(steps=1, init=run["model"]),
+            tmp_path / "base.safetensors",
+            tmp_path / "x",
+            log=lambda m: None,
+        )
     with pytest.raises(NFEError, match="pick one"):
-        train_nfe(NFETrainConfig(steps=1, ablations=("label-branch", "shared-decoder")), tmp_path / "base.safetensors", tmp_path / "y")
+        train_finetune(
+            FinetuneConfig(steps=1, ablations=("label-branch", "shared-decoder")),
+            tmp_path / "base.safetensors",
+            tmp_path / "y",
+        )
 
 
 def test_training_continues_from_shipped_weights(tmp_path, tiny_views):
-    first = train_base(BaseTrainConfig(heads=2, views=2, batch=2, steps=1), tmp_path / "a", tiny_views, log=lambda m: None)
+    first = train_base(
+        BaseTrainConfig(heads=2, views=2, batch=2, steps=1), tmp_path / "a", tiny_views, log=lambda m: None
+    )
     G1, _ = load_model(first["model"])
     cfg = BaseTrainConfig(heads=2, views=2, batch=2, steps=1, lr=0.0, init=first["model"])
     G2, _ = load_model(train_base(cfg, tmp_path / "b", tiny_views, log=lambda m: None)["model"])
     assert torch.equal(G1.backbone.synthesis.b4.const, G2.backbone.synthesis.b4.const)  # lr 0: the init weights, kept
-    nfe_run = train_nfe(NFETrainConfig(steps=1, lr=0.0), first["model"], tmp_path / "n", log=lambda m: None)
-    again = train_nfe(NFETrainConfig(steps=1, lr=0.0, init=nfe_run["model"]), first["model"], tmp_path / "n2", log=lambda m: None)
+    nfe_run = train_finetune(FinetuneConfig(steps=1, lr=0.0), first["model"], tmp_path / "n", log=lambda m: None)
+    again = train_finetune(
+        FinetuneConfig(steps=1, lr=0.0, init=nfe_run["model"]), first["model"], tmp_path / "n2", log=lambda m: None
+    )
     a, _ = load_model(nfe_run["model"])
     b, _ = load_model(again["model"])
     assert torch.equal(a.decoder.geo_net[0].weight, b.decoder.geo_net[0].weight)
     with pytest.raises(NFEError, match="not a NeRFFaceEditing model"):
-        train_nfe(NFETrainConfig(steps=1, init=first["model"]), first["model"], tmp_path / "n3", log=lambda m: None)
+        train_finetune(
+            FinetuneConfig(steps=1, init=first["model"]), first["model"], tmp_path / "n3", log=lambda m: None
+        )
 
 
 def test_disentangled_copy_starts_from_the_base():
     torch.manual_seed(0)
     G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False)).eval()
-    Gt = disentangled_copy(G).eval()
+    G_tuned = disentangled_copy(G).eval()
     ws = torch.randn(1, G.backbone.mapping.num_ws, G.cfg.mapping.w_dim)
-    assert torch.equal(G.synthesis(ws), Gt.synthesis(ws))
-    assert torch.equal(Gt.decoder.app_net[2].weight, G.decoder.net[2].weight[1:])
+    assert torch.equal(G.synthesis(ws), G_tuned.synthesis(ws))
+    assert torch.equal(G_tuned.decoder.app_net[2].weight, G.decoder.net[2].weight[1:])
 
 
 def engine_camera():
@@ -198,9 +241,29 @@ def test_two_process_training_with_torchrun(tmp_path):
     G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=False))
     save_model(tmp_path / "base.safetensors", G)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "nfe_engine",
-           "train", "nfe", "--base", str(tmp_path / "base.safetensors"), "--steps", "2", "--batch", "2",
-           "--ablation", "no-sim", "--out", str(tmp_path / "run"), "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node",
+        "2",
+        "-m",
+        "nfe_engine",
+        "train",
+        "nfe",
+        "--base",
+        str(tmp_path / "base.safetensors"),
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--ablation",
+        "no-sim",
+        "--out",
+        str(tmp_path / "run"),
+        "--json",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300, check=False)
     assert proc.returncode == 0, proc.stderr[:3000] + "\n...\n" + proc.stderr[-2000:]
     steps = [json.loads(x)["step"] for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
@@ -236,10 +299,23 @@ def test_every_process_resumes_its_own_random_streams(tmp_path):
     import sys
 
     (tmp_path / "resume.py").write_text(RESUME_SCRIPT)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", str(tmp_path / "resume.py"), str(tmp_path)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=120, check=False)
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node",
+        "2",
+        str(tmp_path / "resume.py"),
+        str(tmp_path),
+    ]
+    proc = subprocess.run(
+        cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=120, check=False
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    runs = {r["rank"]: r for r in (json.loads(p.read_text()) for p in tmp_path.glob("rank*.json"))}  # a file each: printed lines interleave
+    runs = {
+        r["rank"]: r for r in (json.loads(p.read_text()) for p in tmp_path.glob("rank*.json"))
+    }  # a file each: printed lines interleave
     assert sorted(runs) == [0, 1] and all(r["step"] == 3 and r["got"] == r["expected"] for r in runs.values())
     assert runs[0]["expected"][0] != runs[1]["expected"][0] and runs[0]["expected"][1] != runs[1]["expected"][1]
     assert len(torch.load(tmp_path / "checkpoint.pt", weights_only=True)["rank_rngs"]) == 2
@@ -249,13 +325,17 @@ def test_each_rank_draws_its_own_batches_after_a_resume(tmp_path):
     """A checkpoint without this process's RNG states (another number of processes, or one from before
     they were kept) gives rank 0 its states back; a resumed rank 1 must not replay rank 0's batches."""
     net = torch.nn.Linear(3, 2)
-    model, opt, rng, _, _ = start_run(tmp_path, "net", net, lambda n: None, 1e-3, (0.9, 0.99), 7, 0, 1, True, 10, lambda m: None)
+    model, opt, rng, _, _ = start_run(
+        tmp_path, "net", net, lambda n: None, 1e-3, (0.9, 0.99), 7, 0, 1, True, 10, lambda m: None
+    )
     rng.random(5)
     save_checkpoint(tmp_path / "checkpoint.pt", 3, {"net": net}, {"net": opt}, rng)
     rank0_next = rng.random(4)
     draws = {}
     for rank in (0, 1):
-        _, _, r, step, _ = start_run(tmp_path, "net", net, lambda n: None, 1e-3, (0.9, 0.99), 7, rank, 1, True, 10, lambda m: None)
+        _, _, r, step, _ = start_run(
+            tmp_path, "net", net, lambda n: None, 1e-3, (0.9, 0.99), 7, rank, 1, True, 10, lambda m: None
+        )
         assert step == 3
         draws[rank] = (r.random(4), torch.rand(3))
     assert np.array_equal(draws[0][0], rank0_next)  # rank 0 resumes exactly

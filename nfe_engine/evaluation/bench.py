@@ -1,0 +1,387 @@
+"""Benchmarks (`nfe bench ...`): seconds per frame, fast paths against their references, in one run.
+
+Timings on shared machines are noisy; the report gives medians and the fast/reference ratios measured
+in the same process, which are the figures to compare across machines.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import resource
+import statistics
+import time
+
+import torch
+
+from ..camera import Camera
+from ..engine import EMBEDDED_MODEL, Engine
+from ..errors import NFEError
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _timed(fn, repeats: int) -> tuple[float, object]:
+    times, result = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), result
+
+
+def psnr(a: torch.Tensor, b: torch.Tensor, value_range: float = 2.0) -> float:
+    """PSNR in dB of a against b for images spanning `value_range` ([-1, 1] -> 2)."""
+    mse = torch.mean((a.float() - b.float()) ** 2).item()
+    return float("inf") if mse == 0 else 10 * math.log10(value_range**2 / mse)
+
+
+def bench_render(preset_name: str, repeats: int = 3, device: str = "cpu", reference: bool = True) -> dict:
+    """Full frame (synthesis + neural rendering + super-resolution) and cached-plane frame at the preset's
+    output size, with the stage breakdown, for: the fast path in fp32, the fast path with bf16
+    convolutions (and its PSNR against fp32), and the reference implementations."""
+    engine = Engine.load(f"init:{preset_name}", device=device, precision="fp32")
+    g = engine.generator
+    face = engine.generate(seed=0)
+    cam = Camera.orbit(20.0, 5.0)
+    c2w = torch.from_numpy(cam.cam2world).to(engine.device)[None]
+    K = torch.from_numpy(cam.intrinsics).to(engine.device)[None]
+    ws = face.ws.to(engine.device)
+
+    def stages(ref: bool, precision: str) -> tuple[dict, torch.Tensor]:
+        g.set_precision(precision)
+        with torch.no_grad():
+            t_syn, (normalised, stats) = _timed(lambda: g.normalised_planes(ws, reference=ref), repeats)
+            t_field, field = _timed(lambda: g.field(normalised, stats, reference=ref), repeats)
+            t_ren, out = _timed(
+                lambda: g.render_field(field, c2w, K, generator=torch.Generator().manual_seed(0)), repeats
+            )
+            t_sr, image = _timed(lambda: g.superresolve(out["feature_image"], ws, reference=ref), repeats)
+        cached = t_field + t_ren + t_sr
+        times = {
+            "synthesis_s": t_syn,
+            "render_s": t_ren,
+            "superresolution_s": t_sr,
+            "cached_frame_s": cached,
+            "full_frame_s": t_syn + cached,
+            "frames_per_s_cached": 1.0 / cached,
+        }
+        return times, image
+
+    report = {
+        "benchmark": "render",
+        "preset": preset_name,
+        "device": str(engine.device),
+        "threads": torch.get_num_threads(),
+        "output_size": g.cfg.image_resolution,
+        "neural_rendering_resolution": g.cfg.rendering.neural_rendering_resolution,
+        "samples_per_ray": g.cfg.rendering.depth_resolution + g.cfg.rendering.depth_resolution_importance,
+        "repeats": repeats,
+    }
+    stages(False, "fp32")  # warm-up: allocator, oneDNN kernels
+    report["fast_fp32"], image32 = stages(False, "fp32")
+    stages(False, "bf16")
+    report["fast_bf16"], image16 = stages(False, "bf16")
+    report["bf16_psnr_vs_fp32_db"] = psnr(image16, image32)
+    if reference:
+        report["reference"], image_ref = stages(True, "fp32")
+        report["fast_fp32_psnr_vs_reference_db"] = psnr(image32, image_ref)
+        for variant in ("fast_fp32", "fast_bf16"):
+            for frame in ("full", "cached"):
+                report[f"speedup_{frame}_{variant}"] = (
+                    report["reference"][f"{frame}_frame_s"] / report[variant][f"{frame}_frame_s"]
+                )
+    g.set_precision(engine.precision)
+    report["peak_rss_mb"] = _peak_rss_mb()
+    return report
+
+
+def bench_synth(batch: int = 8, size: int = 128, repeats: int = 3) -> dict:
+    """Seconds to build and render a batch of synthetic heads (RGB, labels, depth, opacity), 2x2 supersampled."""
+    import numpy as np
+
+    from ..camera import PoseDistribution
+    from ..synthetic.world import SyntheticWorld
+
+    t0 = time.perf_counter()
+    world = SyntheticWorld()
+    load = time.perf_counter() - t0
+    params = [world.params(seed=s) for s in range(batch)]
+    cams = PoseDistribution().sample(np.random.default_rng(0), batch)
+    world.render(params, cams, size)  # warm-up
+    t_batch, _ = _timed(lambda: world.render(params, cams, size), repeats)
+    t_build, _ = _timed(lambda: world.scenes(params), repeats)
+    return {
+        "benchmark": "synth",
+        "batch": batch,
+        "size": size,
+        "supersample": 2,
+        "threads": torch.get_num_threads(),
+        "load_s": load,
+        "batch_s": t_batch,
+        "build_s": t_build,
+        "per_head_s": t_batch / batch,
+        "repeats": repeats,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def bench_mesh(
+    model: str = "default", resolution: int = 256, texture_size: int = 2048, grid_preset: str = "ffhq512", seed: int = 0
+) -> dict:
+    """The whole mesh pipeline on `model` (grid + marching cubes + UVs + bake, seconds per stage), and the
+    density grid of `grid_preset` (untrained weights drawn from `seed`) coarse-to-fine against dense
+    sampling of every voxel, with the Chamfer distance between their surfaces."""
+    import numpy as np
+
+    from ..mesh import grid, surface
+
+    engine = Engine.load(model)
+    face = engine.generate(seed=seed, truncation=0.7)
+    t0 = time.perf_counter()
+    mesh = engine.mesh(face, resolution, texture_size)
+    pipeline = {
+        "model": engine.model_id,
+        "resolution": resolution,
+        "texture_size": texture_size,
+        "seconds": round(time.perf_counter() - t0, 2),
+        "stages": mesh.stats["seconds"],
+        "faces": mesh.stats["faces"],
+        "uv_coverage": mesh.stats["uv_coverage"],
+        "watertight": mesh.stats["watertight"],
+    }
+
+    big = Engine.load(f"init:{grid_preset}", init_seed=seed)
+    bface = big.generate(seed=seed)
+    normalised, _ = big._synthesise(bface.ws)
+    field = big.generator.field(normalised, bface.appearance)
+
+    def density(points):
+        with torch.no_grad():
+            return field.density(points[None])[0, :, 0].float()
+
+    t0 = time.perf_counter()
+    dense = grid.dense_grid(density, resolution)
+    t_dense = time.perf_counter() - t0
+    level = float(np.percentile(dense, 95))  # untrained weights: a surface inside their fog
+    t0 = time.perf_counter()
+    fast, counts = grid.coarse_to_fine_grid(density, resolution, level=level)
+    t_fast = time.perf_counter() - t0
+    va, _ = surface.marching_cubes(dense, level)
+    vb, _ = surface.marching_cubes(fast, level)
+    chamfer = _chamfer(va, vb)
+    return {
+        "pipeline": pipeline,
+        "grid": {
+            "preset": grid_preset,
+            "resolution": resolution,
+            "dense_s": round(t_dense, 2),
+            "coarse_to_fine_s": round(t_fast, 2),
+            "speedup": round(t_dense / t_fast, 2),
+            "evaluated": counts,
+            "chamfer_box_fraction": chamfer,
+            "level": level,
+        },
+    }
+
+
+def bench_edit(model: str = "default", steps: int = 100, seed: int = 900_003, size: int | None = None) -> dict:
+    """One mask-guided edit of `steps` steps at the model's resolution: the hair of a held-out head
+    brought 12 rows lower over the forehead at the frontal camera (the edit docs/editing.md times)."""
+    import numpy as np
+
+    from ..labels import label_index
+
+    engine = Engine.load(model)
+    face = engine.generate(seed=seed, truncation=1.0)
+    cam = Camera.orbit(0.0, 0.0)
+    size = size or engine.cfg.image_resolution
+    target = engine.render(face, cam, size, ("labels",), jitter=False)["labels"].copy()
+    skin, hair = label_index("skin"), label_index("hair")
+    rows = np.where((target == skin).any(1))[0]
+    if rows.size == 0:
+        raise NFEError(
+            f"the benchmark's face (seed {seed}) shows no skin at the frontal camera with model {engine.model_id}: "
+            "the edit benchmark paints hair over the forehead and needs a model that renders skin (a trained one)"
+        )
+    band = (
+        (np.arange(size)[:, None] >= rows.min())
+        & (np.arange(size)[:, None] < rows.min() + 12 * size // 128)
+        & (target == skin)
+    )
+    target[band] = hair
+    engine.lpips()  # loaded once, as the worker keeps it
+    t0 = time.perf_counter()
+    engine.edit(face, cam, target, steps=steps, size=size)
+    seconds = time.perf_counter() - t0
+    return {
+        "model": engine.model_id,
+        "steps": steps,
+        "size": size,
+        "seconds": round(seconds, 2),
+        "per_step_s": round(seconds / steps, 3),
+        "painted_pixels": int(band.sum()),
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def _training_steps(batch: int = 4):
+    """One fixed batch of each training stage on the embedded models, as {stage: (loss_fn, params)}:
+    loss_fn(precision) -> (loss, terms). The base's targets are its own renders of other latents
+    (realistic images without rendering the world)."""
+    import numpy as np
+
+    from ..camera import PoseDistribution
+    from ..formats.model_file import load_model
+    from ..losses.lpips import LPIPS
+    from ..model.precision import training_autocast
+    from ..training.base import BaseTrainConfig, base_losses
+    from ..training.finetune import FinetuneConfig, finetune_losses, load_base
+    from ..training.parser import EMBEDDED_PARSER, load_parser
+    from .model_eval import EMBEDDED_BASE
+
+    rng = np.random.default_rng(0)
+    lpips = LPIPS.pretrained()
+    G = load_base(EMBEDDED_BASE).eval().requires_grad_(False)
+    cams = torch.from_numpy(np.stack([c.label() for c in PoseDistribution().sample(rng, batch)])).float()
+    z = torch.from_numpy(rng.standard_normal((2, batch, G.cfg.mapping.z_dim))).float()
+    with torch.no_grad():
+        out = G(G.mapping(z[1], cams), cams, jitter=False)
+    t = {
+        "z": z[0],
+        "camera": cams,
+        "rgb": out["image"].clamp(-1, 1),
+        "raw": out["rgb_raw"],
+        "opacity_raw": out["opacity"],
+        "depth_raw": out["depth"],
+        "covered_raw": (out["opacity"] > 0.99).float(),
+    }
+    learner = copy.deepcopy(G).train().requires_grad_(True)
+    G_tuned, _ = load_model(EMBEDDED_MODEL)
+    G_tuned = G_tuned.train().requires_grad_(True)
+    G_tuned.backbone.mapping.requires_grad_(False)
+    parser = load_parser(EMBEDDED_PARSER)
+    parser.net.requires_grad_(False)
+    base_cfg, nfe_cfg = BaseTrainConfig(), FinetuneConfig()
+
+    def base(precision):
+        learner.set_precision(precision)
+        torch.manual_seed(0)
+        with training_autocast("cpu", precision):
+            return base_losses(learner, t, lpips, base_cfg, cams, update_w_avg=False)
+
+    def nfe(precision):
+        G.set_precision(precision)
+        G_tuned.set_precision(precision)
+        torch.manual_seed(0)
+        with training_autocast("cpu", precision):
+            return finetune_losses(G, G_tuned, parser, lpips, nfe_cfg, z[0, :3], cams[:3], cams[:3])
+
+    return {
+        "base": (base, [p for p in learner.parameters() if p.requires_grad]),
+        "nfe": (nfe, [p for p in G_tuned.parameters() if p.requires_grad]),
+    }
+
+
+def gradient(loss: torch.Tensor, params: list[torch.Tensor]) -> torch.Tensor:
+    """d loss / d params, flattened into one vector (zeros for parameters the loss does not use)."""
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    return torch.cat([(g if g is not None else torch.zeros_like(p)).flatten() for g, p in zip(grads, params)])
+
+
+def bench_train(repeats: int = 3) -> dict:
+    """A training step (forward and backward) of each stage in fp32, under bf16 autocast, and under bf16
+    with the coarse pass not differentiated (`--coarse-grad off`), alternated in one run; and, on the same
+    batch, how far bf16 moves the loss and the gradient from fp32's, and the frozen coarse pass from bf16's."""
+    from ..model.precision import resolve_precision
+    from ..rendering.renderer import coarse_gradients
+
+    if resolve_precision("auto", "cpu") != "bf16":
+        raise NFEError("bench train compares bf16 against fp32, but this CPU has no native bf16 (AVX512-BF16 / AMX)")
+    arms = {"fp32": ("fp32", True), "bf16": ("bf16", True), "coarse_off": ("bf16", False)}
+    cosine = lambda a, b: round(float(torch.nn.functional.cosine_similarity(grads[a], grads[b], 0)), 4)  # noqa: E731
+    report = {}
+    for stage, (loss_fn, params) in _training_steps().items():
+        times = {arm: [] for arm in arms}
+        grads, losses = {}, {}
+        for i in range(repeats + 1):  # the first round warms up and is not timed
+            for arm, (precision, coarse) in arms.items():
+                t0 = time.perf_counter()
+                with coarse_gradients(coarse):
+                    loss, _ = loss_fn(precision)
+                    grads[arm] = gradient(loss, params)
+                if i:
+                    times[arm].append(time.perf_counter() - t0)
+                losses[arm] = float(loss.detach())
+        fp32, bf16, off = (statistics.median(times[arm]) for arm in arms)
+        report[stage] = {
+            "fp32_s": round(fp32, 3),
+            "bf16_s": round(bf16, 3),
+            "speedup": round(fp32 / bf16, 2),
+            "loss_relative_change": round(losses["bf16"] / losses["fp32"] - 1, 4),
+            "gradient_cosine": cosine("fp32", "bf16"),
+            "gradient_norm_ratio": round(float(grads["bf16"].norm() / grads["fp32"].norm()), 3),
+            "coarse_off_s": round(off, 3),
+            "coarse_off_speedup_over_bf16": round(bf16 / off, 2),
+            "coarse_off_gradient_cosine_with_bf16": cosine("bf16", "coarse_off"),
+            "coarse_off_gradient_norm_ratio": round(float(grads["coarse_off"].norm() / grads["bf16"].norm()), 3),
+        }
+    report["threads"] = torch.get_num_threads()
+    return report
+
+
+def sample_photo(name: str):
+    """A public-domain test photo (H, W, 3) uint8: "astronaut" (scikit-image's), "grace_hopper"
+    (matplotlib's), or any other name read as an image path."""
+    from ..formats.image_io import read_image
+
+    if name == "astronaut":
+        from skimage.data import astronaut
+
+        return astronaut()
+    if name == "grace_hopper":
+        import matplotlib
+
+        return read_image(f"{matplotlib.get_data_path()}/sample_data/grace_hopper.jpg")
+    return read_image(name)
+
+
+def bench_invert(model: str = "default", photo: str = "astronaut") -> dict:
+    """Inversion of a photo (`sample_photo`) with the default steps (W 200, W+ 100, pivotal tuning 200):
+    landmarks, alignment and pose included (in the total, and in the first stage's time)."""
+    image = sample_photo(photo)
+    engine = Engine.load(model)
+    engine.lpips()
+    stages: dict[str, float] = {}
+    t0 = time.perf_counter()
+    last = [t0]
+
+    def progress(step, total, stage, losses):
+        now = time.perf_counter()
+        stages[stage] = round(stages.get(stage, 0.0) + now - last[0], 2)
+        last[0] = now
+
+    face, info = engine.invert(image, progress=progress)
+    seconds = time.perf_counter() - t0
+    return {
+        "model": engine.model_id,
+        "photo": photo,
+        "seconds": round(seconds, 1),
+        "stages_s": stages,
+        "yaw": round(info["yaw"], 1),
+        "pitch": round(info["pitch"], 1),
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def _chamfer(a, b, sample: int = 20000) -> float:
+    """Symmetric mean nearest-neighbour distance between two point sets (subsampled), in box units."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    a = a[rng.choice(len(a), min(sample, len(a)), replace=False)]
+    b = b[rng.choice(len(b), min(sample, len(b)), replace=False)]
+    return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2)

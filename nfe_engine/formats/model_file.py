@@ -1,0 +1,117 @@
+"""The project's model file: one safetensors file holding the generator's state dict and its config.
+
+Metadata keys: `format` = "nfe-model", `format_version`, `config` (GeneratorConfig as JSON), `source`
+(where the weights came from). Loading is strict: every key of the config's generator must be present
+with its shape, and nothing else may be; the error names what differs. Nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from ..errors import CheckpointError
+from ..model.config import GeneratorConfig
+from ..model.generator import TriPlaneGenerator
+from .image_io import atomic_path
+
+MODEL_FORMAT = "nfe-model"
+FORMAT_VERSION = "1"
+
+
+def save_model(
+    path: str | os.PathLike,
+    generator: TriPlaneGenerator,
+    source: str = "",
+    extra: dict | None = None,
+    model_id: str = "",
+) -> None:
+    """Write the generator (weights + config) to `path` atomically. `model_id`: the id faces made with it
+    record, where it is not the file's own (a converted pickle keeps the pickle's, so its faces stay its)."""
+    tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in generator.state_dict().items()}
+    meta = {
+        "format": MODEL_FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": generator.cfg.to_json(),
+        "source": source,
+    }
+    if model_id:
+        meta["model_id"] = model_id
+    if extra:
+        meta["extra"] = json.dumps(extra, sort_keys=True)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
+
+
+def check_state_dict(generator: TriPlaneGenerator, state: dict[str, torch.Tensor], what: str) -> None:
+    """Raise CheckpointError naming missing, unexpected and mis-shaped keys (first few of each)."""
+    expected = generator.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    shapes = [
+        f"{k} {tuple(state[k].shape)} (expected {tuple(v.shape)})"
+        for k, v in expected.items()
+        if k in state and state[k].shape != v.shape
+    ]
+    problems = []
+    for label, items in (("missing", missing), ("unexpected", unexpected), ("wrong shape", shapes)):
+        if items:
+            more = f" and {len(items) - 5} more" if len(items) > 5 else ""
+            problems.append(f"{len(items)} {label}: {', '.join(items[:5])}{more}")
+    if problems:
+        raise CheckpointError(f"{what} does not match the {generator.cfg.name!r} generator: " + "; ".join(problems))
+
+
+def build_generator(cfg: GeneratorConfig, state: dict[str, torch.Tensor], what: str) -> TriPlaneGenerator:
+    generator = TriPlaneGenerator(cfg)
+    check_state_dict(generator, state, what)
+    generator.load_state_dict(state, strict=True)
+    return generator.eval().requires_grad_(False)
+
+
+def training_config(meta: dict[str, str]) -> dict:
+    """The training configuration a trainer recorded in a model file's `extra` metadata ({} if none)."""
+    return json.loads(meta.get("extra") or "{}").get("config", {})
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, str]:
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return f.metadata() or {}
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path} is not a safetensors file: {exc}") from exc
+
+
+def load_model(path: str | os.PathLike) -> tuple[TriPlaneGenerator, dict[str, str]]:
+    """Load a model file written by `save_model`; returns the generator (eval, no grad) and its metadata."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"model file {path} does not exist")
+    meta = read_metadata(path)
+    if meta.get("format") != MODEL_FORMAT:
+        raise CheckpointError(
+            f"{path} is not an NFE model file (metadata format {meta.get('format')!r}, expected {MODEL_FORMAT!r})"
+        )
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path} has model format version {meta.get('format_version')!r}; this engine reads {FORMAT_VERSION!r}"
+        )
+    cfg = GeneratorConfig.from_json(meta.get("config", ""))
+    return build_generator(cfg, load_file(str(path)), str(path)), meta
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """First 12 hex digits of the file's SHA-256: the model id recorded in face files."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:12]

@@ -1,0 +1,93 @@
+"""A tri-plane field taught at points against the synthetic world's 3-D truth, with no rendering.
+
+Ψgeo's density and 15 labels come from the normalised planes, Ψapp's colour from the de-normalised
+ones (`TriPlaneField` does both), so each term reaches the decoder the paper gives it:
+  occupancy  binary cross-entropy of the opacity a ray sample of length δ would have there,
+             α = 1 - exp(-softplus(σ - 1) δ) as the ray marcher computes it, against inside / outside,
+             at points near the surface and at fresh points away from it;
+  colour     L1 of Ψapp's RGB (colour features 0..2, in [0, 1]) to the world's shaded colour;
+  labels     cross-entropy of Ψgeo's logits to the surface's label;
+colour and labels at visible surface points moved inside by up to `SHELL` along the normal (where a
+ray's weight falls), rare labels drawn more often (eyes and brows are small).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..labels import NUM_LABELS
+from ..model.generator import TriPlaneField
+from ..synthetic.point_truth import SHELL, free_points
+
+
+def point_batch(
+    truth: dict[str, np.ndarray], heads: np.ndarray, counts: tuple[int, int, int], rng: np.random.Generator
+) -> dict[str, torch.Tensor]:
+    """Points of `heads` (B,) of a point set (`build_point_set`); counts = (surface, near, free) per head.
+    Returns surface (B, S, 3), rgb (B, S, 3) in [0, 1], label (B, S) long, occupancy_points (B, N + F, 3),
+    inside (B, N + F) float, valid (B, N + F) float."""
+    n_surface, n_near, n_free = counts
+    surf_idx = np.stack([_balanced(truth["surface_label"][h], n_surface, rng) for h in heads])
+    rows = heads[:, None]
+    pos = truth["surface_pos"][rows, surf_idx].astype(np.float32)
+    normal = truth["surface_normal"][rows, surf_idx].astype(np.float32) / 127
+    pos = pos - normal * rng.uniform(0, SHELL, size=pos.shape[:2] + (1,)).astype(np.float32)
+    near_idx = rng.integers(0, truth["near_pos"].shape[1], size=(len(heads), n_near))
+    free, free_inside, free_valid = free_points(truth["grid"][heads], n_free, rng)
+    occ_pts = np.concatenate([truth["near_pos"][rows, near_idx].astype(np.float32), free], axis=1)
+    inside = np.concatenate([truth["near_inside"][rows, near_idx], free_inside], axis=1)
+    valid = np.concatenate([np.ones((len(heads), n_near), bool), free_valid], axis=1)
+    return {
+        "surface": torch.from_numpy(pos),
+        "rgb": torch.from_numpy(truth["surface_rgb"][rows, surf_idx].astype(np.float32) / 255),
+        "label": torch.from_numpy(truth["surface_label"][rows, surf_idx].astype(np.int64)),
+        "occupancy_points": torch.from_numpy(occ_pts),
+        "inside": torch.from_numpy(inside.astype(np.float32)),
+        "valid": torch.from_numpy(valid.astype(np.float32)),
+    }
+
+
+def _balanced(labels: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices into one head's surface points, each label drawn in proportion to the square root of its share."""
+    freq = np.bincount(labels, minlength=NUM_LABELS).astype(np.float64)
+    weight = 1 / np.sqrt(freq[labels])
+    return rng.choice(len(labels), size=count, p=weight / weight.sum())
+
+
+def field_losses(field: TriPlaneField, batch: dict[str, torch.Tensor], delta: float) -> dict[str, torch.Tensor]:
+    """The three point terms for the heads of `field` (batch from `point_batch`, on the field's device);
+    `delta`: the ray-sample length the occupancy's opacity is measured over."""
+    n_surface = batch["surface"].shape[1]
+    points = torch.cat([batch["surface"], batch["occupancy_points"]], dim=1)
+    sigma, features = field(points)
+    density = F.softplus(sigma[:, n_surface:, 0].float() - 1) * delta  # -log(1 - alpha)
+    log_free = -density
+    log_inside = torch.log(-torch.expm1(-density.clamp(min=1e-6)))
+    inside, valid = batch["inside"], batch["valid"]
+    bce = -(inside * log_inside + (1 - inside) * log_free)
+    colour = features[:, :n_surface, :3].float()
+    logits = features[:, :n_surface, -NUM_LABELS:].float()
+    return {
+        "occupancy": (bce * valid).sum() / valid.sum().clamp(min=1),
+        "colour": (colour - batch["rgb"]).abs().mean(),
+        "labels": F.cross_entropy(logits.reshape(-1, NUM_LABELS), batch["label"].reshape(-1)),
+    }
+
+
+@torch.no_grad()
+def point_metrics(field: TriPlaneField, batch: dict[str, torch.Tensor], delta: float) -> dict[str, float]:
+    """How well a field holds the truth at points: occupancy accuracy (opacity > 0.5 over a sample of
+    length `delta`), label accuracy and colour error at surface points."""
+    n_surface = batch["surface"].shape[1]
+    sigma, features = field(torch.cat([batch["surface"], batch["occupancy_points"]], dim=1))
+    alpha = 1 - torch.exp(-F.softplus(sigma[:, n_surface:, 0].float() - 1) * delta)
+    valid = batch["valid"] > 0
+    correct = ((alpha > 0.5) == (batch["inside"] > 0.5))[valid]
+    labels = features[:, :n_surface, -NUM_LABELS:].argmax(-1)
+    return {
+        "occupancy_accuracy": float(correct.float().mean()),
+        "label_accuracy": float((labels == batch["label"]).float().mean()),
+        "colour_l1": float((features[:, :n_surface, :3] - batch["rgb"]).abs().mean()),
+    }

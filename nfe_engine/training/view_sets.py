@@ -1,0 +1,94 @@
+"""Multi-view training and evaluation data for the base generator, rendered from the synthetic world.
+
+Head h of a set is seed `first_seed + h` exactly as the world defines it (no extra parts), so its
+latent is the generator's latent for that seed. Each head is seen from `views` cameras drawn from a
+generator seeded by the seed alone: yaw uniform in +-`yaw_range`, pitch N(0, 8 deg) clipped to +-20.
+Sets are rendered in chunks of heads, each cached as one .npz (rgb uint8, depth float16, opacity
+uint8, camera labels float32), by worker processes with one thread each.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera
+from ..formats.image_io import atomic_path
+
+CHUNK_HEADS = 100
+
+
+@dataclass(frozen=True)
+class ViewSet:
+    first_seed: int
+    heads: int
+    views: int
+    size: int
+    yaw_range: float = 40.0
+
+    def cameras(self, seed: int) -> list[Camera]:
+        rng = np.random.default_rng([seed, 11])
+        yaws = rng.uniform(-self.yaw_range, self.yaw_range, self.views)
+        pitches = np.clip(rng.normal(0.0, 8.0, self.views), -20.0, 20.0)
+        return [Camera.orbit(float(y), float(p)) for y, p in zip(yaws, pitches)]
+
+
+def _render_chunk(args) -> str:
+    vs, start, count, path = args
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+    from ..synthetic.world import SyntheticWorld
+
+    world = SyntheticWorld()
+    out = {"rgb": [], "depth": [], "opacity": [], "labels": [], "cameras": []}
+    for h in range(start, start + count):
+        seed = vs.first_seed + h
+        cams = vs.cameras(seed)
+        r = world.render([SyntheticWorld.params(seed=seed)] * len(cams), cams, vs.size)
+        out["rgb"].append(np.round(r["rgb"] * 255).astype(np.uint8))
+        out["depth"].append(r["depth"].astype(np.float16))
+        out["opacity"].append(np.round(r["opacity"] * 255).astype(np.uint8))
+        out["labels"].append(r["labels"])
+        out["cameras"].append(np.stack([c.label() for c in cams]).astype(np.float32))
+    with atomic_path(path) as tmp:
+        np.savez(
+            tmp,
+            seeds=np.arange(vs.first_seed + start, vs.first_seed + start + count),
+            **{k: np.stack(v) for k, v in out.items()},
+        )
+    return str(path)
+
+
+def render_view_set(vs: ViewSet, cache: str | os.PathLike, workers: int = 2, log=None) -> dict[str, np.ndarray]:
+    """All views of a set as arrays shaped (heads, views, ...); renders missing chunks in `workers` processes."""
+    cache = Path(cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    jobs = []
+    for start in range(0, vs.heads, CHUNK_HEADS):
+        count = min(CHUNK_HEADS, vs.heads - start)
+        name = f"heads_{vs.first_seed + start}_{count}_v{vs.views}_s{vs.size}_y{vs.yaw_range:g}.npz"
+        jobs.append((vs, start, count, cache / name))
+    todo = [j for j in jobs if not j[3].exists()]
+    if todo:
+        ctx = multiprocessing.get_context("spawn")
+        with cf.ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as pool:
+            for i, path in enumerate(pool.map(_render_chunk, todo), 1):
+                if log:
+                    log(f"rendered {Path(path).name} ({i}/{len(todo)})")
+    parts = [np.load(j[3]) for j in jobs]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0].files}
+
+
+if (
+    __name__ == "__main__"
+):  # pragma: no cover - manual pre-rendering: python -m nfe_engine.training.view_sets FIRST HEADS VIEWS SIZE DIR
+    a = sys.argv[1:]
+    render_view_set(ViewSet(int(a[0]), int(a[1]), int(a[2]), int(a[3])), a[4], log=print)

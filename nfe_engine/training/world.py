@@ -1,0 +1,189 @@
+"""The world stage: the disentangled generator learns the synthetic world directly, in 3-D and in images.
+
+The paper learns from photos, which have no 3-D truth, so it needs a pretrained base and a face
+parser (stage 2, `finetune.py`). The world has that truth at every point, so here one stage trains
+NeRFFaceEditing's generator on it: head s of the world is the generator's seed s, and each step
+  - teaches the field at points of `point_heads` heads (`field_losses.py`): occupancy near and away
+    from the surface, colour (Ψapp, de-normalised planes) and labels (Ψgeo, normalised planes) on it;
+  - renders the first `batch` of them from one of their cached views and compares with the world's
+    render: L1 on the neural image (premultiplied, as stage 1) and on the super-resolved image,
+    LPIPS-VGG on the super-resolved image at its full size, depth, opacity, the world's labels on
+    the rendered logits (cross-entropy), and the paper's L_Sim (B = 3, Ψgeo's masks).
+Every term has a weight (`WorldTrainConfig.weights`) and can be turned off (`--without NAME`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..errors import NFEError
+from ..losses.lpips import LPIPS
+from ..model.config import preset
+from ..model.disentangle import AppearanceStats
+from ..model.generator import TriPlaneGenerator
+from ..model.precision import resolve_precision, training_autocast
+from ..rendering.renderer import coarse_gradients
+from ..synthetic.point_truth import PointSet, build_point_set
+from .base import TRAIN_SET, pose_conditioning, view_targets
+from .configs import IMAGE_TERMS, WorldTrainConfig
+from .field_losses import field_losses, point_batch
+from .finetune import render_batch, sim_loss
+from .loop import (
+    Deadline,
+    all_reduce_mean,
+    end_distributed,
+    finish_run,
+    init_distributed,
+    optimiser_step,
+    save_checkpoint,
+    set_cosine_lr,
+    start_run,
+    stop_together,
+)
+from .view_sets import ViewSet, render_view_set
+
+WORLD_VIEWS, POINT_DATA = "out/world_views", "out/point_data"  # where the stage caches by default
+
+
+def sample_delta(G: TriPlaneGenerator) -> float:
+    """The length of one ray sample of G's renderer (coarse and importance samples together): the
+    occupancy term asks for the opacity a ray would see over it."""
+    r = G.cfg.rendering
+    return (r.ray_end - r.ray_start) / (r.depth_resolution + r.depth_resolution_importance)
+
+
+def world_losses(
+    G: TriPlaneGenerator,
+    t: dict[str, torch.Tensor],
+    points: dict[str, torch.Tensor],
+    lpips: LPIPS | None,
+    cfg: WorldTrainConfig,
+    cond: torch.Tensor,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Weighted sum of the terms for one step and each term. t: view targets of the point heads
+    (`view_targets`, the first cfg.batch rendered); points: their `point_batch`; cond (P, 25)."""
+    weights = {k: v for k, v in cfg.weights.items() if v > 0 and k not in cfg.without}
+    ws = G.backbone.mapping(t["z"], cond)
+    normalised, stats = G.normalised_planes(ws)
+    terms = field_losses(G.field(normalised, stats), points, sample_delta(G))
+    b = cfg.batch
+    if any(k in weights for k in IMAGE_TERMS):
+        own = AppearanceStats(stats.mean[:b], stats.std[:b])
+        cams = t["camera"][:b]
+        out = render_batch(G, normalised[:b], own, ws[:b], cams)
+        covered = t["covered_raw"][:b]
+        terms.update(
+            l1_raw=(out["rgb_raw"] - t["raw"][:b]).abs().mean(),
+            l1=(out["image"] - t["rgb"][:b]).abs().mean(),
+            depth=((out["depth"] - t["depth_raw"][:b]).abs() * covered).sum() / covered.sum().clamp(min=1),
+            opacity=(out["opacity"] - t["opacity_raw"][:b]).abs().mean(),
+            ce=F.cross_entropy(out["logits"], t["labels_raw"][:b]),
+        )
+        if "lpips" in weights and lpips is not None:
+            terms["lpips"] = lpips(out["image"], t["rgb"][:b]).mean()  # at the output's full size
+        if "sim" in weights and b > 1:
+            terms["sim"] = sim_loss(G, normalised[:b], own, ws[:b], cams, out, 0, cfg.histogram_size)
+    total = sum(weights[k] * v for k, v in terms.items() if k in weights)
+    return total, {k: float(v.detach()) for k, v in terms.items()}
+
+
+def world_generator(cfg: WorldTrainConfig) -> TriPlaneGenerator:
+    """The generator a run starts from: `--init`'s NeRFFaceEditing model, or the preset's random weights."""
+    if not cfg.init:
+        return TriPlaneGenerator(dataclasses.replace(preset(cfg.preset), disentangled=True))
+    from ..formats.model_file import load_model
+
+    G, _ = load_model(cfg.init)
+    if not G.disentangled:
+        raise NFEError(f"--init {cfg.init} is not a NeRFFaceEditing model (it has no geometry decoder)")
+    return G
+
+
+def train_world(
+    cfg: WorldTrainConfig,
+    out_dir: str | os.PathLike,
+    view_cache: str | os.PathLike = WORLD_VIEWS,
+    point_cache: str | os.PathLike = POINT_DATA,
+    device: str = "cpu",
+    max_minutes: float | None = None,
+    resume: bool = True,
+    log=print,
+) -> dict:
+    """Train (or resume) the world stage; writes checkpoint.pt, log.jsonl, loss_curve.png and
+    world.safetensors in out_dir."""
+    started = time.time()  # a STOP file touched from now on stops the run, during the setup too
+    if cfg.batch > cfg.point_heads:
+        raise NFEError(
+            f"--batch {cfg.batch} is over --point-heads {cfg.point_heads}: the rendered heads are point heads"
+        )
+    rank, world, dev = init_distributed(device)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    quiet = log if rank == 0 else None
+    truth = build_point_set(PointSet(TRAIN_SET.first_seed, cfg.heads), point_cache, cfg.point_cache_gb, log=quiet)
+    vs = ViewSet(TRAIN_SET.first_seed, cfg.heads, cfg.views, TRAIN_SET.size, TRAIN_SET.yaw_range)
+    data = render_view_set(vs, view_cache, log=quiet)
+    if not np.array_equal(truth["seeds"], data["seeds"]):
+        raise NFEError(f"{point_cache} and {view_cache} hold different heads; remove one of them")
+    torch.manual_seed(cfg.seed)
+    G = world_generator(cfg).to(dev).train().requires_grad_(True)
+    cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, dev))  # recorded as it ran
+    G.set_precision(cfg.precision)
+    lpips = LPIPS.pretrained().to(dev) if cfg.weights.get("lpips", 0) > 0 and "lpips" not in cfg.without else None
+    model, opt, rng, step, progress = start_run(
+        out_dir,
+        "G",
+        G,
+        world_losses,
+        cfg.lr,
+        cfg.betas,
+        cfg.seed,
+        rank,
+        world,
+        resume,
+        min(cfg.steps, cfg.until or cfg.steps),
+        log,
+        lr_scale={"backbone.mapping.fc": cfg.mapping_lr_scale},
+    )
+    ckpt = out_dir / "checkpoint.pt"
+    deadline = Deadline(max_minutes, out_dir, started)
+    skipped = 0
+    t0 = time.time()
+    raw_size = G.cfg.rendering.neural_rendering_resolution
+    counts = (cfg.surface_points, cfg.near_points, cfg.free_points)
+    while step < min(cfg.steps, cfg.until or cfg.steps) and not stop_together(deadline):
+        set_cosine_lr(opt, cfg.lr, step, cfg.steps)
+        heads = rng.choice(cfg.heads, size=cfg.point_heads, replace=False)
+        idx = heads * cfg.views + rng.integers(0, cfg.views, cfg.point_heads)
+        t = {k: v.to(dev) for k, v in view_targets(data, idx, raw_size, G.cfg.rendering.white_back).items()}
+        points = {k: v.to(dev) for k, v in point_batch(truth, heads, counts, rng).items()}
+        cond = pose_conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
+        with training_autocast(dev, cfg.precision), coarse_gradients(cfg.coarse_grad):
+            loss, terms = model(t, points, lpips, cfg, cond)
+        skipped += not optimiser_step(loss, opt)
+        step += 1
+        progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
+        if step % cfg.checkpoint_every == 0:
+            save_checkpoint(ckpt, step, {"G": G}, {"G": opt}, rng, {"config": asdict(cfg)})
+    finish_run(
+        out_dir,
+        step,
+        {"G": G},
+        {"G": opt},
+        rng,
+        asdict(cfg),
+        "world.safetensors",
+        G,
+        f"nfe train world --preset {G.cfg.name}",
+        "world",
+    )
+    end_distributed()
+    return {"steps": step, "minutes": round((time.time() - t0) / 60, 1), "model": str(out_dir / "world.safetensors")}
