@@ -5,8 +5,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from nfe_engine.formats import pretrained as weights
 from nfe_engine.errors import CheckpointError, NFEError
+from nfe_engine.formats import pretrained as weights
 from nfe_engine.losses.lpips import LPIPS
 
 

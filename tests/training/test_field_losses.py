@@ -1,0 +1,100 @@
+"""The field taught at points: batches drawn from the truth, stable terms, and a field that learns them."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from nfe_engine.labels import NUM_LABELS
+from nfe_engine.model.config import preset
+from nfe_engine.model.generator import TriPlaneGenerator
+from nfe_engine.synthetic.point_truth import SHELL, PointSet, head_truth
+from nfe_engine.synthetic.world import SyntheticWorld
+from nfe_engine.training.field_losses import field_losses, point_batch, point_metrics
+from nfe_engine.training.world import sample_delta
+
+SEEDS = (900_010, 900_011)
+
+
+@pytest.fixture(scope="module")
+def truth():
+    world = SyntheticWorld()
+    ps = PointSet(SEEDS[0], len(SEEDS), surface=2048, near=2048, grid=32)
+    heads = [head_truth(world.scenes([SyntheticWorld.params(seed=s)])[0], ps, np.random.default_rng(s)) for s in SEEDS]
+    return {k: np.stack([h[k] for h in heads]) for k in heads[0]}
+
+
+def test_batches_balance_labels_and_sit_just_inside_the_surface(truth):
+    rng = np.random.default_rng(0)
+    b = point_batch(truth, np.array([1, 0]), (4096, 256, 256), rng)
+    assert b["surface"].shape == (2, 4096, 3) and b["rgb"].shape == (2, 4096, 3) and b["label"].shape == (2, 4096)
+    assert b["occupancy_points"].shape == (2, 512, 3) and b["inside"].shape == b["valid"].shape == (2, 512)
+    share_truth = np.bincount(truth["surface_label"][1], minlength=NUM_LABELS) / truth["surface_label"].shape[1]
+    share_batch = np.bincount(b["label"][0].numpy(), minlength=NUM_LABELS) / 4096
+    rare = np.flatnonzero((share_truth > 0) & (share_truth < 0.02))
+    assert len(rare) and (share_batch[rare] > share_truth[rare]).all()  # small parts drawn more often
+    common = share_truth.argmax()
+    assert share_batch[common] < share_truth[common]
+    # each surface point is a truth point moved up to SHELL against its normal
+    pos = truth["surface_pos"][1].astype(np.float32)
+    d = np.linalg.norm(b["surface"][0].numpy()[:, None] - pos[None], axis=-1).min(1)
+    assert d.max() <= SHELL + 1e-3
+    assert b["valid"][:, :256].all()  # near points are always taught; free ones only away from surfaces
+
+
+def test_terms_are_finite_for_any_density():
+    G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=True))
+    ws = G.backbone.mapping(torch.randn(1, G.cfg.mapping.z_dim), torch.zeros(1, 25))
+    normalised, stats = G.normalised_planes(ws)
+    field = G.field(normalised, stats)
+    pts = torch.rand(1, 64, 3) - 0.5
+    batch = {
+        "surface": pts[:, :8],
+        "rgb": torch.rand(1, 8, 3),
+        "label": torch.randint(0, NUM_LABELS, (1, 8)),
+        "occupancy_points": pts,
+        "inside": (torch.rand(1, 64) > 0.5).float(),
+        "valid": torch.ones(1, 64),
+    }
+    for shift in (-1e4, 0.0, 1e4):  # empty, ordinary, saturated
+        with torch.no_grad():
+            G.decoder.geo_net[-1].bias[0] += shift
+        terms = field_losses(G.field(normalised.detach(), stats), batch, sample_delta(G))
+        assert all(torch.isfinite(v) for v in terms.values())
+        terms["occupancy"].backward()
+        assert all(torch.isfinite(p.grad).all() for p in G.decoder.parameters() if p.grad is not None)
+        G.zero_grad()
+        with torch.no_grad():
+            G.decoder.geo_net[-1].bias[0] -= shift
+    del field
+
+
+def test_a_field_learns_the_truth_at_points(truth):
+    torch.manual_seed(0)
+    G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=True))
+    z = torch.randn(2, G.cfg.mapping.z_dim)
+    opt = torch.optim.Adam(G.parameters(), lr=3e-3, betas=(0.0, 0.99))
+    rng = np.random.default_rng(1)
+    held = point_batch(truth, np.array([0, 1]), (1024, 1024, 1024), np.random.default_rng(99))
+    delta = sample_delta(G)
+
+    @torch.no_grad()
+    def metrics():
+        ws = G.backbone.mapping(z, torch.zeros(2, 25))
+        field = G.field(*G.normalised_planes(ws))
+        return {**point_metrics(field, held, delta), "occupancy": float(field_losses(field, held, delta)["occupancy"])}
+
+    before = metrics()
+    for _ in range(60):
+        batch = point_batch(truth, np.array([0, 1]), (512, 512, 512), rng)
+        ws = G.backbone.mapping(z, torch.zeros(2, 25))
+        terms = field_losses(G.field(*G.normalised_planes(ws)), batch, delta)
+        opt.zero_grad()
+        (terms["occupancy"] + 5 * terms["colour"] + terms["labels"]).backward()
+        opt.step()
+    after = metrics()
+    # a random field's densities are far too low for opacity > 0.5 in one sample: its loss falls first
+    assert after["occupancy"] < 0.7 * before["occupancy"]
+    assert after["label_accuracy"] > before["label_accuracy"] + 0.3
+    assert after["colour_l1"] < before["colour_l1"]
