@@ -126,5 +126,7 @@ class WorldTrainConfig:
     seed: int = 0
     checkpoint_every: int = 100  # steps between checkpoints
     init: str | None = None  # start from this NeRFFaceEditing model file (e.g. nfe_engine/weights/default.safetensors)
+    # grow the tri-planes to this resolution first (0: keep them): new layers start as an upsampling of the planes
+    plane_resolution: int = 0
     precision: str = "auto"  # forward pass in bf16 autocast (auto: where the CPU has native bf16) or fp32
     coarse_grad: bool = True  # differentiate the coarse pass of each render too (on) or only the importance pass (off)

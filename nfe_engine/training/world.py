@@ -36,6 +36,7 @@ from .base import TRAIN_SET, pose_conditioning, view_targets
 from .configs import IMAGE_TERMS, WorldTrainConfig
 from .field_losses import field_losses, point_batch
 from .finetune import render_batch, sim_loss
+from .grow import grow_planes
 from .loop import (
     Deadline,
     all_reduce_mean,
@@ -96,14 +97,18 @@ def world_losses(
 
 
 def world_generator(cfg: WorldTrainConfig) -> TriPlaneGenerator:
-    """The generator a run starts from: `--init`'s NeRFFaceEditing model, or the preset's random weights."""
+    """The generator a run starts from: `--init`'s NeRFFaceEditing model, or the preset's random weights,
+    its planes grown to `--plane-resolution`."""
     if not cfg.init:
-        return TriPlaneGenerator(dataclasses.replace(preset(cfg.preset), disentangled=True))
-    from ..formats.model_file import load_model
+        G = TriPlaneGenerator(dataclasses.replace(preset(cfg.preset), disentangled=True))
+    else:
+        from ..formats.model_file import load_model
 
-    G, _ = load_model(cfg.init)
-    if not G.disentangled:
-        raise NFEError(f"--init {cfg.init} is not a NeRFFaceEditing model (it has no geometry decoder)")
+        G, _ = load_model(cfg.init)
+        if not G.disentangled:
+            raise NFEError(f"--init {cfg.init} is not a NeRFFaceEditing model (it has no geometry decoder)")
+    if cfg.plane_resolution and cfg.plane_resolution != G.cfg.synthesis.resolution:
+        G = grow_planes(G, cfg.plane_resolution)
     return G
 
 

@@ -16,7 +16,9 @@ from nfe_engine.formats.model_file import file_digest, load_model, save_model
 from nfe_engine.model.config import preset
 from nfe_engine.model.generator import TriPlaneGenerator
 from nfe_engine.training.base import BaseTrainConfig, train_base
+from nfe_engine.training.configs import WorldTrainConfig
 from nfe_engine.training.finetune import FinetuneConfig, disentangled_copy, train_finetune
+from nfe_engine.training.grow import grow_planes
 from nfe_engine.training.loop import (
     Deadline,
     Progress,
@@ -30,6 +32,7 @@ from nfe_engine.training.loop import (
 )
 from nfe_engine.training.parser import EMBEDDED_PARSER
 from nfe_engine.training.view_sets import ViewSet, render_view_set
+from nfe_engine.training.world import train_world
 
 
 def test_checkpoint_round_trip_restores_rng_and_optimiser(tmp_path):
@@ -341,3 +344,64 @@ def test_each_rank_draws_its_own_batches_after_a_resume(tmp_path):
     assert np.array_equal(draws[0][0], rank0_next)  # rank 0 resumes exactly
     assert not np.array_equal(draws[1][0], rank0_next)
     assert not torch.equal(draws[0][1], draws[1][1])  # ray jitter too
+
+
+def test_world_training_teaches_points_and_images_and_resumes(tmp_path, tiny_views):
+    """Two heads' 3-D truth and views: a grown tiny model trains, checkpoints, resumes; image terms can
+    be turned off; a batch larger than the point heads is refused before any work."""
+    torch.manual_seed(0)
+    G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=True))
+    save_model(tmp_path / "init.safetensors", G)
+    cfg = WorldTrainConfig(
+        heads=2,
+        views=2,
+        batch=2,
+        point_heads=2,
+        surface_points=256,
+        near_points=256,
+        free_points=256,
+        steps=2,
+        checkpoint_every=1,
+        init=str(tmp_path / "init.safetensors"),
+        plane_resolution=128,
+    )
+    points = tmp_path / "points"
+    log = []
+    r1 = train_world(cfg, tmp_path / "run", tiny_views, points, log=log.append)
+    assert r1["steps"] == 2 and any("3-D truth: building 1 chunks" in m for m in log)
+    rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert {"occupancy", "colour", "labels", "l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim"} <= set(rows[-1])
+    r2 = train_world(dataclasses.replace(cfg, steps=3), tmp_path / "run", tiny_views, points, log=log.append)
+    assert r2["steps"] == 3  # resumed from step 2's checkpoint
+    assert [json.loads(x)["step"] for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()][-1] == 3
+    trained, meta = load_model(tmp_path / "run" / "world.safetensors")
+    assert trained.disentangled and trained.cfg.synthesis.resolution == 128
+    engine = Engine.load(tmp_path / "run" / "world.safetensors")
+    assert engine.render(engine.generate(seed=1), engine_camera(), size=32, outputs=("labels",))["labels"].shape == (
+        32,
+        32,
+    )
+    points_only = dataclasses.replace(cfg, steps=1, without=("l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim"))
+    train_world(points_only, tmp_path / "points_only", tiny_views, points, log=log.append)
+    row = json.loads((tmp_path / "points_only" / "log.jsonl").read_text())
+    assert "occupancy" in row and "l1" not in row  # no image rendered
+    with pytest.raises(NFEError, match="--batch 3 is over --point-heads 2"):
+        train_world(dataclasses.replace(cfg, batch=3), tmp_path / "bad", tiny_views, points)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_grown_planes_start_as_the_upsampled_planes():
+    torch.manual_seed(0)
+    G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=True)).eval()
+    H = grow_planes(G, 128).eval()
+    z, c = torch.randn(2, G.cfg.mapping.z_dim), torch.from_numpy(engine_camera().label()).float()[None].repeat(2, 1)
+    with torch.no_grad():
+        small = G.backbone.synthesis(G.backbone.mapping(z, c))
+        big = H.backbone.synthesis(H.backbone.mapping(z, c))
+        a, b = G(G.backbone.mapping(z, c), c, jitter=False), H(H.backbone.mapping(z, c), c, jitter=False)
+    assert big.shape[-1] == 128 and small.shape[-1] == 64
+    up = torch.nn.functional.interpolate(small, scale_factor=2, mode="bilinear")
+    assert (big - up).abs().mean() < 0.02 * small.abs().mean()
+    assert (a["image"] - b["image"]).abs().mean() < 0.01
+    with pytest.raises(NFEError, match="larger power of two"):
+        grow_planes(G, 96)
