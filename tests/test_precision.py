@@ -47,13 +47,21 @@ def test_render_under_autocast_marches_in_float32():
     assert (low["logits"].argmax(1) == ref["logits"].argmax(1)).float().mean() > 0.995
 
 
+@pytest.fixture(scope="module")
+def training_steps():
+    return _training_steps()
+
+
 @native_bf16
-def test_training_step_under_bf16_stays_near_fp32():
-    loss_fn, params = _training_steps()["base"]
+@pytest.mark.parametrize("stage", ["base", "world"])
+def test_training_step_under_bf16_stays_near_fp32(training_steps, stage):
+    loss_fn, params = training_steps[stage]
     loss32, terms32 = loss_fn("fp32")
     loss16, terms16 = loss_fn("bf16")
     assert float(loss16.detach()) == pytest.approx(float(loss32.detach()), rel=0.02)
     assert set(terms16) == set(terms32)
     g32, g16 = gradient(loss32, params), gradient(loss16, params)
-    assert torch.nn.functional.cosine_similarity(g32, g16, 0) > 0.95
+    # the world step's L_Sim splits pixels by an argmax of the rendered labels, which bf16 flips at near-ties
+    # (its own gradient's cosine with fp32's: about 0.7; every other term's above 0.998)
+    assert torch.nn.functional.cosine_similarity(g32, g16, 0) > (0.95 if stage == "base" else 0.85)
     assert 0.8 < float(g16.norm() / g32.norm()) < 1.25

@@ -230,7 +230,10 @@ def bench_edit(model: str = "default", steps: int = 100, seed: int = 900_003, si
 def _training_steps(batch: int = 4):
     """One fixed batch of each training stage on the embedded models, as {stage: (loss_fn, params)}:
     loss_fn(precision) -> (loss, terms). The base's targets are its own renders of other latents
-    (realistic images without rendering the world)."""
+    (realistic images without rendering the world); the world stage's are the world's own views and
+    3-D truth of a few training heads, made in a temporary folder."""
+    import tempfile
+
     import numpy as np
 
     from ..camera import PoseDistribution
@@ -265,6 +268,7 @@ def _training_steps(batch: int = 4):
     parser = load_parser(EMBEDDED_PARSER)
     parser.net.requires_grad_(False)
     base_cfg, nfe_cfg = BaseTrainConfig(), FinetuneConfig()
+    world_step = _world_step(G_tuned, lpips, rng, tempfile.mkdtemp(prefix="nfe_bench_"))
 
     def base(precision):
         learner.set_precision(precision)
@@ -282,7 +286,42 @@ def _training_steps(batch: int = 4):
     return {
         "base": (base, [p for p in learner.parameters() if p.requires_grad]),
         "nfe": (nfe, [p for p in G_tuned.parameters() if p.requires_grad]),
+        "world": world_step,
     }
+
+
+def _world_step(G_nfe, lpips, rng, folder: str):
+    """The world stage's step (`nfe train world`'s defaults) on a copy of the embedded model: (loss_fn, params)."""
+    import shutil
+
+    import numpy as np
+
+    from ..model.precision import training_autocast
+    from ..synthetic.point_truth import PointSet, build_point_set
+    from ..training.base import TRAIN_SET, view_targets
+    from ..training.configs import WorldTrainConfig
+    from ..training.field_losses import point_batch
+    from ..training.view_sets import ViewSet, render_view_set
+    from ..training.world import world_losses
+
+    cfg = WorldTrainConfig()
+    try:
+        truth = build_point_set(PointSet(TRAIN_SET.first_seed, cfg.point_heads), folder, 1.0, workers=1)
+        data = render_view_set(ViewSet(TRAIN_SET.first_seed, cfg.point_heads, 1, TRAIN_SET.size), folder, workers=1)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    G = copy.deepcopy(G_nfe).train().requires_grad_(True)
+    heads = np.arange(cfg.point_heads)
+    t = view_targets(data, heads, G.cfg.rendering.neural_rendering_resolution, G.cfg.rendering.white_back)
+    points = point_batch(truth, heads, (cfg.surface_points, cfg.near_points, cfg.free_points), rng)
+
+    def world(precision):
+        G.set_precision(precision)
+        torch.manual_seed(0)
+        with training_autocast("cpu", precision):
+            return world_losses(G, t, points, lpips, cfg, t["camera"])
+
+    return world, [p for p in G.parameters() if p.requires_grad]
 
 
 def gradient(loss: torch.Tensor, params: list[torch.Tensor]) -> torch.Tensor:

@@ -98,8 +98,8 @@ class WorldTrainConfig:
     free_points: int = 2048  # fresh points away from every surface per head and step (occupancy)
     steps: int = 6000  # optimisation steps (the length of the learning-rate schedule)
     until: int | None = None  # stop at this step; the learning-rate schedule still spans --steps
-    lr: float = 2e-3  # peak learning rate of the cosine schedule
-    betas: tuple[float, float] = (0.0, 0.99)
+    lr: float = 1e-3  # peak learning rate of the cosine schedule
+    betas: tuple[float, float] = (0.9, 0.99)
     mapping_lr_scale: float = 100.0  # factor on the mapping's learning rate (undoes EG3D's lr_multiplier 0.01)
     swap_prob: float = 0.5  # probability of conditioning the mapping on a random pose instead of the rendering camera
     # loss weights; a weight of 0 turns its term off (the points: occupancy, colour, labels; the images:
@@ -116,7 +116,7 @@ class WorldTrainConfig:
             "depth": 5.0,
             "opacity": 1.0,
             "ce": 1.0,
-            "sim": 15.0,
+            "sim": 1.0,
         }
     )
     without: tuple[str, ...] = ()  # a loss term turned off (repeatable; the ablations of the model card)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ..camera import Camera
 from ..formats.image_io import atomic_path
@@ -41,10 +42,7 @@ class ViewSet:
 
 def _render_chunk(args) -> str:
     vs, start, count, path = args
-    os.environ["OMP_NUM_THREADS"] = "1"
-    import torch
-
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # one thread a chunk: the chunks are the parallelism
     from ..synthetic.world import SyntheticWorld
 
     world = SyntheticWorld()
@@ -78,11 +76,18 @@ def render_view_set(vs: ViewSet, cache: str | os.PathLike, workers: int = 2, log
         jobs.append((vs, start, count, cache / name))
     todo = [j for j in jobs if not j[3].exists()]
     if todo:
-        ctx = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as pool:
-            for i, path in enumerate(pool.map(_render_chunk, todo), 1):
+        threads = torch.get_num_threads()
+        pool = None
+        if workers > 1:
+            pool = cf.ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"))
+        try:  # in worker processes, or in this one (workers <= 1) with its thread count restored after
+            for i, path in enumerate((pool.map if pool else map)(_render_chunk, todo), 1):
                 if log:
                     log(f"rendered {Path(path).name} ({i}/{len(todo)})")
+        finally:
+            torch.set_num_threads(threads)
+            if pool:
+                pool.shutdown()
     parts = [np.load(j[3]) for j in jobs]
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0].files}
 
