@@ -71,13 +71,15 @@ def view_targets(
         "opacity_raw": F.avg_pool2d(opacity, factor),
         "depth_raw": F.avg_pool2d(depth * opacity, factor) / F.avg_pool2d(opacity, factor).clamp(min=1e-6),
         "covered_raw": (F.avg_pool2d(opacity, factor) > 0.99).float(),
-        "labels_raw": _mode_pool(torch.from_numpy(data["labels"][h, v]), factor),  # the world's, at the neural size
+        "labels_raw": mode_pool(torch.from_numpy(data["labels"][h, v]), factor),  # the world's, at the neural size
+        "opacity": opacity,  # (B, 1, S, S) and (B, S, S): at the full size, for patches
+        "labels": torch.from_numpy(data["labels"][h, v]).long(),
         "camera": torch.from_numpy(data["cameras"][h, v]),
         "z": torch.from_numpy(np.stack([world_latent(int(s)).reshape(-1) for s in data["seeds"][h]])).float(),
     }
 
 
-def _mode_pool(labels: torch.Tensor, factor: int) -> torch.Tensor:
+def mode_pool(labels: torch.Tensor, factor: int) -> torch.Tensor:
     """(B, S, S) labels -> (B, S / factor, S / factor) long: the most frequent label of each block."""
     one_hot = F.one_hot(labels.long(), NUM_LABELS).permute(0, 3, 1, 2).float()
     return F.avg_pool2d(one_hot, factor).argmax(1)

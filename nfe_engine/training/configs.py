@@ -82,7 +82,7 @@ class ParserTrainConfig:
 
 WORLD_HEADS, WORLD_VIEWS = 10_000, 2  # the world stage's training set: heads 1,000,000 .. and views of each
 POINT_TERMS = ("occupancy", "colour", "labels")  # the world stage's loss terms at points, then on images
-IMAGE_TERMS = ("l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim")
+IMAGE_TERMS = ("l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim", "patch")
 CHOICES["without"] = POINT_TERMS + IMAGE_TERMS
 
 
@@ -104,7 +104,8 @@ class WorldTrainConfig:
     swap_prob: float = 0.5  # probability of conditioning the mapping on a random pose instead of the rendering camera
     # loss weights; a weight of 0 turns its term off (the points: occupancy, colour, labels; the images:
     # l1_raw neural image, l1 and lpips super-resolved image at full size, depth, opacity, ce the world's
-    # labels on the rendered logits, sim the paper's L_Sim)
+    # labels on the rendered logits, sim the paper's L_Sim, patch the field at full resolution: colour, opacity
+    # and labels of a rendered patch)
     weights: dict = field(
         default_factory=lambda: {
             "occupancy": 1.0,
@@ -117,6 +118,7 @@ class WorldTrainConfig:
             "opacity": 1.0,
             "ce": 1.0,
             "sim": 1.0,
+            "patch": 1.0,
         }
     )
     without: tuple[str, ...] = ()  # a loss term turned off (repeatable; the ablations of the model card)

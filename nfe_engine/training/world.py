@@ -8,7 +8,10 @@ NeRFFaceEditing's generator on it: head s of the world is the generator's seed s
   - renders the first `batch` of them from one of their cached views and compares with the world's
     render: L1 on the neural image (premultiplied, as stage 1) and on the super-resolved image,
     LPIPS-VGG on the super-resolved image at its full size, depth, opacity, the world's labels on
-    the rendered logits (cross-entropy), and the paper's L_Sim (B = 3, Ψgeo's masks).
+    the rendered logits (cross-entropy), and the paper's L_Sim (B = 3, Ψgeo's masks);
+  - renders a patch of each of those views (EpiGRAF-style: a random place, a quarter or half of the
+    image's side, at the neural size) and compares its colour, opacity and labels with the world's at
+    that scale: the field itself is taught at up to the image's full resolution.
 Every term has a weight (`WorldTrainConfig.weights`) and can be turned off (`--without NAME`).
 """
 
@@ -32,7 +35,7 @@ from ..model.generator import TriPlaneGenerator
 from ..model.precision import resolve_precision, training_autocast
 from ..rendering.renderer import coarse_gradients
 from ..synthetic.point_truth import PointSet, build_point_set
-from .base import TRAIN_SET, pose_conditioning, view_targets
+from .base import TRAIN_SET, mode_pool, pose_conditioning, view_targets
 from .configs import IMAGE_TERMS, WorldTrainConfig
 from .field_losses import field_losses, point_batch
 from .finetune import render_batch, sim_loss
@@ -52,6 +55,7 @@ from .loop import (
 from .view_sets import ViewSet, render_view_set
 
 WORLD_VIEWS, POINT_DATA = "out/world_views", "out/point_data"  # where the stage caches by default
+PATCH_SHARES = (0.25, 0.5)  # a patch spans this share of the image's side (0.25: at the world's full 128²)
 
 
 def sample_delta(G: TriPlaneGenerator) -> float:
@@ -59,6 +63,39 @@ def sample_delta(G: TriPlaneGenerator) -> float:
     occupancy term asks for the opacity a ray would see over it."""
     r = G.cfg.rendering
     return (r.ray_end - r.ray_start) / (r.depth_resolution + r.depth_resolution_importance)
+
+
+def patch_targets(
+    t: dict[str, torch.Tensor], count: int, raw_size: int, white_back: bool, rng: np.random.Generator
+) -> dict[str, torch.Tensor]:
+    """EpiGRAF-style patches of the first `count` views: a square of the image at a random place and
+    scale, rendered at the neural size, so that the field itself is taught at up to the image's full
+    resolution. -> patch_intrinsics (P, 3, 3), the patch's camera; patch_raw (P, 3, r, r) premultiplied
+    colour in [-1, 1], patch_opacity (P, 1, r, r), patch_labels (P, r, r): the world's, pooled to r."""
+    size = t["rgb"].shape[-1]
+    K = t["camera"][:count, 16:].reshape(-1, 3, 3).clone()
+    raw, opacity, labels = [], [], []
+    for i in range(count):
+        side = max(raw_size, int(round(size * PATCH_SHARES[rng.integers(len(PATCH_SHARES))])))
+        u0, v0 = (int(x) for x in rng.integers(0, size - side + 1, 2))
+        share = side / size
+        K[i, 0, 0] /= share
+        K[i, 1, 1] /= share
+        K[i, 0, 2] = (K[i, 0, 2] - u0 / size) / share
+        K[i, 1, 2] = (K[i, 1, 2] - v0 / size) / share
+        crop = (slice(v0, v0 + side), slice(u0, u0 + side))
+        rgb = t["rgb"][i, :, crop[0], crop[1]] * 0.5 + 0.5
+        alpha = t["opacity"][i, :, crop[0], crop[1]]
+        factor = side // raw_size
+        raw.append(F.avg_pool2d(rgb * alpha + (1 - alpha if white_back else 0), factor) * 2 - 1)
+        opacity.append(F.avg_pool2d(alpha, factor))
+        labels.append(mode_pool(t["labels"][i : i + 1, crop[0], crop[1]], factor)[0])
+    return {
+        "patch_intrinsics": K,
+        "patch_raw": torch.stack(raw),
+        "patch_opacity": torch.stack(opacity),
+        "patch_labels": torch.stack(labels),
+    }
 
 
 def world_losses(
@@ -88,6 +125,13 @@ def world_losses(
             opacity=(out["opacity"] - t["opacity_raw"][:b]).abs().mean(),
             ce=F.cross_entropy(out["logits"], t["labels_raw"][:b]),
         )
+        if "patch" in weights:
+            patch = G.render_field(G.field(normalised[:b], own), cams[:, :16].reshape(-1, 4, 4), t["patch_intrinsics"])
+            terms["patch"] = (
+                (patch["rgb_raw"] - t["patch_raw"]).abs().mean()
+                + (patch["opacity"] - t["patch_opacity"]).abs().mean()
+                + F.cross_entropy(patch["logits"], t["patch_labels"])
+            )
         if "lpips" in weights and lpips is not None:
             terms["lpips"] = lpips(out["image"], t["rgb"][:b]).mean()  # at the output's full size
         if "sim" in weights and b > 1:
@@ -168,7 +212,9 @@ def train_world(
         set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         heads = rng.choice(cfg.heads, size=cfg.point_heads, replace=False)
         idx = heads * cfg.views + rng.integers(0, cfg.views, cfg.point_heads)
-        t = {k: v.to(dev) for k, v in view_targets(data, idx, raw_size, G.cfg.rendering.white_back).items()}
+        t = view_targets(data, idx, raw_size, G.cfg.rendering.white_back)
+        t = {**t, **patch_targets(t, cfg.batch, raw_size, G.cfg.rendering.white_back, rng)}
+        t = {k: v.to(dev) for k, v in t.items()}
         points = {k: v.to(dev) for k, v in point_batch(truth, heads, counts, rng).items()}
         cond = pose_conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
         with training_autocast(dev, cfg.precision), coarse_gradients(cfg.coarse_grad):

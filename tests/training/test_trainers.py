@@ -15,8 +15,8 @@ from nfe_engine.evaluation.base_eval import evaluate_base
 from nfe_engine.formats.model_file import file_digest, load_model, save_model
 from nfe_engine.model.config import preset
 from nfe_engine.model.generator import TriPlaneGenerator
-from nfe_engine.training.base import BaseTrainConfig, train_base
-from nfe_engine.training.configs import WorldTrainConfig
+from nfe_engine.training.base import BaseTrainConfig, train_base, view_targets
+from nfe_engine.training.configs import IMAGE_TERMS, WorldTrainConfig
 from nfe_engine.training.finetune import FinetuneConfig, disentangled_copy, train_finetune
 from nfe_engine.training.grow import grow_planes
 from nfe_engine.training.loop import (
@@ -32,7 +32,7 @@ from nfe_engine.training.loop import (
 )
 from nfe_engine.training.parser import EMBEDDED_PARSER
 from nfe_engine.training.view_sets import ViewSet, render_view_set
-from nfe_engine.training.world import train_world
+from nfe_engine.training.world import patch_targets, train_world
 
 
 def test_checkpoint_round_trip_restores_rng_and_optimiser(tmp_path):
@@ -370,7 +370,9 @@ def test_world_training_teaches_points_and_images_and_resumes(tmp_path, tiny_vie
     r1 = train_world(cfg, tmp_path / "run", tiny_views, points, log=log.append)
     assert r1["steps"] == 2 and any("3-D truth: building 1 chunks" in m for m in log)
     rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
-    assert {"occupancy", "colour", "labels", "l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim"} <= set(rows[-1])
+    assert {"occupancy", "colour", "labels", "l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim", "patch"} <= set(
+        rows[-1]
+    )
     r2 = train_world(dataclasses.replace(cfg, steps=3), tmp_path / "run", tiny_views, points, log=log.append)
     assert r2["steps"] == 3  # resumed from step 2's checkpoint
     assert [json.loads(x)["step"] for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()][-1] == 3
@@ -381,7 +383,7 @@ def test_world_training_teaches_points_and_images_and_resumes(tmp_path, tiny_vie
         32,
         32,
     )
-    points_only = dataclasses.replace(cfg, steps=1, without=("l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim"))
+    points_only = dataclasses.replace(cfg, steps=1, without=IMAGE_TERMS)
     train_world(points_only, tmp_path / "points_only", tiny_views, points, log=log.append)
     row = json.loads((tmp_path / "points_only" / "log.jsonl").read_text())
     assert "occupancy" in row and "l1" not in row  # no image rendered
@@ -405,3 +407,25 @@ def test_grown_planes_start_as_the_upsampled_planes():
     assert (a["image"] - b["image"]).abs().mean() < 0.01
     with pytest.raises(NFEError, match="larger power of two"):
         grow_planes(G, 96)
+
+
+def test_a_patch_camera_sees_exactly_its_crop_of_the_view(tiny_views):
+    """The world rendered through a patch's camera at the neural size is the patch's target: the same
+    pixels as the 128² view's crop (a quarter of the side), or their 2x2 means (half)."""
+    from nfe_engine.camera import Camera
+    from nfe_engine.synthetic.world import SyntheticWorld
+
+    data = render_view_set(ViewSet(1_000_000, 2, 2, 128, 40.0), tiny_views, workers=1)
+    t = view_targets(data, np.array([0, 3]), 32)
+    world = SyntheticWorld()
+    for seed in range(4):
+        p = patch_targets(t, 2, 32, False, np.random.default_rng(seed))
+        assert p["patch_raw"].shape == (2, 3, 32, 32) and p["patch_labels"].shape == (2, 32, 32)
+        for i, (h, cam) in enumerate([(0, t["camera"][0]), (1, t["camera"][1])]):
+            view = Camera(cam[:16].reshape(4, 4).numpy(), p["patch_intrinsics"][i].numpy())
+            side = 1 if p["patch_intrinsics"][i, 0, 0] / cam[16] > 3 else 2  # the world's pixels per patch pixel
+            r = world.render([SyntheticWorld.params(seed=1_000_000 + h)], [view], 32 * side)
+            alpha = torch.from_numpy(r["opacity"][0])[None, None]
+            rgb = torch.from_numpy(r["rgb"][0]).permute(2, 0, 1)[None] * alpha
+            want = torch.nn.functional.avg_pool2d(rgb, side)[0] * 2 - 1
+            assert (want - p["patch_raw"][i]).abs().mean() < 0.01
