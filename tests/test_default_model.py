@@ -104,10 +104,13 @@ def test_mesh_level_sits_where_the_rays_become_opaque(engine):
     assert 0.5 * SURFACE_OPACITY < float(at_level.median()) < 2 * SURFACE_OPACITY
 
 
-def test_nfe_eval_protocol_on_two_heads(tmp_path):
+def test_nfe_eval_protocol_on_two_heads(tmp_path, monkeypatch):
     from nfe_engine.evaluation.model_eval import evaluate
+    from nfe_engine.networks.inception import InceptionV3
     from nfe_engine.training.view_sets import ViewSet
 
+    # the realism figures' plumbing, with untrained Inception weights (the fetched ones: tests/test_inception.py)
+    monkeypatch.setattr(InceptionV3, "pretrained", classmethod(lambda cls: cls()))
     result = evaluate(
         "default",
         cache=tmp_path,
@@ -128,3 +131,10 @@ def test_nfe_eval_protocol_on_two_heads(tmp_path):
     assert masks["teacher"] == teacher_of(read_metadata(EMBEDDED_MODEL)).name  # the shipped Theta that taught it
     assert result["reconstruction"]["psnr"] > 22 and 0.0 < result["base"]["parser_miou"] < 1.0
     assert result["parser"]["views"] == 4 and result["parser"]["miou"] > 0.8  # Theta on held-out renders
+    realism = result["realism"]
+    assert (
+        realism["images"] == 4 and realism["kid_subset_size"] == 4 and realism["world_floor"]["first_seed"] == 900_002
+    )
+    for figures in (realism, realism["world_floor"]):
+        assert np.isfinite(figures["kid_x1000"]) and figures["fid"] > 0.0 and figures["sharpness"] > 0.0
+    assert 0.5 < realism["world_floor"]["sharpness"] < 2.0  # other world heads: about as sharp

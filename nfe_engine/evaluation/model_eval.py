@@ -17,12 +17,18 @@ truncation 1, frontal conditioning). Figures:
   labels, depth change on covered pixels / depth range, PSNR vs the oracle's combine(a, b) render; the
   same PSNR for the base generator's style mixing (ws of a for the first `mix_layer` layers, then b);
 - per-part histogram distance (L_Sim's weights and Hellinger distance) of the transfer to the donor b
-  and to the geometry source a.
+  and to the geometry source a;
+- realism (`realism=False` skips it): KID x1000, FID (StyleGAN's Inception) and the sharpness ratio of G~'s
+  images against the world's renders of the same heads and cameras, and the world's floor of each: the
+  same figures between the world's renders of the next `heads` seeds (same cameras' law, same N) and these
+  (`evaluation/realism.py`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -37,12 +43,14 @@ from ..labels import LABEL_NAMES, NUM_LABELS
 from ..losses.histogram import part_histogram_loss
 from ..losses.lpips import LPIPS
 from ..model.generator import TriPlaneGenerator
+from ..networks.inception import InceptionV3
 from ..synthetic.dataset import HELD_OUT_FIRST_SEED
 from ..training.base import EVAL_SET
 from ..training.parser import EMBEDDED_PARSER, cached_views, load_parser, teacher_of
 from ..training.view_sets import ViewSet, render_view_set
 from .base_eval import evaluate_base
 from .parser_eval import evaluate_parser
+from .realism import KID_SUBSET_SIZE, KID_SUBSETS, realism_figures
 
 EMBEDDED_BASE = weights.DEFAULT_BASE
 
@@ -73,6 +81,43 @@ def _iou(confusion: np.ndarray) -> dict[str, float]:
     return {LABEL_NAMES[i]: float(inter[i] / union[i]) for i in range(NUM_LABELS) if confusion[i].sum() > 0}
 
 
+def _uint8(rgb: np.ndarray) -> np.ndarray:
+    return np.round(np.clip(rgb, 0.0, 1.0) * 255).astype(np.uint8)
+
+
+def evaluate_realism(
+    inception: InceptionV3,
+    model_images: np.ndarray,
+    world_images: np.ndarray,
+    view_set: ViewSet,
+    cache: str | os.PathLike,
+    log=None,
+) -> dict:
+    """KID x1000, FID and sharpness of `model_images` (N, H, W, 3) uint8 against `world_images` (the world's
+    renders of `view_set`, same order), and the same of the world's renders of the next `view_set.heads`
+    seeds (rendered into `cache`) against `world_images`: the floor at this N."""
+    start = time.perf_counter()
+    floor_set = dataclasses.replace(view_set, first_seed=view_set.first_seed + view_set.heads)
+    floor_images = render_view_set(floor_set, cache, log=log)["rgb"]
+    floor_images = floor_images.reshape(-1, *floor_images.shape[2:])
+    sets = (model_images, world_images, floor_images)
+    if log:
+        log(f"realism: Inception features of {sum(map(len, sets))} images")
+    model_f, world_f, floor_f = (inception.features(torch.from_numpy(x).permute(0, 3, 1, 2)).numpy() for x in sets)
+    return {
+        "images": len(model_images),
+        **realism_figures(model_f, model_images, world_f, world_images),
+        "world_floor": {
+            "first_seed": floor_set.first_seed,
+            "heads": floor_set.heads,
+            **realism_figures(floor_f, floor_images, world_f, world_images),
+        },
+        "kid_subsets": KID_SUBSETS if len(model_images) > KID_SUBSET_SIZE else 1,
+        "kid_subset_size": min(len(model_images), KID_SUBSET_SIZE),
+        "seconds": time.perf_counter() - start,
+    }
+
+
 def evaluate(
     model: str | os.PathLike = "default",
     base: str | os.PathLike | None = None,
@@ -82,11 +127,14 @@ def evaluate(
     view_set: ViewSet = EVAL_SET,
     parser_cache: str | os.PathLike = "out/parser_data",
     parser_views: int = 200,
+    realism: bool = True,
 ) -> dict:
     """`nfe eval`: a NeRFFaceEditing model against the synthetic oracle on `view_set` (rendered once into
     `cache`), and against its base G where one is known. Returns the JSON figures of the model card:
     masks (vs the world; vs Theta on G's images), disentanglement, reconstruction, base, and Theta itself
-    on `parser_views` held-out synthetic views at 256² (the views `nfe train parser` reports on)."""
+    on `parser_views` held-out synthetic views at 256² (the views `nfe train parser` reports on), and with
+    `realism` KID, FID and sharpness against the world's renders beside the world's own floor."""
+    inception = InceptionV3.pretrained() if realism else None  # first: a missing file stops it before the work
     engine = Engine.load(model, precision="fp32")
     if not engine.generator.disentangled:
         from ..errors import NFEError
@@ -114,7 +162,7 @@ def evaluate(
     conf = np.zeros((NUM_LABELS, NUM_LABELS), np.int64)
     conf_parser = np.zeros_like(conf)  # Theta on G's images vs the world's labels
     conf_teacher = np.zeros_like(conf)  # Psi_geo's masks vs Theta on G's images: how well it fits its teacher
-    rec_psnr, rec_lpips, own_psnr = [], [], []
+    rec_psnr, rec_lpips, own_psnr, model_images = [], [], [], []
     agree, depth_change, st_psnr, mix_psnr, to_donor, to_source = [], [], [], [], [], []
     depth_range = engine.cfg.rendering.ray_end - engine.cfg.rendering.ray_start
     faces = [engine.generate(int(s), truncation=1.0) for s in data["seeds"]]
@@ -125,6 +173,7 @@ def evaluate(
             out = engine.render(faces[h], cam, size, outputs, jitter=False)
             truth = data["rgb"][h, v] / 255.0
             own_psnr.append(image_psnr(out["rgb"], truth))
+            model_images.append(_uint8(out["rgb"]))
             conf += _confusion(data["labels"][h, v], out["labels"])
             if G is not None:
                 with torch.no_grad():
@@ -182,6 +231,9 @@ def evaluate(
             "histogram_distance_to_source": float(np.mean(to_source)),
         },
     }
+    if inception is not None:
+        world_images = data["rgb"].reshape(-1, *data["rgb"].shape[2:])
+        result["realism"] = evaluate_realism(inception, np.stack(model_images), world_images, view_set, cache, log)
     theta = (
         parser if teacher == EMBEDDED_PARSER else load_parser()
     )  # the embedded parser on the world's renders (docs/parsing.md)
