@@ -124,6 +124,8 @@ def test_nfe_eval_protocol_on_two_heads(tmp_path, monkeypatch):
     masks = result["masks"]
     assert 0.0 < masks["miou"] < 1.0 and 0.0 < masks["miou_vs_teacher"] < 1.0
     assert masks["iou"]["background"] > 0.7 and masks["iou_vs_teacher"]["background"] > 0.7
+    assert masks["native"]["iou"]["background"] > 0.7 and set(masks["native"]["iou"]) == set(masks["iou"])
+    assert 0.0 < result["depth_error"] < 0.1  # of the depth range, where both the model and the world are opaque
     from nfe_engine.engine import EMBEDDED_MODEL
     from nfe_engine.formats.model_file import read_metadata
     from nfe_engine.training.parser import teacher_of

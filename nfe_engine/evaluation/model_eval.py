@@ -11,7 +11,9 @@ truncation 1, frontal conditioning). Figures:
   of G's image (`miou_vs_teacher`: how far Psi_geo has fitted what it is taught). The teacher is the
   shipped Θ whose digest the model's training recorded (`masks.teacher`: teacher.safetensors, adapted
   to the embedded base's images, or parser.safetensors), else the embedded parser. IoUs are over the
-  labels the reference shows;
+  labels the reference shows. `masks.native`: the same against the world with the labels marched at the
+  output size (a ray a pixel) instead of at the neural size and resized;
+- depth_error: G~'s depth vs the world's on pixels both cover, as a fraction of the depth range;
 - parser: the embedded parser Θ on the 200 held-out synthetic views at 256^2 that `nfe train parser` reports on;
 - disentanglement: head a rendered with the appearance of head b = a + 1: label agreement with a's own
   labels, depth change on covered pixels / depth range, PSNR vs the oracle's combine(a, b) render; the
@@ -162,6 +164,8 @@ def evaluate(
     conf = np.zeros((NUM_LABELS, NUM_LABELS), np.int64)
     conf_parser = np.zeros_like(conf)  # Theta on G's images vs the world's labels
     conf_teacher = np.zeros_like(conf)  # Psi_geo's masks vs Theta on G's images: how well it fits its teacher
+    conf_native = np.zeros_like(conf)  # labels marched at the output size, a ray a pixel
+    depth_err, depth_px = 0.0, 0
     rec_psnr, rec_lpips, own_psnr, model_images = [], [], [], []
     agree, depth_change, st_psnr, mix_psnr, to_donor, to_source = [], [], [], [], [], []
     depth_range = engine.cfg.rendering.ray_end - engine.cfg.rendering.ray_start
@@ -175,6 +179,11 @@ def evaluate(
             own_psnr.append(image_psnr(out["rgb"], truth))
             model_images.append(_uint8(out["rgb"]))
             conf += _confusion(data["labels"][h, v], out["labels"])
+            native = engine.render(faces[h], cam, size, ("labels",), jitter=False, neural_resolution=size)
+            conf_native += _confusion(data["labels"][h, v], native["labels"])
+            hit = (data["opacity"][h, v] > 250) & (out["opacity"] > 0.5)  # both opaque: the world's depth is exact
+            depth_err += float(np.abs(out["depth"] - data["depth"][h, v].astype(np.float32))[hit].sum())
+            depth_px += int(hit.sum())
             if G is not None:
                 with torch.no_grad():
                     ref = G(faces[h].ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
@@ -212,7 +221,7 @@ def evaluate(
                         _at_size(img, size).clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5, oracle["rgb"][0]
                     )
                 )
-    iou = _iou(conf)
+    iou, native_iou = _iou(conf), _iou(conf_native)
     result = {
         "set": {
             "first_seed": view_set.first_seed,
@@ -222,7 +231,12 @@ def evaluate(
             "yaw_range": view_set.yaw_range,
         },
         "model_psnr_vs_world": float(np.mean(own_psnr)),
-        "masks": {"miou": float(np.mean(list(iou.values()))), "iou": iou},
+        "depth_error": depth_err / max(depth_px, 1) / depth_range,  # on pixels both cover, of the depth range
+        "masks": {
+            "miou": float(np.mean(list(iou.values()))),
+            "iou": iou,
+            "native": {"miou": float(np.mean(list(native_iou.values()))), "iou": native_iou},
+        },
         "disentanglement": {
             "label_agreement": float(np.mean(agree)),
             "depth_change": float(np.mean(depth_change)),
