@@ -18,6 +18,7 @@ import threading
 import time
 
 _JOB_IDS = itertools.count(1)
+PING_TIMEOUT = 60.0  # seconds a started worker has to answer the version check (its first imports)
 
 
 class EngineError(Exception):
@@ -29,9 +30,17 @@ class EngineError(Exception):
 
 
 class EngineClient:
-    def __init__(self, python: str, model: str = "default", device: str = "cpu", env: dict | None = None):
+    def __init__(
+        self,
+        python: str,
+        model: str = "default",
+        device: str = "cpu",
+        env: dict | None = None,
+        expect: tuple[str, int] | None = None,
+    ):
         self.python, self.model, self.device = python, model, device
         self.env = env
+        self.expect = expect  # (engine version, worker protocol) a started worker must report; None: any
         self.proc: subprocess.Popen | None = None
         self.events: dict[str, queue.Queue] = {}
         self.sent_to: dict[str, subprocess.Popen] = {}  # the worker each job went to: only its end fails the job
@@ -68,8 +77,32 @@ class EngineClient:
             )
         except OSError as exc:
             raise EngineError(f"could not start the engine ({' '.join(cmd)}): {exc}") from exc
+        ping = f"ping{next(self.ids)}"
+        self.events[ping], self.sent_to[ping] = queue.Queue(), self.proc  # before the reader: an early end fails it
         threading.Thread(target=self._read, args=(self.proc,), daemon=True).start()
         threading.Thread(target=self._read_stderr, args=(self.proc,), daemon=True).start()
+        self._check_engine(ping)
+
+    def _check_engine(self, ping: str) -> None:
+        """The started worker's first answer is its version and protocol: an engine of another release is stopped
+        before it gets a job (its requests and results may not be this add-on's)."""
+        try:
+            self._write({"id": ping, "op": "ping", "params": {}})
+        except OSError:
+            pass  # it ended already: the reader fails the ping with the engine's last words
+        try:
+            answer = self.wait(ping, timeout=PING_TIMEOUT)
+        except EngineError as exc:
+            self.stop()
+            raise EngineError(f"the engine at {self.python} did not start: {exc}") from None
+        problem = mismatch(answer, *self.expect) if self.expect else None
+        if problem:
+            self.stop()
+            raise EngineError(
+                f"the engine at {self.python} {problem}: press Install Engine (Face panel, or the add-on's "
+                "preferences) to install the engine this extension carries, or set Engine Python to an environment "
+                f"with engine {self.expect[0]}"
+            )
 
     def _read(self, proc: subprocess.Popen) -> None:
         for line in proc.stdout:
@@ -173,6 +206,17 @@ class EngineClient:
 
     def call(self, op: str, on_progress=None, timeout: float | None = None, **params) -> dict:
         return self.wait(self.submit(op, **params), on_progress, timeout)
+
+
+def mismatch(ping: dict, version: str, protocol: int) -> str | None:
+    """What makes the worker that answered `ping` another release than the add-on expects, or None."""
+    theirs = (ping.get("version"), ping.get("protocol"))
+    if theirs == (version, protocol):
+        return None
+    return (
+        f"is engine {theirs[0] or 'of a release before 0.1.0'} (worker protocol {theirs[1]}); this add-on needs "
+        f"engine {version} (protocol {protocol})"
+    )
 
 
 def result_of(events: list[dict]) -> dict | None:

@@ -10,10 +10,10 @@ import bpy
 from bpy.props import FloatProperty, IntProperty, StringProperty
 from mathutils import Matrix
 
-from . import engine, properties, scene_build, storage
+from . import engine, installer, properties, scene_build, storage
 from .cameras import engine_camera, orbit_camera
 from .client import EngineError
-from .preferences import install_commands, install_log_tail, prefs, run_install_step, venv_python
+from .preferences import prefs
 
 
 def _face(context, index: int):
@@ -473,7 +473,7 @@ class NFE_OT_restart_engine(bpy.types.Operator):
             properties.reset_job_state(scene)
         try:
             engine.shutdown()
-            engine.client().start()
+            engine.started()
         except EngineError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -481,68 +481,99 @@ class NFE_OT_restart_engine(bpy.types.Operator):
 
 
 class NFE_OT_install_engine(bpy.types.Operator):
-    """Create a Python environment in the extension's user folder and install the engine into it"""
+    """Install the engine this extension carries into a Python environment in the extension's user folder: it
+    downloads PyTorch and the engine's other packages (ESC stops it; pressed again, it resumes)"""
 
     bl_idname = "nfe.install_engine"
     bl_label = "Install Engine"
-    source: StringProperty(name="Engine source", default="", subtype="DIR_PATH")
+    source: StringProperty(
+        name="Engine source",
+        default="",
+        subtype="DIR_PATH",
+        description="A checkout to install from (developers); empty: the preferences' Engine source, else the "
+        "engine this extension carries",
+    )
     _timer = None
+    _installer: installer.Installer | None = None
 
-    def _steps(self, context):
-        source = bpy.path.abspath(self.source or prefs().engine_source)
-        if not source or not os.path.exists(os.path.join(source, "pyproject.toml")):
-            raise EngineError("set the engine source: the NeRFFaceEditing project folder (with pyproject.toml)")
-        venv = storage.user_dir("engine-venv")
-        self._log = os.path.join(storage.user_dir("install"), "step.log")
-        return install_commands(source, venv), venv
+    def _prepare(self) -> installer.Installer:
+        folder = self.source or prefs().engine_source
+        source = installer.checkout(bpy.path.abspath(folder)) if folder else installer.bundled()
+        venv, work = storage.engine_venv(), engine.install_work_dir()
+        steps = installer.plan(source, venv, work)
+        return installer.Installer(installer.pending(steps, venv), source, venv, work, total=len(steps))
 
     def execute(self, context):
+        state = context.window_manager.nfe_install
+        if state.busy:
+            self.report({"ERROR"}, "Install Engine is running already (ESC stops it)")
+            return {"CANCELLED"}
+        if engine.running_scene() is not None:
+            self.report({"ERROR"}, "a face operation is running; wait or press Cancel, then Install Engine")
+            return {"CANCELLED"}
         try:
-            steps, venv = self._steps(context)
+            self._installer = self._prepare()
         except EngineError as exc:
+            state.error = str(exc)
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        state.error = ""
+        engine.shutdown()  # its files are about to change: the next operation starts the engine installed now
         if bpy.app.background:
-            for cmd in steps:
-                if run_install_step(cmd, self._log).wait():
-                    self.report({"ERROR"}, f"{' '.join(cmd[:4])} failed: {install_log_tail(self._log)}")
-                    return {"CANCELLED"}
-            prefs().python = venv_python(venv)
-            return {"FINISHED"}
-        self._queue, self._venv, self._proc = list(steps), venv, None
-        self._total = len(steps)
+            try:
+                self._installer.run(
+                    lambda fraction, status: print(f"Install Engine {fraction:.0%} {status}", flush=True)
+                )
+            except EngineError as exc:
+                state.error = str(exc)
+                self.report({"ERROR"}, str(exc))
+                return {"CANCELLED"}
+            return self._installed()
+        state.busy, state.progress, state.status = True, self._installer.fraction, self._installer.status
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.5, window=context.window)
         wm.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
     def modal(self, context, event):
+        state = context.window_manager.nfe_install
         if event.type == "ESC":
-            if self._proc:
-                self._proc.kill()
-            return self._done(context, "install cancelled", {"CANCELLED"})
+            self._installer.cancel()
+            self._end(context)
+            self.report({"WARNING"}, "Install Engine was stopped; press it again to resume")
+            return {"CANCELLED"}
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
-        s = context.scene.nfe
-        if self._proc is not None and self._proc.poll() is None:
+        try:
+            finished = self._installer.poll()
+        except EngineError as exc:
+            self._end(context)
+            state.error = str(exc)
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        state.progress, state.status = self._installer.fraction, self._installer.status
+        for window in context.window_manager.windows:  # the sidebar and the preferences window
+            for area in window.screen.areas:
+                area.tag_redraw()
+        if not finished:
             return {"PASS_THROUGH"}
-        if self._proc is not None and self._proc.returncode:
-            return self._done(context, f"install step failed: {install_log_tail(self._log)}", {"CANCELLED"})
-        if not self._queue:
-            prefs().python = venv_python(self._venv)
-            return self._done(context, None, {"FINISHED"})
-        cmd = self._queue.pop(0)
-        s.busy, s.progress, s.status = True, (self._total - len(self._queue) - 1) / self._total, " ".join(cmd[2:5])
-        self._proc = run_install_step(cmd, self._log)
-        return {"PASS_THROUGH"}
+        self._end(context)
+        return self._installed()
 
-    def _done(self, context, error, status):
-        context.window_manager.event_timer_remove(self._timer)
-        s = context.scene.nfe
-        s.busy, s.progress, s.status = False, 0.0, ""
-        if error:
-            self.report({"ERROR"}, error)
-        return status
+    def _installed(self):
+        inst = self._installer
+        prefs().python = installer.venv_python(inst.venv)
+        engine.start_error = None
+        done = "is installed and up to date" if not inst.steps else "installed"
+        self.report({"INFO"}, f"engine {inst.source.version} {done} in {inst.venv}")
+        return {"FINISHED"}
+
+    def _end(self, context):
+        state = context.window_manager.nfe_install
+        state.busy, state.progress, state.status = False, 0.0, ""
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
 
 
 CLASSES = (

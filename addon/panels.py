@@ -6,7 +6,8 @@ import json
 
 import bpy
 
-from . import engine
+from . import engine, installer, storage
+from .client import EngineError
 from .preferences import prefs
 
 
@@ -28,6 +29,8 @@ class NFE_PT_face(bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
+        if not draw_install(layout, context):
+            return
         s = context.scene.nfe
         box = layout.box()
         box.label(text=f"Engine: {engine.status_text()}")
@@ -82,6 +85,60 @@ class NFE_PT_face(bpy.types.Panel):
         row.prop(s, "mesh_resolution")
         row.prop(s, "texture_size")
         col.operator("nfe.import_mesh", icon="IMPORT")
+
+
+def draw_install(layout, context) -> bool:
+    """Install Engine's box, where there is no engine yet (the first run), while it installs, or where the engine
+    failed to start (another release, a step that failed): what it downloads and where, its progress, the
+    failure's own words. Returns whether an engine is there for the rest of the panel."""
+    state = context.window_manager.nfe_install
+    have = engine.found() and not state.busy
+    problem = state.error or engine.start_error
+    if have and not problem:
+        return True
+    box = layout.box()
+    if state.busy:
+        box.label(text="Installing the engine", icon="IMPORT")
+        box.prop(state, "progress", text=state.status[:90] or "working", slider=True)
+        box.label(text="ESC stops it; Install Engine resumes it")
+        return False
+    for i, line in enumerate(engine.wrapped(problem or "")):
+        box.label(text=line, icon="ERROR" if i == 0 else "BLANK1")
+    if not have:
+        box.label(text="No engine yet: Install Engine sets it up, once", icon="INFO")
+    for line in install_plan_text():
+        box.label(text=line)
+    row = box.row()
+    row.scale_y = 1.5
+    row.operator("nfe.install_engine", icon="IMPORT")
+    return have
+
+
+def install_plan_text() -> list[str]:
+    """What Install Engine will do: its download (measured when the extension was built), where it goes, and
+    where a second press resumes."""
+    venv = storage.engine_venv()
+    folder = bpy.path.abspath(prefs().engine_source) if prefs().engine_source else ""
+    try:
+        source = installer.checkout(folder) if folder else installer.bundled()
+        steps = installer.plan(source, venv, engine.install_work_dir()) if installer.record(venv) else []
+    except EngineError as exc:
+        return engine.wrapped(str(exc))
+    if folder:
+        lines = [f"Installs the engine from the checkout {folder}"]
+    else:
+        details = [
+            f"PyTorch and {source.download_packages - 1} other packages" if source.download_packages else "",
+            f"measured for {source.measured_on}" if source.measured_on else "",
+        ]
+        lines = [f"Downloads about {installer.size_text(source.download_bytes)}"]
+        if any(details):
+            lines += engine.wrapped(f"({', '.join(d for d in details if d)})")
+    lines += engine.wrapped(f"into {venv}")
+    todo = installer.pending(steps, venv) if steps else []
+    if steps and 0 < len(todo) < len(steps):
+        lines.append(f"Resumes at step {len(steps) - len(todo) + 1} of {len(steps)}: {todo[0].title}")
+    return lines
 
 
 def history_text(history: str) -> str:

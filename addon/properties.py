@@ -32,7 +32,17 @@ class NFE_Settings(bpy.types.PropertyGroup):
     status: StringProperty(name="Status", default="")
 
 
-CLASSES = (NFE_FaceItem, NFE_Settings)
+class NFE_InstallState(bpy.types.PropertyGroup):
+    """Install Engine's progress and its last failure, for the panel: the window manager's (never saved in a .blend),
+    as the engine is the extension's, not a scene's."""
+
+    busy: BoolProperty(name="Installing", default=False)
+    progress: FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
+    status: StringProperty(name="Status", default="")
+    error: StringProperty(name="Error", default="")
+
+
+CLASSES = (NFE_FaceItem, NFE_Settings, NFE_InstallState)
 
 
 def reset_job_state(scene) -> None:
@@ -47,9 +57,11 @@ def register_props() -> None:
     bpy.types.Scene.nfe_faces = CollectionProperty(type=NFE_FaceItem)
     bpy.types.Scene.nfe_active = IntProperty(name="Active face", default=0)
     bpy.types.Scene.nfe = PointerProperty(type=NFE_Settings)
+    bpy.types.WindowManager.nfe_install = PointerProperty(type=NFE_InstallState)
 
 
 def unregister_props() -> None:
+    del bpy.types.WindowManager.nfe_install
     del bpy.types.Scene.nfe
     del bpy.types.Scene.nfe_active
     del bpy.types.Scene.nfe_faces

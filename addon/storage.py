@@ -21,6 +21,11 @@ def user_dir(*parts: str) -> str:
     return path
 
 
+def engine_venv() -> str:
+    """Where Install Engine makes the engine's Python environment (not created here: its absence means none)."""
+    return os.path.join(bpy.utils.extension_path_user(__package__, path="", create=True), "engine-venv")
+
+
 def faces_dir(blend_path: str | None = None) -> str:
     blend_path = blend_path if blend_path is not None else bpy.data.filepath
     if blend_path:

@@ -4,8 +4,11 @@
 dependency-free helpers (`nfe_engine.labels`) does not import torch.
 """
 
+from .conventions import ENGINE_VERSION
+
+__version__ = ENGINE_VERSION  # one release number: pyproject.toml and the Blender extension read it there too
+
 __all__ = ["Engine", "Face", "Camera", "NFEError"]
-__version__ = "0.1.0"
 
 
 def __getattr__(name):

@@ -1,7 +1,8 @@
 """Names and numbers the engine and the Blender add-on must agree on, in one dependency-free module.
 
 `make addon` copies this file into the extension (as it copies `labels.py`): the add-on never imports
-the engine, so this is how it learns the face file's names, the orbit camera and the worker protocol.
+the engine, so this is how it learns the face file's names, the orbit camera, the engine's version and the worker
+protocol.
 """
 
 FACE_SUFFIX = ".nfe"  # a face file
@@ -12,6 +13,9 @@ FFHQ_FOCAL = 4.2647
 FRONTAL_RADIUS = 2.7
 FRONTAL_PIVOT = (0.0, 0.0, 0.2)
 
+# The engine's release; the extension of the same release carries its wheel and refuses an engine of another
+# (pyproject.toml reads it from here, `make addon` checks blender_manifest.toml's version against it)
+ENGINE_VERSION = "0.1.0"
 WORKER_PROTOCOL = 2  # `nfe worker`'s request/event format; the add-on's client speaks this one
 
 

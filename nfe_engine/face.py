@@ -15,11 +15,11 @@ from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 from .conventions import TUNING_SUFFIX, tuning_file_name
 from .errors import NFEError
-from .formats.image_io import atomic_group
+from .formats.atomic import atomic_group, write_file
 from .model.disentangle import AppearanceStats
 
 FACE_FORMAT = "nfe-face"
@@ -72,13 +72,10 @@ class Face:
         face_tmp = claim(path)  # claimed first, renamed last: the face never refers to a tuning not yet in place
         if self.tuning:
             sidecar = path.with_name(tuning_file_name(path.name))
-            save_file(
-                {k: v.detach().cpu().contiguous() for k, v in self.tuning.items()},
-                str(claim(sidecar)),
-                metadata={"format": "nfe-tuning"},
-            )
+            tuning = {k: v.detach().cpu().contiguous() for k, v in self.tuning.items()}
+            write_file(claim(sidecar), save(tuning, metadata={"format": "nfe-tuning"}))
             meta["tuning"] = sidecar.name
-        save_file(tensors, str(face_tmp), metadata=meta)
+        write_file(face_tmp, save(tensors, metadata=meta))  # in memory: safetensors would hide ENOSPC in its own error
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Face:

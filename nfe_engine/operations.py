@@ -2,8 +2,10 @@
 
 `engine` is an `Engine` or a function that loads one (called once the outputs are checked).
 
-Each operation checks its output paths before any work, loads its inputs (faces, masks, photos),
-calls the `Engine`, writes its outputs atomically (all or none) and returns one `Result`: the paths
+Each operation proves its output paths writable before any work (`formats.atomic.check_output`: names
+within the filesystem's limits, a temporary file created and removed beside each), loads its inputs
+(faces, masks, photos), calls the `Engine`, writes its outputs atomically (all or none) and returns one
+`Result`: the paths
 written under `outputs`, its figures, and warnings (the job was done, but the user should know). The
 CLI and the worker only turn arguments into these calls and results into text or events.
 """
@@ -19,10 +21,9 @@ import numpy as np
 from .camera import Camera
 from .conventions import FACE_SUFFIX, tuning_file_name
 from .errors import NFEError
+from .formats.atomic import atomic_group, check_output, folder_path
 from .formats.image_io import (
     RENDER_SUFFIXES,
-    atomic_group,
-    check_output,
     read_image,
     read_label_mask,
     read_roi_mask,
@@ -97,6 +98,14 @@ def load_face(engine, path: str, job: Job):
     return face
 
 
+def check_face_output(out, what: str = "face", tuning: bool = True) -> Path:
+    """A face file's output and, where the face may carry a pivotal tuning, the tuning file beside it."""
+    path = check_output(out, (FACE_SUFFIX,), what)
+    if tuning:
+        check_output(path.with_name(tuning_file_name(path.name)), None, f"tuning of the {what}")
+    return path
+
+
 def orbit_camera(yaw: float = 0.0, pitch: float = 0.0, fov: float | None = None) -> Camera:
     """The orbit camera of a command's --yaw/--pitch (degrees) and optional true vertical --fov."""
     from .camera import FFHQ_FOCAL, focal_from_fov
@@ -115,7 +124,7 @@ def generate(
 ) -> Result:
     """The face of `seed` to `out` (.nfe), and its frontal render to `thumbnail` (.png) where given."""
     job = job or Job()
-    check_output(out, (FACE_SUFFIX,), "face")
+    check_face_output(out, tuning=False)
     if thumbnail:
         check_output(thumbnail, (".png",), "thumbnail")
     engine = _loaded(engine)
@@ -147,7 +156,8 @@ def _check_writable(outputs) -> None:
 def render_files(folder: str | Path, outputs) -> dict[str, str]:
     """The file of each render output in `folder` (rgb.png, labels.png, depth.exr, ...)."""
     _check_writable(outputs)
-    return {name: str(Path(folder) / f"{name}{RENDER_SUFFIXES.get(name, '')}") for name in outputs}
+    folder = folder_path(folder, "render's out_dir")
+    return {name: str(folder / f"{name}{RENDER_SUFFIXES.get(name, '')}") for name in outputs}
 
 
 def render(
@@ -195,7 +205,7 @@ def edit(
     from .editing.mask_edit import edit_warnings
 
     job = job or Job()
-    check_output(out, (FACE_SUFFIX,), "edited face")
+    check_face_output(out, "edited face")
     engine = _loaded(engine)
     source = load_face(engine, face, job)
     target = read_label_mask(mask)
@@ -214,7 +224,7 @@ def edit(
 def style(engine, face: str, appearance: str, out: str, mix: float = 1.0, job: Job | None = None) -> Result:
     """The face file `face` with the appearance of `appearance` (the CAM; `mix` 0..1 interpolates), to `out`."""
     job = job or Job()
-    check_output(out, (FACE_SUFFIX,), "result")
+    check_face_output(out, "result")
     engine = _loaded(engine)
     styled = engine.style(load_face(engine, face, job), load_face(engine, appearance, job), mix)
     styled.save(out)
@@ -235,7 +245,7 @@ def invert(
     """A photo file as a face file `out` (with its pivotal tuning beside it); `aligned` also writes the
     aligned crop. `steps`: w_steps, wplus_steps, tune_steps."""
     job = job or Job()
-    check_output(out, (FACE_SUFFIX,), "face")
+    check_face_output(out)
     if aligned:
         check_output(aligned, (".png",), "aligned crop")
     image = read_image(photo)
@@ -266,10 +276,10 @@ def mesh(
 ) -> Result:
     """The face file's head as a mesh file `out` (.glb, .obj or .ply) with its companions; `options` as
     `mesh.extract.MeshConfig` (level, max_faces, uv_faces, scale)."""
-    from .mesh.export import FORMATS, export
+    from .mesh.export import check_mesh_output, export
 
     job = job or Job()
-    check_output(out, FORMATS, "mesh")
+    check_mesh_output(out)
     engine = _loaded(engine)
     head = load_face(engine, face, job)
     built = engine.mesh(

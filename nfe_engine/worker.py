@@ -7,7 +7,11 @@ carry `"warnings": [str]`: the job was done, but the user should know (a face ma
 label an edit could not draw). Large payloads
 (face files, masks, images, meshes) travel as files whose paths the request names; outputs are written
 atomically, so a cancelled or failed job leaves none behind. `{"op": "cancel", "params": {"job": id}}`
-stops that job at its next step (edits check between optimisation steps, meshes between stages).
+stops that job at its next step (edits check between optimisation steps, meshes between stages); it
+names a job that was sent before it and has not ended, else it is refused (a cancel that came before its
+job must not stop a later job of that id). Errors are messages, never tracebacks (an engine bug's
+traceback goes to stderr, the add-on's log); what a request gave is echoed shortened, and an id longer
+than 200 characters is refused.
 Requests run one at a time in order; cancel is handled as soon as it arrives, shutdown once the
 running job ends (the add-on's client waits 5 s for it, then ends the process). The model stays loaded between
 requests (`load` changes it; a model that fails to load leaves the one before in place).
@@ -27,14 +31,17 @@ import queue
 import sys
 import threading
 import traceback
-from pathlib import Path
+from collections import Counter
 
 import numpy as np
 
 from .camera import Camera
-from .conventions import WORKER_PROTOCOL
-from .errors import Cancelled, NFEError
+from .conventions import ENGINE_VERSION, WORKER_PROTOCOL
+from .errors import Cancelled, NFEError, shortened
 from .params import FINITE, PITCH, SEED, STEPS, STEPS_OR_NONE, WHOLE
+
+MAX_ID = 200  # characters of a request's id
+MAX_MESSAGE = 1000  # characters of an error event's message
 
 
 class Worker:
@@ -43,6 +50,8 @@ class Worker:
         self.engine = None
         self.out = out
         self.lock = threading.Lock()
+        self.jobs_lock = threading.Lock()  # `pending` and `cancelled` change together
+        self.pending: Counter[str] = Counter()  # ids of the jobs sent and not ended (queued or running)
         self.cancelled: set[str] = set()
 
     # -- events -------------------------------------------------------------------------------------
@@ -50,6 +59,29 @@ class Worker:
         with self.lock:
             self.out.write(json.dumps(event) + "\n")
             self.out.flush()
+
+    def error(self, job, message: str, **extra) -> None:
+        self.emit({"id": job, "event": "error", "message": shortened(message, MAX_MESSAGE), **extra})
+
+    def accept(self, job: str) -> None:
+        """A job is on its way (the reader queued it): from now on a cancel may name it."""
+        with self.jobs_lock:
+            self.pending[job] += 1
+
+    def cancel(self, job: str) -> bool:
+        """Mark `job` cancelled if it was sent and has not ended; False if there is no such job."""
+        with self.jobs_lock:
+            if not self.pending[job]:
+                return False
+            self.cancelled.add(job)
+            return True
+
+    def ended(self, job: str) -> None:
+        with self.jobs_lock:
+            self.pending[job] -= 1
+            if self.pending[job] <= 0:
+                del self.pending[job]
+                self.cancelled.discard(job)
 
     def progress(self, job: str, fraction: float, message: str) -> None:
         if job in self.cancelled:
@@ -87,7 +119,12 @@ class Worker:
     # -- ops ----------------------------------------------------------------------------------------
     def op_ping(self, job, p):
         e = self.engine
-        return {"protocol": WORKER_PROTOCOL, "model_id": e.model_id if e else None, "model": self.model}
+        return {
+            "protocol": WORKER_PROTOCOL,  # the add-on's client refuses a worker of another protocol or version
+            "version": ENGINE_VERSION,
+            "model_id": e.model_id if e else None,
+            "model": self.model,
+        }
 
     def op_load(self, job, p):
         from .engine import Engine
@@ -119,12 +156,11 @@ class Worker:
             raise NFEError(
                 f'render: outputs is a list of names, e.g. ["rgb", "labels"]; got {json.dumps(p.get("outputs"))[:200]}'
             )
-        folder = Path(p["out_dir"])
-        if folder.exists() and not folder.is_dir():
-            raise NFEError(f"render: out_dir {folder} is a file; name a folder")
-        paths = operations.render_files(folder, outputs)
+        from .formats.atomic import make_folder
+
+        paths = operations.render_files(p["out_dir"], outputs)
         camera = self._camera(p["camera"])
-        folder.mkdir(parents=True, exist_ok=True)
+        make_folder(p["out_dir"], "render's out_dir")
         return operations.render(
             self._engine,
             p["face"],
@@ -188,45 +224,62 @@ class Worker:
 
     # -- loop ---------------------------------------------------------------------------------------
     def handle(self, request: dict) -> bool:
-        """Run one request; returns False on shutdown."""
+        """Run one request (the reader has `accept`ed its id); returns False on shutdown."""
         rid = request.get("id")
         job = "" if rid is None else str(rid)
         op = request.get("op")
         if op == "shutdown":
             self.emit({"id": rid if rid is None else job, "event": "result", "result": {"shutdown": True}})
             return False
+        try:
+            self._run(job, op, request.get("params") or {})
+        finally:
+            self.ended(job)
+        return True
+
+    def _run(self, job: str, op, params: dict) -> None:
         fn = getattr(self, f"op_{op}", None) if isinstance(op, str) else None
         if fn is None:
             known = sorted(name[3:] for name in dir(self) if name.startswith("op_")) + ["cancel", "shutdown"]
-            self.emit({"id": job, "event": "error", "message": f"unknown op {op!r}; known: {', '.join(known)}"})
-            return True
+            self.error(job, f"unknown op {shortened(repr(op), 100)}; known: {', '.join(known)}")
+            return
         if job in self.cancelled:
-            self.cancelled.discard(job)
-            self.emit({"id": job, "event": "error", "message": f"{op}: cancelled before it started", "cancelled": True})
-            return True
+            self.error(job, f"{op}: cancelled before it started", cancelled=True)
+            return
         try:
-            result = fn(job, request.get("params") or {})
+            result = fn(job, params)
             if not isinstance(result, dict):  # an operation's Result: outputs, figures, warnings
                 result = result.to_json()
             self.emit({"id": job, "event": "result", "result": result})
         except Cancelled as exc:
-            self.emit({"id": job, "event": "error", "message": str(exc), "cancelled": True})
+            self.error(job, str(exc), cancelled=True)
         except NFEError as exc:
-            self.emit({"id": job, "event": "error", "message": str(exc)})
+            self.error(job, str(exc))
         except KeyError as exc:
-            self.emit({"id": job, "event": "error", "message": f"{op}: missing parameter {exc}"})
-        except Exception as exc:  # an engine bug: report it, keep serving
-            self.emit(
-                {
-                    "id": job,
-                    "event": "error",
-                    "message": f"{op} failed: {type(exc).__name__}: {exc}",
-                    "traceback": traceback.format_exc(limit=5),
-                }
+            self.error(job, f"{op}: missing parameter {shortened(exc, 100)}")
+        except OSError as exc:  # the environment's, not the request's: said as the system says it
+            self.error(job, f"{op}: {exc.strerror or exc}: {shortened(exc.filename or '')}")
+        except Exception as exc:  # an engine bug: a message for the user, the traceback for the log; keep serving
+            traceback.print_exc(limit=8, file=sys.stderr)
+            self.error(
+                job,
+                f"{op} failed: {type(exc).__name__}: {shortened(exc, 300)} "
+                "(an engine error; the worker's log has the details, please report it)",
             )
-        finally:
-            self.cancelled.discard(job)
-        return True
+
+
+def _cancel(worker: Worker, request: dict) -> None:
+    target = (request.get("params") or {}).get("job")
+    if target is None or str(target) == "":
+        worker.error(request.get("id"), 'cancel names the job to stop: {"op": "cancel", "params": {"job": id}}')
+    elif not worker.cancel(str(target)):
+        worker.error(
+            request.get("id"),
+            f"cancel: no job {shortened(repr(target), 100)} is queued or running; "
+            "a cancel names a job sent before it that has not ended",
+        )
+    else:
+        worker.emit({"id": request.get("id"), "event": "result", "result": {"cancelling": str(target)}})
 
 
 def serve(model: str = "default", device: str = "cpu", stdin=sys.stdin, stdout=sys.stdout) -> int:
@@ -244,33 +297,22 @@ def serve(model: str = "default", device: str = "cpu", stdin=sys.stdin, stdout=s
                     request = json.loads(line)
                     if not isinstance(request, dict):
                         raise ValueError("not an object")
+                    rid = request.get("id")
+                    if rid is not None and (not isinstance(rid, (str, int)) or len(str(rid)) > MAX_ID):
+                        request = None  # an id not to echo
+                        raise ValueError(f"an id is a string or a number of at most {MAX_ID} characters")
                     if not isinstance(request.get("params", {}), (dict, type(None))):
                         raise ValueError(f"params must be an object, got {json.dumps(request['params'])[:100]}")
                 except (ValueError, RecursionError) as exc:  # RecursionError: JSON nested too deep
                     rid = request.get("id") if isinstance(request, dict) else None
-                    worker.emit(
-                        {
-                            "id": rid,
-                            "event": "error",
-                            "message": f"a request is one JSON object per line, "
-                            f'{{"id", "op", "params": {{...}}}} ({exc})',
-                        }
+                    worker.error(
+                        rid, f'a request is one JSON object per line, {{"id", "op", "params": {{...}}}} ({exc})'
                     )
                     continue
                 if request.get("op") == "cancel":
-                    target = (request.get("params") or {}).get("job")
-                    if target is None or str(target) == "":
-                        worker.emit(
-                            {
-                                "id": request.get("id"),
-                                "event": "error",
-                                "message": 'cancel names the job to stop: {"op": "cancel", "params": {"job": id}}',
-                            }
-                        )
-                        continue
-                    worker.cancelled.add(str(target))
-                    worker.emit({"id": request.get("id"), "event": "result", "result": {"cancelling": str(target)}})
+                    _cancel(worker, request)
                     continue
+                worker.accept("" if rid is None else str(rid))
                 requests.put(request)
         finally:  # end of input, or a reader that failed: the loop ends either way, it never waits forever
             requests.put({"op": "shutdown", "id": None})

@@ -95,10 +95,10 @@ def test_failed_save_keeps_the_previous_file(tmp_path, tiny_engine, monkeypatch)
     import nfe_engine.face as face_module
 
     def broken(*args, **kwargs):
-        raise OSError("disk full")
+        raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(face_module, "save_file", broken)
-    with pytest.raises(NFEError, match="cannot write .*disk full"):
+    monkeypatch.setattr(face_module, "save", broken)
+    with pytest.raises(NFEError, match=r"cannot write .*f\.nfe: the disk is full .*f\.nfe is as it was"):
         tiny_engine.generate(seed=10).save(path)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["f.nfe"]

@@ -61,7 +61,7 @@ def test_label_masks_round_trip_snap_and_refuse_unknown_colours(tmp_path):
 
 
 def test_outputs_written_together_land_all_or_none_with_the_usual_permissions(tmp_path):
-    from nfe_engine.formats.image_io import atomic_group, check_output
+    from nfe_engine.formats.atomic import atomic_group, check_output
 
     pixels = np.full((4, 4, 3), 0.5, np.float32)
     with pytest.raises(RuntimeError):

@@ -4,93 +4,20 @@ PNG (8 or 16 bit) and JPEG hold sRGB-encoded values, which is what the renderers
 linear light for colour (`write_exr(..., srgb=True)` converts) and plain floats for depth. Label masks
 are palette-coloured PNGs with the exact colours of `labels.PALETTE`; reading one snaps colours within
 a small distance of a palette colour and refuses anything else with a list of what it found.
-Atomic = written to a temporary file in the target folder, then renamed over the target, so a
-failed or cancelled job never leaves a half-written output.
+Every file goes through `atomic` (a temporary file beside the target, flushed, checked, renamed over it),
+so a failed or cancelled job never leaves a half-written output.
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import NFEError
+from ..errors import NFEError, shortened
 from ..labels import PALETTE
-
-
-def check_output(path: str | os.PathLike, suffixes: tuple[str, ...] | None = None, what: str = "output") -> Path:
-    """`path` as a Path if a file can be written there (commands check before their work, not after):
-    its folder exists, it is not a folder itself, and its suffix is one of `suffixes` where given."""
-    if not isinstance(path, (str, os.PathLike)) or not str(path):
-        raise NFEError(f"the {what} must be a file name, got {path!r:.100}")
-    path = Path(path)
-    if suffixes is not None and path.suffix.lower() not in suffixes:
-        raise NFEError(f"{path}: expected a {' or '.join(suffixes)} file name for the {what}")
-    if not path.parent.is_dir():
-        problem = "does not exist" if not path.parent.exists() else "is not a folder"
-        raise NFEError(f"cannot write {path}: {path.parent} {problem}")
-    if path.is_dir():
-        raise NFEError(f"cannot write {path}: it is a folder; name a file")
-    return path
-
-
-_CLAIMED: dict[str, Path] = {}  # temporary path -> the output it becomes, for errors that name the output
-
-
-@contextlib.contextmanager
-def atomic_group() -> Iterator:
-    """For outputs that belong together: `tmp = claim(path)` gives a temporary path (see `atomic_path`) for
-    each; when the block fails none is written. When it succeeds all are renamed into place, the first
-    claimed last (claim the file that refers to the others first)."""
-    claimed: dict[Path, Path] = {}
-    with contextlib.ExitStack() as stack:
-
-        def claim(path) -> Path:
-            key = Path(path).absolute()
-            if key in claimed:
-                raise NFEError(f"{path} is named for two outputs; give each its own file")
-            tmp = claimed[key] = stack.enter_context(atomic_path(path))
-            _CLAIMED[str(tmp)] = Path(path)
-            return tmp
-
-        try:
-            yield claim
-        finally:
-            for tmp in claimed.values():
-                _CLAIMED.pop(str(tmp), None)
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yields a temporary path beside `path` (same suffix); renames it onto `path` if the block succeeds.
-
-    A folder that is missing or not writable, or a `path` that is a folder, is an NFEError naming it; so
-    is any OSError while the block writes (a full disk): the temporary file goes, `path` stays as it was.
-    """
-    path = check_output(path)
-    shown = _CLAIMED.get(str(path), path)  # a writer given a claimed temporary path names the output
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    except OSError as exc:
-        raise NFEError(f"cannot write {shown}: {exc.strerror or exc}") from exc
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        # mkstemp makes the file private (and some writers, such as safetensors, replace it with a private
-        # one): outputs get the usual permissions
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise NFEError(f"cannot write {shown}: {exc.strerror or exc}") from exc
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+from .atomic import atomic_group, atomic_path, failed_write, output_of
 
 
 def _write(path: Path, pixels: np.ndarray, type_desc: str) -> None:
@@ -103,23 +30,31 @@ def _write(path: Path, pixels: np.ndarray, type_desc: str) -> None:
     spec = oiio.ImageSpec(w, h, c, type_desc)
     if c == 4:
         spec.attribute("oiio:UnassociatedAlpha", 1)
-    shown = _CLAIMED.get(str(path), path)
+    shown = shortened(output_of(path))
     with atomic_path(path) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
         if out is None or not out.open(str(tmp), spec):
-            raise NFEError(f"cannot write image {shown}: {oiio.geterror()}")
+            problem = (out.geterror() if out is not None else "") or oiio.geterror()
+            raise NFEError(f"cannot write image {shown}: {problem or 'unknown format'}")
         ok = out.write_image(pixels)
-        out.close()
-        if not ok:
-            raise NFEError(f"cannot write image {shown}: {oiio.geterror()}")
+        ok = out.close() and ok
+        # the writer's own error: OpenImageIO's PNG writer reports a short write here, not in its result
+        problem = out.geterror() or oiio.geterror()
+        if problem or not ok:
+            raise failed_write(tmp, f"the image writer failed ({(problem or 'no reason given').splitlines()[0]})")
+
+
+def as_uint8(image: np.ndarray) -> np.ndarray:
+    """uint8 as it is; float in [0, 1] clipped and rounded to 0..255 (what 8-bit files hold)."""
+    return image if image.dtype == np.uint8 else np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
 def write_png(path: str | os.PathLike, image: np.ndarray, bits: int = 8) -> None:
     """image: (H, W[, C]) uint8, or float in [0, 1] (clipped and rounded to `bits` = 8 or 16)."""
     if bits not in (8, 16):
         raise ValueError(f"PNG bit depth must be 8 or 16, got {bits}")
-    if bits == 8 and image.dtype != np.uint8:
-        image = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
+    if bits == 8:
+        image = as_uint8(image)
     if bits == 16:
         image = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image
         image = np.round(np.clip(image, 0.0, 1.0) * 65535.0).astype(np.uint16)
@@ -128,9 +63,7 @@ def write_png(path: str | os.PathLike, image: np.ndarray, bits: int = 8) -> None
 
 def write_jpeg(path: str | os.PathLike, image: np.ndarray) -> None:
     """image: (H, W, 3) uint8 or float in [0, 1]."""
-    if image.dtype != np.uint8:
-        image = np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
-    _write(Path(path), image, "uint8")
+    _write(Path(path), as_uint8(image), "uint8")
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -153,11 +86,14 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     """(H, W, C): uint8 for 8-bit files (PNG, JPEG), float32 otherwise (16-bit PNG in [0, 1], EXR as stored)."""
     import OpenImageIO as oiio
 
+    if not isinstance(path, (str, os.PathLike)) or not str(path):
+        raise NFEError(f"an image is an image file's path, got {path!r:.100}")
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)
     inp = oiio.ImageInput.open(str(path), config)
-    if inp is None:
-        raise NFEError(f"cannot read image {path}: {oiio.geterror() or 'not an image file'}")
+    if inp is None:  # OpenImageIO's reason repeats the name: both shortened
+        reason = shortened(oiio.geterror() or "not an image file", 300)
+        raise NFEError(f"cannot read image {shortened(path)}: {reason}")
     try:
         spec = inp.spec()
         fmt = "uint8" if spec.format == oiio.TypeDesc("uint8") else "float"
@@ -165,7 +101,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     finally:
         inp.close()
     if pixels is None:
-        raise NFEError(f"cannot read image {path}: {oiio.geterror()}")
+        raise NFEError(f"cannot read image {shortened(path)}: {shortened(oiio.geterror(), 300)}")
     return np.asarray(pixels).reshape(spec.height, spec.width, spec.nchannels)
 
 

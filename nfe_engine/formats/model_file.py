@@ -14,12 +14,12 @@ from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 from ..errors import CheckpointError
 from ..model.config import GeneratorConfig
 from ..model.generator import TriPlaneGenerator
-from .image_io import atomic_path
+from .atomic import write_file
 
 MODEL_FORMAT = "nfe-model"
 FORMAT_VERSION = "1"
@@ -45,8 +45,7 @@ def save_model(
         meta["model_id"] = model_id
     if extra:
         meta["extra"] = json.dumps(extra, sort_keys=True)
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=meta)
+    write_file(path, save(tensors, metadata=meta))  # made in memory, written with its counts checked
 
 
 def check_state_dict(generator: TriPlaneGenerator, state: dict[str, torch.Tensor], what: str) -> None:

@@ -6,6 +6,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -133,22 +134,54 @@ def test_import_mesh_with_the_default_model(addon_zip, tmp_path):
 SILHOUETTE_IOU_FLOOR = 0.78
 
 
-def test_install_engine_makes_a_working_engine(addon_zip, tmp_path):
-    """Install engine, pressed from a script: a virtual environment in the extension's user folder with
-    the engine installed from this project (not run from it), anny and mediapipe importable, and the
-    add-on generating a face with it."""
-    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
+def test_install_engine_from_the_zip_alone_then_a_face_and_its_mesh(addon_zip, tmp_path):
+    """The extension as a designer gets it: the zip alone, installed into a clean user folder, Install Engine
+    pressed (a first press failing at the engine's step with pip's own words, a second resuming there), then a
+    face generated and its mesh imported, then another build of the carried wheel updating the engine at the
+    next operation. No path of this project in the session: its script is a copy run elsewhere, no NFE_*
+    variable, no PATH entry of the project, and Python started without site processing so that the project's
+    editable install (a finder in .venv's site-packages) cannot serve nfe_engine; only bpy's site-packages is
+    on sys.path."""
+    import shutil
+    import sysconfig
+
+    work = tmp_path / "work"
+    work.mkdir()
+    script = shutil.copy(ROOT / "tests" / "addon" / "install_session.py", work / "install_session.py")
+    zip_copy = shutil.copy(addon_zip, work / addon_zip.name)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NFE_") and k not in ("VIRTUAL_ENV", "PYTHONPATH")}
+    env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if not p.startswith(str(ROOT)))
+    env["BLENDER_USER_RESOURCES"] = str(tmp_path / "blender_user")
+    env["XDG_DATA_HOME"] = str(tmp_path / "data")  # the LPIPS weights are fetched, not found from an earlier run
+    site = sysconfig.get_paths()["purelib"]
+    argv = [str(script), str(zip_copy), str(ROOT)]
+    boot = f"import sys; sys.path.append({site!r}); sys.argv = {argv!r}; exec(open(sys.argv[0]).read())"
+    t0 = time.time()
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "tests" / "addon" / "install_session.py"), str(addon_zip), str(ROOT)],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=900,
-        check=False,
+        [sys.executable, "-S", "-c", boot], capture_output=True, text=True, env=env, cwd=work, timeout=900, check=False
     )
+    seconds = time.time() - t0
     line = next((x for x in proc.stdout.splitlines() if x.startswith("REPORT ")), None)
     assert proc.returncode == 0 and line, proc.stdout[-3000:] + proc.stderr[-3000:]
     r = json.loads(line[len("REPORT ") :])
-    assert r["install"] == ["FINISHED"] and r["python_in_user_folder"]
-    assert r["imports"] and r["engine_outside_source"]
-    assert r["faces"] == ["Face 3"]
+    print(
+        f"install {r['install_seconds']} s (both presses), face and mesh {r['face_seconds']} s, engine update "
+        f"{r['update_seconds']} s, session {seconds:.0f} s"
+    )
+    assert r["sys_path_clean"]
+    # first run: the one button, what it downloads and where, nothing else
+    first = r["first_run_panel"]
+    assert "nfe.install_engine" in first and "nfe.generate" not in first
+    assert any(re.fullmatch(r"Downloads about \d+ MB", x) for x in first), first
+    assert any(x.startswith("into ") for x in first) and "engine-venv" in "".join(first)  # the path, wrapped
+    # the failed step's own words (pip's), in the report and the panel, and the second press resumes there
+    assert "safetensors" in r["failed_press"] and "resume" in r["failed_press"], r["failed_press"]
+    assert any("safetensors" in x for x in r["failed_panel"]) and "nfe.install_engine" in r["failed_panel"]
+    assert r["pending_after_failure"] == ["engine", "no_deps", "weights", "check"]
+    assert r["install"] == ["FINISHED"] and r["python_in_user_folder"] and r["install_seconds"] < 180
+    assert "nfe.generate" in r["panel_after_install"] and "nfe.install_engine" not in r["panel_after_install"]
+    assert r["imports"] and r["engine_in_venv"] and r["engine_path_outside_repo"] and r["venv_cfg_outside_repo"]
+    assert r["faces"] == ["Face 3"] and r["mesh"][:2] == ["MESH", True]
+    # an updated extension updates its engine at the next operation, saying so
+    assert "The extension was updated: updating its engine" in proc.stdout
+    assert r["faces_after_update"] == ["Face 3", "Face 4"] and r["pending_after_update"] == []
