@@ -302,7 +302,7 @@ def _world_step(G_nfe, lpips, rng, folder: str):
     from ..training.configs import WorldTrainConfig
     from ..training.field_losses import point_batch
     from ..training.view_sets import ViewSet, render_view_set
-    from ..training.world import world_losses
+    from ..training.world import patch_targets, world_losses
 
     cfg = WorldTrainConfig()
     try:
@@ -312,7 +312,9 @@ def _world_step(G_nfe, lpips, rng, folder: str):
         shutil.rmtree(folder, ignore_errors=True)
     G = copy.deepcopy(G_nfe).train().requires_grad_(True)
     heads = np.arange(cfg.point_heads)
-    t = view_targets(data, heads, G.cfg.rendering.neural_rendering_resolution, G.cfg.rendering.white_back)
+    raw_size, white_back = G.cfg.rendering.neural_rendering_resolution, G.cfg.rendering.white_back
+    t = view_targets(data, heads, raw_size, white_back)
+    t.update(patch_targets(t, cfg.batch, raw_size, white_back, rng))
     points = point_batch(truth, heads, (cfg.surface_points, cfg.near_points, cfg.free_points), rng)
 
     def world(precision):
