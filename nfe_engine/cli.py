@@ -167,6 +167,11 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, device=False, seed=False)
     p.add_argument("--base", default=None, help="its base generator (default: the embedded one for --model default)")
     p.add_argument("--cache", default="out/eval_data", help="folder for the rendered held-out views")
+    p.add_argument(
+        "--parser-cache",
+        default=None,
+        help="folder for Theta's held-out views (default: CACHE/parser_data; may be `nfe train parser`'s --cache)",
+    )
     p.add_argument("--out", default=None, help="also write the figures to this JSON file")
     p.add_argument(
         "--realism",
@@ -468,11 +473,11 @@ def _cmd_segment(args) -> dict:
     import torch
 
     from .formats.atomic import check_output
-    from .formats.image_io import colourise_labels, read_image, write_png
+    from .formats.image_io import MASK_MAX_SIDE, colourise_labels, read_image, write_png
     from .training.parser import EMBEDDED_PARSER, load_parser
 
     check_output(args.out, (".png",), "label mask")
-    image = read_image(args.image)
+    image = read_image(args.image, MASK_MAX_SIDE, "image to segment")  # its labels are made at its size
     if image.shape[2] not in (3, 4):
         raise NFEError(f"{args.image} has {image.shape[2]} channels; an RGB (or RGBA) image is needed")
     rgb = image[..., :3].astype(np.float32) / (255.0 if image.dtype == np.uint8 else 1.0)
@@ -592,7 +597,12 @@ def _cmd_eval(args) -> dict:
 
         check_output(args.out, (".json",), "figures")
     result = evaluate(
-        args.model, args.base, args.cache, log=lambda m: print(m, file=sys.stderr), realism=args.realism == "on"
+        args.model,
+        args.base,
+        args.cache,
+        log=lambda m: print(m, file=sys.stderr),
+        parser_cache=args.parser_cache,
+        realism=args.realism == "on",
     )
     if args.out:
         from .formats.atomic import write_file

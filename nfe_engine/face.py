@@ -26,6 +26,25 @@ FACE_FORMAT = "nfe-face"
 FACE_VERSION = "1"
 
 
+# the largest magnitude a face's values may have: W+ latents of a StyleGAN lie within about ±10 (the mapping's
+# outputs, and inversions that stay near them), plane statistics within the same; a tuning's weight offsets
+# are smaller still. Far beyond, the generator's activations overflow to NaN (an edit of a 3e38 latent).
+LATENT_LIMIT = 1e4
+TUNING_LIMIT = 1e4
+
+
+def _values_problem(tensors: dict[str, torch.Tensor], limit: float = LATENT_LIMIT) -> str:
+    """What is wrong with a face's tensors ('' when nothing): NaN or infinite values, or values over `limit`."""
+    for name, value in tensors.items():
+        if not isinstance(value, torch.Tensor) or not value.is_floating_point():
+            return f"{name} is not a tensor of numbers"
+        if not bool(torch.isfinite(value).all()):
+            return f"{name} holds NaN or infinite values; accepted: finite values"
+        if value.numel() and float(value.detach().abs().max()) > limit:
+            return f"{name} holds values up to {float(value.detach().abs().max()):.3g}; accepted: at most {limit:g}"
+    return ""
+
+
 @dataclass
 class Face:
     ws: torch.Tensor
@@ -56,6 +75,10 @@ class Face:
             with atomic_group() as claim:
                 return self.save(path, claim)
         path = Path(path)
+        values = {"ws": self.ws, "appearance_mean": self.appearance.mean, "appearance_std": self.appearance.std}
+        problem = _values_problem(values) or _values_problem(self.tuning or {}, TUNING_LIMIT)
+        if problem:  # an inversion of a NaN image, an edit that diverged: never a face that renders black
+            raise NFEError(f"the face for {path.name} was not written: {problem}")
         tensors = {
             "ws": self.ws.detach().cpu().contiguous(),
             "appearance_mean": self.appearance.mean.detach().cpu().contiguous(),
@@ -104,8 +127,9 @@ class Face:
                 f"appearance {tuple(mean.shape)} / {tuple(std.shape)}; "
                 "a face holds ws (1, num_ws, w_dim) and appearance statistics (1, 3, channels)"
             )
-        if not all(bool(torch.isfinite(t).all()) for t in (ws, mean, std)):
-            raise NFEError(f"face file {path} is damaged: its tensors hold NaN or infinite values")
+        problem = _values_problem({"ws": ws, "appearance_mean": mean, "appearance_std": std})
+        if problem:
+            raise NFEError(f"face file {path} is damaged: {problem}")
         try:
             seed, truncation, history = (
                 json.loads(meta.get(k, d)) for k, d in (("seed", "null"), ("truncation", "null"), ("history", "[]"))
@@ -130,6 +154,9 @@ class Face:
                 tuning = load_file(str(sidecar))
             except (SafetensorError, OSError, ValueError) as exc:
                 raise NFEError(f"{sidecar} (the generator tuning of {path}) is not a safetensors file: {exc}") from exc
+            problem = _values_problem(tuning, TUNING_LIMIT)
+            if problem:
+                raise NFEError(f"{sidecar} (the generator tuning of {path}) is damaged: {problem}")
         return cls(
             ws=ws,
             appearance=AppearanceStats(mean, std),

@@ -20,7 +20,7 @@ import numpy as np
 
 from .camera import Camera
 from .conventions import FACE_SUFFIX, tuning_file_name
-from .errors import NFEError
+from .errors import Cancelled, NFEError
 from .formats.atomic import atomic_group, check_output, folder_path
 from .formats.image_io import (
     RENDER_SUFFIXES,
@@ -66,6 +66,12 @@ class Job:
 
     def cancelled(self) -> bool:
         return bool(self._cancelled and self._cancelled())
+
+    def stop_if_cancelled(self, stage: str) -> None:
+        """A point between stages (reading, loading the model, the face) where a cancel stops the job, quietly
+        otherwise: raises `errors.Cancelled` naming `stage`."""
+        if self.cancelled():
+            raise Cancelled(f"{stage}: cancelled; nothing was written")
 
     def warn(self, note: str) -> None:
         if note in self.warnings:  # the same file given twice is warned about once
@@ -206,10 +212,12 @@ def edit(
 
     job = job or Job()
     check_face_output(out, "edited face")
-    engine = _loaded(engine)
-    source = load_face(engine, face, job)
-    target = read_label_mask(mask)
+    target = read_label_mask(mask)  # sizes checked before the model is loaded
     region = read_roi_mask(roi) if roi else None
+    job.stop_if_cancelled("edit: reading the masks")  # each stage a point where a cancel stops the job
+    engine = _loaded(engine)
+    job.stop_if_cancelled("edit: loading the model")
+    source = load_face(engine, face, job)
 
     def step(s, n, losses):
         job.progress(s / n, f"edit step {s}/{n} " + " ".join(f"{k} {v:.4f}" for k, v in losses.items()))
@@ -248,8 +256,10 @@ def invert(
     check_face_output(out)
     if aligned:
         check_output(aligned, (".png",), "aligned crop")
-    image = read_image(photo)
+    image = read_image(photo, what="photo")
+    job.stop_if_cancelled("invert: reading the photo")  # each stage a point where a cancel stops the job
     engine = _loaded(engine)
+    job.stop_if_cancelled("invert: loading the model")
 
     def step(s, n, stage, losses):
         job.progress(s / n, f"invert: {stage} {s}/{n} " + " ".join(f"{k} {v:.4f}" for k, v in losses.items()))

@@ -72,7 +72,7 @@ def test_malicious_checkpoint_is_refused(tmp_path):
         load_bisenet_pth(path)
     assert not sentinel.exists()
     torch.save({"foo": torch.zeros(1)}, tmp_path / "other.pth")
-    with pytest.raises(CheckpointError, match="not the public BiSeNet"):
+    with pytest.raises(CheckpointError, match="does not match the public BiSeNet"):
         load_bisenet_pth(tmp_path / "other.pth")
 
 

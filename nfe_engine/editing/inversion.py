@@ -72,13 +72,16 @@ def as_rgb_float(image: np.ndarray) -> np.ndarray:
 def find_landmarks(image: np.ndarray) -> np.ndarray:
     """image (H, W, 3) float in [0, 1] -> (478, 3) landmarks in pixels (x right, y down, z depth in
     pixels of the image width, larger = farther)."""
-    try:
-        import mediapipe as mp
-    except ImportError as exc:  # pragma: no cover - installed with the engine
-        raise NFEError("photo inversion needs the mediapipe package (pip install mediapipe==0.10.21)") from exc
+    from .native_output import silenced_native_output
+
     rgb = np.ascontiguousarray((as_rgb_float(image) * 255).round().astype(np.uint8))
-    with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=2, refine_landmarks=True) as mesh:
-        found = mesh.process(rgb).multi_face_landmarks or []
+    with silenced_native_output():  # TF-Lite, absl and matplotlib lines: not the user's business
+        try:
+            import mediapipe as mp
+        except ImportError as exc:  # pragma: no cover - installed with the engine
+            raise NFEError("photo inversion needs the mediapipe package (pip install mediapipe==0.10.21)") from exc
+        with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=2, refine_landmarks=True) as mesh:
+            found = mesh.process(rgb).multi_face_landmarks or []
     if not found:
         raise NFEError(
             "no face found in the photo; use a photo with one face, seen from the front or the side, "

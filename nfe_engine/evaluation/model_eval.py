@@ -127,7 +127,7 @@ def evaluate(
     mix_layer: int = 6,
     log=None,
     view_set: ViewSet = EVAL_SET,
-    parser_cache: str | os.PathLike = "out/parser_data",
+    parser_cache: str | os.PathLike | None = None,
     parser_views: int = 200,
     realism: bool = True,
 ) -> dict:
@@ -135,7 +135,9 @@ def evaluate(
     `cache`), and against its base G where one is known. Returns the JSON figures of the model card:
     masks (vs the world; vs Theta on G's images), disentanglement, reconstruction, base, and Theta itself
     on `parser_views` held-out synthetic views at 256² (the views `nfe train parser` reports on), and with
-    `realism` KID, FID and sharpness against the world's renders beside the world's own floor."""
+    `realism` KID, FID and sharpness against the world's renders beside the world's own floor.
+    `parser_cache`: where Theta's held-out views are rendered (default: `cache`/parser_data, so that nothing
+    is written outside the folders the caller names)."""
     inception = InceptionV3.pretrained() if realism else None  # first: a missing file stops it before the work
     engine = Engine.load(model, precision="fp32")
     if not engine.generator.disentangled:
@@ -251,6 +253,7 @@ def evaluate(
     theta = (
         parser if teacher == EMBEDDED_PARSER else load_parser()
     )  # the embedded parser on the world's renders (docs/parsing.md)
+    parser_cache = Path(cache) / "parser_data" if parser_cache is None else parser_cache
     rgb, labels = cached_views(HELD_OUT_FIRST_SEED, parser_views, 256, parser_cache, "heldout", log)
     result["parser"] = {"views": parser_views, "size": 256, **evaluate_parser(theta, rgb, labels)}
     if G is not None:

@@ -17,6 +17,7 @@ import collections
 import dataclasses
 import functools
 import io
+import math
 import os
 import pickle
 from pathlib import Path
@@ -88,12 +89,41 @@ def _copyreg_reconstructor(cls, base, state):
     raise CheckpointError(f"refusing to reconstruct {getattr(cls, '__name__', cls)!r} from the pickle")
 
 
+MAX_TENSOR_ELEMENTS = 2**28  # 1 GiB of float32: far above any EG3D weight (the largest holds 2.4 M)
+
+
 def _rebuild_tensor(storage, storage_offset, size, stride, requires_grad=False, backward_hooks=None, metadata=None):
+    """A view of `storage` after checking that it lies inside it and does not repeat its elements: a
+    zero-stride tensor of a huge shape is a few bytes in the file and gigabytes once cloned."""
     if not isinstance(storage, (torch.UntypedStorage, torch.TypedStorage)):
         raise CheckpointError("tensor in the pickle is not backed by a tensor storage")
-    return torch._utils._rebuild_tensor_v2(
-        storage, storage_offset, tuple(size), tuple(stride), False, collections.OrderedDict()
-    )
+    size, stride = _checked_layout(storage, storage_offset, size, stride)
+    return torch._utils._rebuild_tensor_v2(storage, storage_offset, size, stride, False, collections.OrderedDict())
+
+
+def _checked_layout(storage, offset, size, stride) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    def integers(values) -> bool:
+        return all(isinstance(v, int) and not isinstance(v, bool) for v in values)
+
+    if not isinstance(size, (tuple, list, torch.Size)) or not isinstance(stride, (tuple, list)):
+        raise CheckpointError("tensor in the pickle has no valid size and stride")
+    size, stride = tuple(size), tuple(stride)
+    if len(size) != len(stride) or len(size) > 8 or not integers((offset, *size, *stride)):
+        raise CheckpointError(f"tensor in the pickle has a malformed layout (size {size}, stride {stride})")
+    if offset < 0 or any(v < 0 for v in size) or any(v < 0 for v in stride):
+        raise CheckpointError(f"tensor in the pickle has a negative size, stride or offset ({size}, {stride})")
+    elements = math.prod(size)
+    length = storage._size() if isinstance(storage, torch.TypedStorage) else storage.nbytes()  # bytes >= elements
+    if elements > MAX_TENSOR_ELEMENTS:
+        raise CheckpointError(
+            f"tensor in the pickle has {elements} elements (size {size}); accepted: at most {MAX_TENSOR_ELEMENTS}"
+        )
+    if elements and (offset + sum((n - 1) * st for n, st in zip(size, stride)) >= length or elements > length):
+        raise CheckpointError(
+            f"tensor in the pickle (size {size}, stride {stride}, offset {offset}) reaches outside or repeats its "
+            f"storage of {length} elements; an EG3D weight is a plain view of its own storage"
+        )
+    return size, stride
 
 
 _SAFE_TENSOR_FUNCS = {"_rebuild_tensor", "_rebuild_parameter"}
@@ -271,7 +301,10 @@ def import_generator(path: str | os.PathLike, key: str = "G_ema"):
     if not isinstance(record, PersistentRecord):
         raise CheckpointError(f"{path} has no network {key!r}; it holds: {', '.join(map(str, data)) or 'nothing'}")
     state = flatten_state(record)
-    cfg = _config_for(record, state)
+    try:
+        cfg = _config_for(record, state)
+    except (TypeError, ValueError, OverflowError) as exc:  # a setting of the wrong kind: bounded after, by type here
+        raise CheckpointError(f"{path} [{key}] has rendering settings of the wrong type: {exc}") from exc
     return build_generator(
         cfg, state, f"{path} [{key}]"
     ), f"imported from {Path(path).name} [{key}, {record.class_name}]"

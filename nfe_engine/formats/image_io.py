@@ -49,10 +49,24 @@ def as_uint8(image: np.ndarray) -> np.ndarray:
     return image if image.dtype == np.uint8 else np.round(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+def refuse_non_finite(path: str | os.PathLike, image: np.ndarray, infinity: bool = False) -> None:
+    """NFEError when a float image holds NaN (or, unless `infinity`, infinite) values: clipped to 8 bits it
+    would be written as black with exit 0. A depth map (EXR) may hold infinity where no surface is."""
+    image = np.asarray(image)
+    if image.dtype.kind != "f":
+        return
+    if (np.isnan(image) if infinity else ~np.isfinite(image)).any():
+        raise NFEError(
+            f"{shortened(output_of(Path(path)))} was not written: the image holds NaN or infinite values "
+            "(the model or the face gave non-finite results)"
+        )
+
+
 def write_png(path: str | os.PathLike, image: np.ndarray, bits: int = 8) -> None:
     """image: (H, W[, C]) uint8, or float in [0, 1] (clipped and rounded to `bits` = 8 or 16)."""
     if bits not in (8, 16):
         raise ValueError(f"PNG bit depth must be 8 or 16, got {bits}")
+    refuse_non_finite(path, image)
     if bits == 8:
         image = as_uint8(image)
     if bits == 16:
@@ -63,6 +77,7 @@ def write_png(path: str | os.PathLike, image: np.ndarray, bits: int = 8) -> None
 
 def write_jpeg(path: str | os.PathLike, image: np.ndarray) -> None:
     """image: (H, W, 3) uint8 or float in [0, 1]."""
+    refuse_non_finite(path, image)
     _write(Path(path), as_uint8(image), "uint8")
 
 
@@ -78,12 +93,20 @@ def linear_to_srgb(x: np.ndarray) -> np.ndarray:
 
 def write_exr(path: str | os.PathLike, image: np.ndarray, srgb: bool = False) -> None:
     """image: (H, W[, C]) float, written as 32-bit float EXR; `srgb=True` converts sRGB colour to linear."""
+    refuse_non_finite(path, image, infinity=True)
     image = srgb_to_linear(image) if srgb else image.astype(np.float32)
     _write(Path(path), image, "float")
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """(H, W, C): uint8 for 8-bit files (PNG, JPEG), float32 otherwise (16-bit PNG in [0, 1], EXR as stored)."""
+# the largest side read, checked from the file's header before its pixels are: a photo, and a mask or an
+# image to segment (the engine renders and labels at most 4096², an 8192² mask costs 5 GB before that)
+PHOTO_MAX_SIDE = 8192
+MASK_MAX_SIDE = 4096
+
+
+def read_image(path: str | os.PathLike, max_side: int = PHOTO_MAX_SIDE, what: str = "image") -> np.ndarray:
+    """(H, W, C): uint8 for 8-bit files (PNG, JPEG), float32 otherwise (16-bit PNG in [0, 1], EXR as stored).
+    Refused with NFEError: a side over `max_side` (before any pixel is read), NaN or infinite pixels."""
     import OpenImageIO as oiio
 
     if not isinstance(path, (str, os.PathLike)) or not str(path):
@@ -96,13 +119,21 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         raise NFEError(f"cannot read image {shortened(path)}: {reason}")
     try:
         spec = inp.spec()
+        if not (1 <= spec.width <= max_side and 1 <= spec.height <= max_side and 1 <= spec.nchannels <= 4):
+            raise NFEError(
+                f"{what} {shortened(path)} is {spec.width} x {spec.height} pixels with {spec.nchannels} channels; "
+                f"accepted: 1 to {max_side} pixels a side, 1 to 4 channels"
+            )
         fmt = "uint8" if spec.format == oiio.TypeDesc("uint8") else "float"
         pixels = inp.read_image(0, 0, 0, spec.nchannels, fmt)
     finally:
         inp.close()
     if pixels is None:
         raise NFEError(f"cannot read image {shortened(path)}: {shortened(oiio.geterror(), 300)}")
-    return np.asarray(pixels).reshape(spec.height, spec.width, spec.nchannels)
+    pixels = np.asarray(pixels).reshape(spec.height, spec.width, spec.nchannels)
+    if pixels.dtype.kind == "f" and not np.isfinite(pixels).all():
+        raise NFEError(f"{what} {shortened(path)} holds NaN or infinite pixels; accepted: finite values")
+    return pixels
 
 
 def colourise_labels(labels: np.ndarray) -> np.ndarray:
@@ -157,7 +188,7 @@ def labels_from_colours(image: np.ndarray, tolerance: float = 24.0, what: str = 
 
 def read_roi_mask(path: str | os.PathLike) -> np.ndarray:
     """A region-of-interest image (white = may change) -> (H, W) bool; any bit depth, grey or colour."""
-    pixels = read_image(path)
+    pixels = read_image(path, MASK_MAX_SIDE, "region mask")
     if np.issubdtype(pixels.dtype, np.integer):
         pixels = pixels.astype(np.float32) / np.iinfo(pixels.dtype).max
     return (pixels if pixels.ndim == 2 else pixels[..., :3].max(axis=-1)) > 0.5
@@ -165,4 +196,4 @@ def read_roi_mask(path: str | os.PathLike) -> np.ndarray:
 
 def read_label_mask(path: str | os.PathLike, tolerance: float = 24.0) -> np.ndarray:
     """A palette-coloured mask file -> (H, W) uint8 labels (see `labels_from_colours`)."""
-    return labels_from_colours(read_image(path), tolerance, what=str(path))
+    return labels_from_colours(read_image(path, MASK_MAX_SIDE, "label mask"), tolerance, what=str(path))

@@ -18,8 +18,10 @@ from safetensors.torch import load_file, save
 
 from ..errors import CheckpointError
 from ..model.config import GeneratorConfig
+from ..model.config_limits import check_config
 from ..model.generator import TriPlaneGenerator
 from .atomic import write_file
+from .state_check import check_tensors
 
 MODEL_FORMAT = "nfe-model"
 FORMAT_VERSION = "1"
@@ -49,26 +51,13 @@ def save_model(
 
 
 def check_state_dict(generator: TriPlaneGenerator, state: dict[str, torch.Tensor], what: str) -> None:
-    """Raise CheckpointError naming missing, unexpected and mis-shaped keys (first few of each)."""
-    expected = generator.state_dict()
-    missing = [k for k in expected if k not in state]
-    unexpected = [k for k in state if k not in expected]
-    shapes = [
-        f"{k} {tuple(state[k].shape)} (expected {tuple(v.shape)})"
-        for k, v in expected.items()
-        if k in state and state[k].shape != v.shape
-    ]
-    problems = []
-    for label, items in (("missing", missing), ("unexpected", unexpected), ("wrong shape", shapes)):
-        if items:
-            more = f" and {len(items) - 5} more" if len(items) > 5 else ""
-            problems.append(f"{len(items)} {label}: {', '.join(items[:5])}{more}")
-    if problems:
-        raise CheckpointError(f"{what} does not match the {generator.cfg.name!r} generator: " + "; ".join(problems))
+    """Raise CheckpointError naming missing, unexpected, mis-shaped and non-finite tensors (first few of each)."""
+    check_tensors(generator.state_dict(), state, what, f"the {generator.cfg.name!r} generator")
 
 
 def build_generator(cfg: GeneratorConfig, state: dict[str, torch.Tensor], what: str) -> TriPlaneGenerator:
-    generator = TriPlaneGenerator(cfg)
+    """The generator `cfg` describes with `state`'s weights; the config is bounded before anything is built."""
+    generator = TriPlaneGenerator(check_config(cfg))
     check_state_dict(generator, state, what)
     generator.load_state_dict(state, strict=True)
     return generator.eval().requires_grad_(False)
@@ -103,8 +92,12 @@ def load_model(path: str | os.PathLike) -> tuple[TriPlaneGenerator, dict[str, st
         raise CheckpointError(
             f"{path} has model format version {meta.get('format_version')!r}; this engine reads {FORMAT_VERSION!r}"
         )
-    cfg = GeneratorConfig.from_json(meta.get("config", ""))
-    return build_generator(cfg, load_file(str(path)), str(path)), meta
+    cfg = GeneratorConfig.from_json(meta.get("config", ""))  # bounded before the tensors are read
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path} is not a readable safetensors file: {exc}") from exc
+    return build_generator(cfg, state, str(path)), meta
 
 
 def file_digest(path: str | os.PathLike) -> str:

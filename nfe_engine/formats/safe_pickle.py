@@ -26,8 +26,13 @@ def numpy_scalar(dtype, data=None):
 
 
 def numpy_reconstruct(cls, shape, dtype):
+    """The empty array numpy's pickles start from (their data comes with BUILD); a shape that would make it
+    large before any data is read is refused."""
     if cls is not np.ndarray:
         raise CheckpointError("only plain numpy arrays are accepted in a pickle")
+    sizes = shape if isinstance(shape, tuple) and len(shape) <= 8 else (-1,)
+    if any(not isinstance(n, int) or n < 0 for n in sizes) or np.prod(sizes, dtype=np.float64) > 2**28:
+        raise CheckpointError(f"a numpy array in the pickle has the shape {str(shape)[:80]}; numpy pickles start empty")
     return np.ndarray.__new__(np.ndarray, shape, dtype)
 
 

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import trimesh
 
+from ..errors import NFEError, shortened
 from ..formats.atomic import atomic_group, check_output, write_file
 from ..formats.image_io import as_uint8, colourise_labels, write_png
 
@@ -81,6 +82,10 @@ def export(mesh: HeadMesh, path: str | os.PathLike) -> dict[str, str]:
     """Write `path` (.glb, .obj or .ply) and its companions, all or none; returns every path written:
     {"mesh", and those of `companions` that the mesh has}."""
     path = check_mesh_output(path)
+    for name in ("vertices", "normals", "uvs", "texture", "vertex_colours"):
+        values = getattr(mesh, name, None)
+        if values is not None and not np.isfinite(values).all():
+            raise NFEError(f"{shortened(path)} was not written: the mesh's {name} hold NaN or infinite values")
     with atomic_group() as claim:
         return _export(mesh, path, path.suffix.lower(), claim)
 

@@ -10,7 +10,6 @@ the face toward +z, as glTF), `scale` multiplies them.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -22,6 +21,9 @@ from ..errors import NFEError
 from . import bake, grid, surface, uv
 
 MIN_FACES = 500  # the smallest decimation budget accepted: fewer faces no longer make a head
+
+
+SCALE_RANGE = (1e-6, 1e6)  # vertices in engine units (about 1) times this stay finite in float32
 
 
 @dataclass
@@ -149,8 +151,11 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
     for name, budget in (("max_faces", cfg.max_faces), ("uv_faces", cfg.uv_faces)):
         if budget is not None and budget < MIN_FACES:
             raise NFEError(f"{name} must be at least {MIN_FACES} (a head needs that many faces), got {budget}")
-    if not (math.isfinite(cfg.scale) and cfg.scale > 0):
-        raise NFEError(f"scale must be a positive number, got {cfg.scale}")
+    if not (isinstance(cfg.scale, (int, float)) and SCALE_RANGE[0] <= cfg.scale <= SCALE_RANGE[1]):
+        raise NFEError(
+            f"scale must be a number from {SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}, got {cfg.scale}; "
+            "beyond, vertices overflow 32-bit floats"
+        )
     report = progress or (lambda stage: None)
     t0 = time.perf_counter()
     normalised, _ = engine._synthesise(face.ws, g)

@@ -124,9 +124,12 @@ class GeneratorConfig:
 
     @classmethod
     def from_json(cls, text: str) -> GeneratorConfig:
+        """The config in `text`, typed and bounded (config_limits.check_config) before anything is built."""
+        from .config_limits import check_config
+
         try:
             raw = json.loads(text)
-            return cls(
+            cfg = cls(
                 name=raw["name"],
                 mapping=MappingConfig(**raw["mapping"]),
                 synthesis=SynthesisConfig(**raw["synthesis"]),
@@ -141,7 +144,10 @@ class GeneratorConfig:
                 disentangled=raw["disentangled"],
                 decoder_variant=raw.get("decoder_variant", "disentangled"),  # files from before the ablations
             )
-        except (KeyError, TypeError, ValueError) as exc:
+            return check_config(cfg)
+        except KeyError as exc:
+            raise CheckpointError(f"model config is not valid: it lacks {exc}") from exc
+        except (TypeError, ValueError, AttributeError) as exc:
             raise CheckpointError(f"model config is not valid: {exc}") from exc
 
 

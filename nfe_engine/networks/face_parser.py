@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import CheckpointError
+from ..formats.state_check import check_tensors
 from ..labels import CELEBAMASK_TO_LABEL, NUM_LABELS
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -246,6 +247,43 @@ class FaceParser:
         return self.logits(rgb).argmax(dim=1)
 
 
+# what a parser file's metadata may ask for: the public network is width 1, ours 0.25-0.5, at 256-512²
+PARSER_WIDTHS = (0.05, 2.0)
+PARSER_INPUT_SIZES = (16, 2048)
+PARSER_CLASSES = (NUM_LABELS, len(CELEBAMASK_TO_LABEL))
+
+
+def bisenet_from_metadata(path, meta: dict[str, str], levels=DETAIL_LEVELS) -> tuple[BiSeNet, int]:
+    """The (untrained) network and input size a parser file's metadata describes, each value typed and
+    bounded before anything is built: a `width` of 500 would ask for 37 GB. `levels`: the detail levels
+    the reader accepts. Raises CheckpointError."""
+
+    def number(key: str, kind, low, high):
+        try:
+            value = kind(meta[key])
+        except KeyError:
+            raise CheckpointError(f"{path} is not a complete face-parser file: its metadata lacks {key!r}") from None
+        except (TypeError, ValueError):
+            value = None
+        if value is None or not low <= value <= high:  # NaN fails both comparisons
+            raise CheckpointError(
+                f"{path} has face-parser {key} {str(meta[key])[:40]!r}; accepted: {kind.__name__} from {low} to {high}"
+            )
+        return value
+
+    n_classes = int(number("n_classes", int, 1, 64))
+    if n_classes not in PARSER_CLASSES:
+        raise CheckpointError(f"{path} has a parser of {n_classes} classes; accepted: {PARSER_CLASSES}")
+    width = number("width", float, *PARSER_WIDTHS)
+    input_size = number("input_size", int, *PARSER_INPUT_SIZES)
+    level = meta.get("detail", "0")
+    if level not in {str(v) for v in levels}:
+        raise CheckpointError(
+            f"{path} has detail level {str(level)[:40]!r}; this version reads {', '.join(map(str, levels))}"
+        )
+    return BiSeNet(n_classes, width, detail=int(level)), input_size
+
+
 def load_bisenet_pth(path: str | os.PathLike) -> FaceParser:
     """The public face-parsing BiSeNet (`79999_iter.pth`, 19 classes, 512 x 512 input), loaded without
     executing anything (`torch.load(weights_only=True)`) and strictly checked."""
@@ -258,17 +296,10 @@ def load_bisenet_pth(path: str | os.PathLike) -> FaceParser:
         raise CheckpointError(f"{path} is not a readable PyTorch state dict: {exc}") from exc
     net = BiSeNet(n_classes=len(CELEBAMASK_TO_LABEL))
     expected = net.state_dict()
-    if not isinstance(state, dict):
-        raise CheckpointError(f"{path} holds a {type(state).__name__}, not a state dict")
-    for k, v in expected.items():  # checkpoints saved before BatchNorm counted its batches lack these
-        if k.endswith("num_batches_tracked") and k not in state:
-            state[k] = torch.zeros_like(v)
-    missing = [k for k in expected if k not in state]
-    unexpected = [k for k in state if k not in expected]
-    if missing or unexpected:
-        raise CheckpointError(
-            f"{path} is not the public BiSeNet face parser: {len(missing)} missing keys "
-            f"(e.g. {missing[:3]}), {len(unexpected)} unexpected (e.g. {unexpected[:3]})"
-        )
+    if isinstance(state, dict):
+        for k, v in expected.items():  # checkpoints saved before BatchNorm counted its batches lack these
+            if k.endswith("num_batches_tracked") and k not in state:
+                state[k] = torch.zeros_like(v)
+    check_tensors(expected, state, str(path), "the public BiSeNet face parser (79999_iter.pth)")
     net.load_state_dict(state)
     return FaceParser(net, input_size=512)

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
+import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,8 +36,30 @@ NOSE_TARGETS = ("nose-trans-forward", "nose-scale-vert-incr", "nose-scale-horiz-
 BROW_ACTIONS = ("browDownLeft", "browDownRight", "browInnerUp", "browOuterUpLeft", "browOuterUpRight")
 
 
+@functools.lru_cache(maxsize=1)
 def cache_dir() -> Path:
-    return Path(os.environ.get("NFE_CACHE_DIR", Path.home() / ".cache" / "nfe"))
+    """$NFE_CACHE_DIR, else ~/.cache/nfe; where that cannot be written (a read-only HOME, a sandbox), a folder
+    in the temporary directory instead, with one warning: the cache is rebuilt there, the work goes on."""
+    wanted = Path(os.environ.get("NFE_CACHE_DIR") or Path.home() / ".cache" / "nfe")
+    if _writable(wanted):
+        return wanted
+    fallback = Path(tempfile.gettempdir()) / f"nfe-cache-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
+    if not _writable(fallback):
+        raise NFEError(f"no folder for the cache: neither {wanted} nor {fallback} can be written; set NFE_CACHE_DIR")
+    print(
+        f"nfe: warning: {wanted} cannot be written; caching in {fallback} (set NFE_CACHE_DIR to keep it)",
+        file=sys.stderr,
+    )
+    return fallback
+
+
+def _writable(folder: Path) -> bool:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
 
 
 @dataclass

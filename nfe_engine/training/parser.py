@@ -63,18 +63,23 @@ def load_parser(path: str | os.PathLike = EMBEDDED_PARSER) -> FaceParser:
             f"face parser {path} does not exist"
             + (" (train it with `nfe train parser`)" if path == EMBEDDED_PARSER else "")
         )
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata() or {}
-    if meta.get("format") != PARSER_FORMAT:
-        raise CheckpointError(f"{path} is not a face-parser file (format {meta.get('format')!r})")
-    level = meta.get("detail", "0")
-    if level not in {str(v) for v in DETAIL_LEVELS}:
-        raise CheckpointError(
-            f"{path} has detail level {level!r}; this version reads {', '.join(map(str, DETAIL_LEVELS))}"
-        )
-    net = BiSeNet(int(meta["n_classes"]), float(meta["width"]), detail=int(level))
-    net.load_state_dict(load_file(str(path)), strict=True)
-    return FaceParser(net, input_size=int(meta["input_size"]))
+    from safetensors import SafetensorError
+
+    from ..formats.state_check import check_tensors
+    from ..networks.face_parser import bisenet_from_metadata
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        if meta.get("format") != PARSER_FORMAT:
+            raise CheckpointError(f"{path} is not a face-parser file (format {str(meta.get('format'))[:40]!r})")
+        net, input_size = bisenet_from_metadata(path, meta, DETAIL_LEVELS)  # bounded before anything is built
+        state = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path} is not a face-parser file (safetensors): {exc}") from exc
+    check_tensors(net.state_dict(), state, str(path), f"a face parser of width {net.width}")
+    net.load_state_dict(state, strict=True)
+    return FaceParser(net, input_size=input_size)
 
 
 def teacher_of(model_meta: dict[str, str]) -> Path | None:

@@ -4,9 +4,14 @@ temporary file left)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import resource
 import shutil
+import struct
 import subprocess
+import sys
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -160,3 +165,57 @@ def head_mesh():
     from nfe_engine.mesh.extract import HeadMesh
 
     return sphere_mesh(HeadMesh)
+
+
+MEMORY_HEADROOM = 3 * 2**30  # what a refused case may allocate on top of the process's address space
+
+
+@contextlib.contextmanager
+def memory_cap(headroom: int = MEMORY_HEADROOM):
+    """The address space capped at what the process holds plus `headroom` (RLIMIT_AS, soft limit, restored
+    after): a blind allocation of a hostile file's gigabytes fails (MemoryError, a RuntimeError: not an
+    NFEError, so the case fails) instead of swapping the machine."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    with open("/proc/self/status") as f:
+        size = next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmSize:"))
+    cap = size + headroom if hard == resource.RLIM_INFINITY else min(size + headroom, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+
+
+def capped_cli(*args, headroom: int = 2 * 2**30, cwd=None) -> Refusal:
+    """`python -m nfe_engine ARGS...` in a child whose address space is capped (RLIMIT_AS, set in the child
+    before it starts): what a user's shell would see."""
+
+    def cap():
+        resource.setrlimit(resource.RLIMIT_AS, (CHILD_ADDRESS_SPACE + headroom, resource.RLIM_INFINITY))
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(
+        [sys.executable, "-m", "nfe_engine", *map(str, args)],
+        capture_output=True,
+        text=True,
+        preexec_fn=cap,
+        env=env,
+        cwd=cwd,
+        timeout=120,
+    )
+    return Refusal(done.returncode, done.stdout, done.stderr)
+
+
+CHILD_ADDRESS_SPACE = 6 * 2**30  # what a CLI process that has imported torch maps before its work (measured: ~4 GiB)
+
+
+def png_header(width: int, height: int, channels: int = 3) -> bytes:
+    """A PNG whose header says `width` x `height` with a few bytes of pixel data: a file of 60 bytes that
+    claims gigabytes, which a reader must refuse from its header."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    colour = {1: 0, 3: 2, 4: 6}[channels]
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, colour, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b"")
