@@ -4,9 +4,7 @@
 #   2. the NeRFFaceEditing stage (stage 2) on that base, each schedule from the last's weights, and its no-L_Sim
 #      ablation; from the fourth on, two processes (torchrun, gloo, one core each) under bf16;
 #   3. the teacher: the shipped face parser adapted to the base's images, then stage 2 taught by it;
-#   4. the world stage: that model, its tri-planes grown to 128², learns 10,000 world heads directly, at 3-D
-#      points (occupancy, colour, labels) and in images; two processes;
-#   5. ships the pair and the teacher (scripts/ship_default_model.sh: copies, `nfe eval`, every figure).
+#   4. ships the pair and the teacher (scripts/ship_default_model.sh: copies, `nfe eval`, every figure).
 # Each step stops cleanly at its --max-minutes and resumes where it stopped when run again.
 #   scripts/train_default_model.sh [OUT_DIR]        (default out/)
 set -euo pipefail
@@ -56,7 +54,4 @@ OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc
 OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train nfe \
     --base "$base" --init "$out/train_nfe11/nfe.safetensors" --parser "$out/teacher2.safetensors" --steps 1100 \
     --out "$out/train_nfe12"
-OMP_NUM_THREADS=1 .venv/bin/python -m torch.distributed.run --standalone --nproc-per-node 2 -m nfe_engine train world \
-    --init "$out/train_nfe12/nfe.safetensors" --plane-resolution 128 --steps 6000 --cache "$out/world_views" \
-    --point-cache "$out/point_data" --out "$out/train_world"
-scripts/ship_default_model.sh "$base" "$out/train_world/world.safetensors" "$out/teacher2.safetensors"
+scripts/ship_default_model.sh "$base" "$out/train_nfe12/nfe.safetensors" "$out/teacher2.safetensors"
