@@ -10,8 +10,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export SOURCE_DATE_EPOCH=315532800 TZ=UTC # 1980-01-01, the earliest time a zip holds
-py=.venv/bin/python
-ext=$(ls -d .venv/lib/python3.11/site-packages/bpy/*/scripts/addons_core/bl_pkg/cli/blender_ext.py | head -1)
+venv=${VENV:-.venv} # another Blender's environment builds with that Blender's builder (make test-blender)
+py=$venv/bin/python
+ext=$(ls -d "$venv"/lib/python3.11/site-packages/bpy/*/scripts/addons_core/bl_pkg/cli/blender_ext.py | head -1)
 stage=$(mktemp -d)
 trap 'rm -rf "$stage"' EXIT
 
