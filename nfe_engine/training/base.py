@@ -30,21 +30,19 @@ from ..labels import NUM_LABELS
 from ..losses.lpips import LPIPS
 from ..model.config import preset
 from ..model.generator import TriPlaneGenerator
-from ..model.precision import resolve_precision, training_autocast
-from ..rendering.renderer import coarse_gradients
+from ..model.precision import resolve_precision
 from ..synthetic.world import world_latent
 from .configs import TRAIN_HEADS, TRAIN_VIEWS, BaseTrainConfig
 from .loop import (
     Deadline,
-    all_reduce_mean,
     end_distributed,
     finish_run,
     init_distributed,
-    optimiser_step,
     save_checkpoint,
     set_cosine_lr,
     start_run,
     stop_together,
+    training_step,
 )
 from .view_sets import ViewSet, render_view_set
 
@@ -159,7 +157,7 @@ def train_base(
         check_state_dict(G, start.state_dict(), cfg.init)
         G.load_state_dict(start.state_dict())
     cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, dev))  # recorded as it ran
-    G.set_precision(cfg.precision)  # with training_autocast below: bf16 where it is safe
+    G.set_precision(cfg.precision)  # with training_step's autocast: bf16 where it is safe
     lpips = LPIPS.pretrained().to(dev) if cfg.weights.get("lpips", 0) > 0 else None
     model, opt, rng, step, progress = start_run(
         out_dir,
@@ -177,6 +175,7 @@ def train_base(
         lr_scale={"backbone.mapping.fc": cfg.mapping_lr_scale},
     )
     ckpt = out_dir / "checkpoint.pt"
+    save = lambda n: save_checkpoint(ckpt, n, {"G": G}, {"G": opt}, rng, {"config": asdict(cfg)})
     deadline = Deadline(max_minutes, out_dir, started)
     skipped = 0  # steps with a non-finite loss or gradient
     n_views = cfg.heads * cfg.views
@@ -187,13 +186,7 @@ def train_base(
         idx = rng.integers(0, n_views, cfg.batch)
         t = {k: v.to(dev) for k, v in view_targets(data, idx, raw_size, G.cfg.rendering.white_back).items()}
         cond = pose_conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
-        with training_autocast(dev, cfg.precision), coarse_gradients(cfg.coarse_grad):
-            loss, terms = model(t, lpips, cfg, cond)
-        skipped += not optimiser_step(loss, opt)
-        step += 1
-        progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
-        if step % cfg.checkpoint_every == 0:
-            save_checkpoint(ckpt, step, {"G": G}, {"G": opt}, rng, {"config": asdict(cfg)})
+        step, skipped = training_step(model, (t, lpips, cfg, cond), opt, cfg, dev, step, skipped, progress, world, save)
     finish_run(
         out_dir,
         step,

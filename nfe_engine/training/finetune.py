@@ -41,21 +41,19 @@ from ..losses.histogram import part_histogram_loss
 from ..losses.lpips import LPIPS
 from ..model.disentangle import AppearanceStats
 from ..model.generator import TriPlaneGenerator
-from ..model.precision import full_precision, resolve_precision, training_autocast
+from ..model.precision import full_precision, resolve_precision
 from ..networks.face_parser import FaceParser
-from ..rendering.renderer import coarse_gradients
 from .configs import ABLATIONS, DECODER_ABLATIONS, FinetuneConfig
 from .loop import (
     Deadline,
-    all_reduce_mean,
     end_distributed,
     finish_run,
     init_distributed,
-    optimiser_step,
     save_checkpoint,
     set_cosine_lr,
     start_run,
     stop_together,
+    training_step,
 )
 from .parser import EMBEDDED_PARSER, load_parser
 
@@ -222,7 +220,7 @@ def train_finetune(
         G_tuned.load_state_dict(start.state_dict())
     G_tuned = G_tuned.to(dev).train()
     cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, dev))  # recorded as it ran
-    for net in (G, G_tuned):  # with training_autocast below: bf16 where it is safe
+    for net in (G, G_tuned):  # with training_step's autocast: bf16 where it is safe
         net.set_precision(cfg.precision)
     G_tuned.backbone.mapping.requires_grad_(False)
     lpips = LPIPS.pretrained().to(dev)
@@ -245,6 +243,7 @@ def train_finetune(
         log,
     )
     ckpt = out_dir / "checkpoint.pt"
+    save = lambda n: save_checkpoint(ckpt, n, {"G~": G_tuned}, {"G~": opt}, rng, {"config": config})
     deadline = Deadline(max_minutes, out_dir, started)
     skipped = 0  # steps with a non-finite loss or gradient
     poses = PoseDistribution()
@@ -255,13 +254,8 @@ def train_finetune(
         z = torch.from_numpy(rng.standard_normal((cfg.batch, z_dim))).float().to(dev)
         cams = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
         cond = torch.from_numpy(np.stack([c.label() for c in poses.sample(rng, cfg.batch)])).float().to(dev)
-        with training_autocast(dev, cfg.precision), coarse_gradients(cfg.coarse_grad):
-            loss, terms = model(parser, lpips, cfg, z, cond, cams)
-        skipped += not optimiser_step(loss, opt)
-        step += 1
-        progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
-        if step % cfg.checkpoint_every == 0:
-            save_checkpoint(ckpt, step, {"G~": G_tuned}, {"G~": opt}, rng, {"config": config})
+        args = (parser, lpips, cfg, z, cond, cams)
+        step, skipped = training_step(model, args, opt, cfg, dev, step, skipped, progress, world, save)
     finish_run(
         out_dir,
         step,

@@ -1,4 +1,4 @@
-"""What both training stages share: resumable checkpoints, progress with ETA, a JSONL log, a loss
+"""What the training stages share: resumable checkpoints, progress with ETA, a JSONL log, a loss
 curve, a clean stop after `--max-minutes`, and multi-process runs under `torchrun`.
 
 Checkpoints hold state dicts, optimiser states, the step and every process's RNG states as plain
@@ -22,6 +22,8 @@ from torch import nn
 
 from ..errors import NFEError
 from ..formats.image_io import atomic_path
+from ..model.precision import training_autocast
+from ..rendering.renderer import coarse_gradients
 
 # -------------------------------------------------------------------------------------------------
 # processes
@@ -151,6 +153,22 @@ def optimiser_step(loss: torch.Tensor, opt: torch.optim.Optimizer) -> bool:
         return False
     opt.step()
     return True
+
+
+def training_step(
+    model, args: tuple, opt, cfg, dev, step: int, skipped: int, progress, world: int, save
+) -> tuple[int, int]:
+    """One step of any stage: `model(*args)` -> (loss, terms) under the stage's autocast and coarse-pass
+    setting (cfg.precision, cfg.coarse_grad), the guarded optimiser step, the progress line, and
+    `save(step)` every cfg.checkpoint_every steps. -> (step, skipped) after it."""
+    with training_autocast(dev, cfg.precision), coarse_gradients(cfg.coarse_grad):
+        loss, terms = model(*args)
+    skipped += not optimiser_step(loss, opt)
+    step += 1
+    progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
+    if step % cfg.checkpoint_every == 0:
+        save(step)
+    return step, skipped
 
 
 def param_groups(net: nn.Module, lr_scale: dict[str, float] | None = None) -> list[dict]:

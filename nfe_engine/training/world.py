@@ -32,8 +32,7 @@ from ..losses.lpips import LPIPS
 from ..model.config import preset
 from ..model.disentangle import AppearanceStats
 from ..model.generator import TriPlaneGenerator
-from ..model.precision import resolve_precision, training_autocast
-from ..rendering.renderer import coarse_gradients
+from ..model.precision import resolve_precision
 from ..synthetic.point_truth import PointSet, build_point_set
 from .base import TRAIN_SET, mode_pool, pose_conditioning, view_targets
 from .configs import IMAGE_TERMS, WorldTrainConfig
@@ -42,15 +41,14 @@ from .finetune import render_batch, sim_loss
 from .grow import grow_planes
 from .loop import (
     Deadline,
-    all_reduce_mean,
     end_distributed,
     finish_run,
     init_distributed,
-    optimiser_step,
     save_checkpoint,
     set_cosine_lr,
     start_run,
     stop_together,
+    training_step,
 )
 from .view_sets import ViewSet, render_view_set
 
@@ -203,6 +201,7 @@ def train_world(
         lr_scale={"backbone.mapping.fc": cfg.mapping_lr_scale},
     )
     ckpt = out_dir / "checkpoint.pt"
+    save = lambda n: save_checkpoint(ckpt, n, {"G": G}, {"G": opt}, rng, {"config": asdict(cfg)})
     deadline = Deadline(max_minutes, out_dir, started)
     skipped = 0
     t0 = time.time()
@@ -217,13 +216,8 @@ def train_world(
         t = {k: v.to(dev) for k, v in t.items()}
         points = {k: v.to(dev) for k, v in point_batch(truth, heads, counts, rng).items()}
         cond = pose_conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)
-        with training_autocast(dev, cfg.precision), coarse_gradients(cfg.coarse_grad):
-            loss, terms = model(t, points, lpips, cfg, cond)
-        skipped += not optimiser_step(loss, opt)
-        step += 1
-        progress.update(step, all_reduce_mean({**terms, "skipped": float(skipped)}, world))
-        if step % cfg.checkpoint_every == 0:
-            save_checkpoint(ckpt, step, {"G": G}, {"G": opt}, rng, {"config": asdict(cfg)})
+        args = (t, points, lpips, cfg, cond)
+        step, skipped = training_step(model, args, opt, cfg, dev, step, skipped, progress, world, save)
     finish_run(
         out_dir,
         step,
