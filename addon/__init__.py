@@ -9,7 +9,7 @@ import os
 import bpy
 from bpy.app.handlers import persistent
 
-from . import engine, operators, panels, preferences, properties, storage
+from . import engine, operators, panels, preferences, properties, scene_build, storage
 
 _CLASSES = (*properties.CLASSES, preferences.NFE_Preferences, *operators.CLASSES, *panels.CLASSES)
 
@@ -60,6 +60,9 @@ def _after_load(*_):
     for scene in bpy.data.scenes:  # a file saved while a job ran: no job runs in this session
         if scene.library is None:  # a scene linked from another file is read-only
             properties.reset_job_state(scene)
+    palette = bpy.data.palettes.get("NFE Labels")
+    if palette is not None and palette.library is None:  # Blender 5.0 converts a 4.x file's palette to linear
+        scene_build.label_palette()
 
 
 def register():

@@ -239,12 +239,10 @@ class NFE_OT_paint_mask(engine.JobOperator, bpy.types.Operator):
         _, item = _face_of(self, context)
         scene_build.swap_image(item, "mask_image", result["outputs"]["labels"], _image_name(item, "Mask"), _show_mask)
         item.mask_camera = json.dumps(self._camera)
-        palette = scene_build.label_palette()
         paint = context.tool_settings.image_paint
-        paint.palette = palette
-        brush = paint.brush
-        if brush is not None:
-            brush.curve_preset = "CONSTANT"  # hard edges: every pixel a palette colour
+        paint.palette = scene_build.label_palette()
+        if paint.brush is not None:  # Blender makes one when an Image Editor enters Paint mode (_show_mask)
+            scene_build.label_brush(paint.brush)
 
 
 class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
@@ -341,7 +339,8 @@ class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
 
 
 class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
-    """Import the face as a textured mesh with part vertex groups (re-import replaces it in place)"""
+    """Import the face as a textured mesh with part vertex groups where the model has labels (re-import replaces
+    it in place)"""
 
     bl_idname = "nfe.import_mesh"
     bl_label = "Import Mesh"
@@ -354,16 +353,19 @@ class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
         self._face_file = item.path
         s = context.scene.nfe
         self._glb = os.path.join(_job_dir("mesh", item), "head.glb")
-        return "mesh", {
+        params = {
             "face": item.path,
             "out": self._glb,
             "resolution": self.resolution or s.mesh_resolution,
             "texture_size": self.texture_size or s.texture_size,
         }
+        if not s.mesh_auto_level:
+            params["level"] = s.mesh_level
+        return "mesh", params
 
     def finish(self, context, result):
         _, item = _face_of(self, context)
-        labels = result["outputs"]["vertex_labels"]
+        labels = result["outputs"].get("vertex_labels")  # none from a model without labels (EG3D weights)
         item.mesh_object = scene_build.import_head(self._glb, labels, item.name, replace=item.mesh_object)
 
 

@@ -84,6 +84,11 @@ class NFE_PT_face(bpy.types.Panel):
         row = col.row(align=True)
         row.prop(s, "mesh_resolution")
         row.prop(s, "texture_size")
+        row = col.row(align=True)
+        row.prop(s, "mesh_auto_level")
+        level = row.row(align=True)
+        level.active = not s.mesh_auto_level
+        level.prop(s, "mesh_level")
         col.operator("nfe.import_mesh", icon="IMPORT")
 
 

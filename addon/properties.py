@@ -27,6 +27,17 @@ class NFE_Settings(bpy.types.PropertyGroup):
     mix: FloatProperty(name="Mix", default=1.0, min=0.0, max=1.0)
     mesh_resolution: IntProperty(name="Resolution", default=256, min=32, max=1024)
     texture_size: IntProperty(name="Texture", default=2048, min=64, max=8192)
+    mesh_auto_level: BoolProperty(
+        name="Auto Level",
+        default=True,
+        description="The surface's level read off the face's renders (EG3D weights: 10, as EG3D's shape extraction); "
+        "untick to give it as Level",
+    )
+    mesh_level: FloatProperty(
+        name="Level",
+        default=10.0,
+        description="Raw density of the mesh's surface: lower grows the mesh, higher shrinks it (EG3D's models: 10)",
+    )
     busy: BoolProperty(name="Busy", default=False)
     progress: FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0, subtype="FACTOR")
     status: StringProperty(name="Status", default="")

@@ -62,21 +62,36 @@ def set_camera_background(camera_obj, image) -> None:
 
 
 def label_palette() -> bpy.types.Palette:
+    """The palette "NFE Labels": the 15 label colours as the values a mask's pixels hold (byte / 255). Blender
+    paints a brush colour into a Non-Color image as it is, whether the colour is sRGB (Blender 4.x) or scene
+    linear (5.0), so these values are the ones painted in both. Rewritten whenever they differ: a 4.x file opened
+    in 5.0 has its palette colours converted to linear, which would paint other values, off the palette."""
     palette = bpy.data.palettes.get("NFE Labels") or bpy.data.palettes.new("NFE Labels")
-    if len(palette.colors) != len(PALETTE):
+    wanted = [[v / 255.0 for v in rgb] for rgb in PALETTE]
+    held = [list(c.color) for c in palette.colors]
+    if len(held) != len(wanted) or any(abs(a - b) > 1e-6 for h, w in zip(held, wanted) for a, b in zip(h, w)):
         palette.colors.clear()
-        for rgb in PALETTE:
-            c = palette.colors.new()
-            c.color = [v / 255.0 for v in rgb]  # palette colours are sRGB display values
+        for rgb in wanted:
+            palette.colors.new().color = rgb
     return palette
 
 
+def label_brush(brush: bpy.types.Brush) -> None:
+    """Hard edges, so that every pixel a stroke touches becomes the chosen label colour and none a blend of two
+    (blends are off the palette, or nearer a third label): constant falloff (`curve_preset` before Blender 5.0,
+    `curve_distance_falloff_preset` since) and no anti-aliasing, which Blender's default paint brush has on."""
+    falloff = "curve_distance_falloff_preset" if hasattr(brush, "curve_distance_falloff_preset") else "curve_preset"
+    setattr(brush, falloff, "CONSTANT")
+    brush.use_paint_antialiasing = False
+
+
 def import_head(
-    glb_path: str, labels_path: str, name: str, replace: bpy.types.Object | None = None
+    glb_path: str, labels_path: str | None, name: str, replace: bpy.types.Object | None = None
 ) -> bpy.types.Object:
     """Import a GLB head (glTF's axis map: engine y-up -> Blender z-up), scale it to metres, smooth it,
-    add vertex groups per label (matched by position to the engine's per-vertex labels) and put it in
-    place of `replace` (same name and transform) if given."""
+    add vertex groups per label (matched by position to the engine's per-vertex labels; none where
+    `labels_path` is None: a density-only mesh) and put it in place of `replace` (same name and transform)
+    if given."""
     before = set(bpy.data.objects)
     bpy.ops.import_scene.gltf(filepath=glb_path)
     new = [o for o in bpy.data.objects if o not in before and o.type == "MESH"]
@@ -92,7 +107,8 @@ def import_head(
     obj.matrix_world = Matrix.Identity(4)
     for poly in mesh.polygons:
         poly.use_smooth = True
-    _vertex_groups(obj, labels_path)
+    if labels_path:
+        _vertex_groups(obj, labels_path)
     if replace is not None:
         matrix = replace.matrix_world.copy()
         old_name = replace.name

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from .errors import NFEError, shortened
+from .model.config import PRECISIONS
 from .params import FINITE, FOV, PITCH, POSITIVE, SEED, STEPS, STEPS_OR_NONE, TRUNCATION
 
 
@@ -24,12 +25,23 @@ class _Parser(argparse.ArgumentParser):
         raise NFEError(f"{self.prog}: {message}")
 
 
-def _common(p: argparse.ArgumentParser, model: bool = True, device: bool = True, seed: bool = True) -> None:
-    """The flags most commands share; `seed` only where the command draws something from it."""
+def _common(
+    p: argparse.ArgumentParser, model: bool = True, device: bool = True, seed: bool = True, precision: bool = False
+) -> None:
+    """The flags most commands share; `seed` only where the command draws something from it, `precision` where
+    it runs the generator."""
     if model:
         p.add_argument("--model", default="default", help="default | init:PRESET | model.safetensors | EG3D .pkl")
     if device:
         p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    if precision:
+        p.add_argument(
+            "--precision",
+            default="auto",
+            choices=PRECISIONS,
+            help="what the networks compute in: fp32, or bf16 for the super-resolution and top synthesis blocks "
+            "(and an optimisation's forward pass); auto: bf16 on CPUs with native bf16, else fp32 (default auto)",
+        )
     if seed:
         p.add_argument("--seed", type=SEED.parse, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object with outputs and figures")
@@ -40,14 +52,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("generate", help="generate a face from a seed")
-    _common(p)
+    _common(p, precision=True)
     p.add_argument(
         "--truncation", type=TRUNCATION.parse, default=0.7, help="0: the average face, 1: none (default 0.7)"
     )
     p.add_argument("--out", required=True, help="face file to write (.nfe)")
 
     p = sub.add_parser("render", help="render a face file from a camera")
-    _common(p)
+    _common(p, precision=True)
     p.add_argument("face", help="face file (.nfe)")
     _camera_args(p)
     p.add_argument("--size", type=int, default=None, help="output size in pixels (default: the model's)")
@@ -59,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-jitter", action="store_true", help="no random ray jitter")
 
     p = sub.add_parser("edit", help="edit a face's geometry to match a painted label mask seen from a camera")
-    _common(p)
+    _common(p, precision=True)
     p.add_argument("face", help="face file (.nfe)")
     p.add_argument(
         "--mask", required=True, help="target label mask in palette colours (PNG, square, 8 to 4096 pixels a side)"
@@ -69,7 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=STEPS.parse, default=100)
     p.add_argument("--out", required=True, help="edited face file (.nfe)")
 
-    p = sub.add_parser("style", help="give a face another face's appearance (its geometry stays exactly)")
+    p = sub.add_parser(
+        "style",
+        help="give a face another face's appearance (on a NeRFFaceEditing model its geometry stays exactly; on "
+        "EG3D weights, which have no disentangled decoders, the geometry changes too, with a warning)",
+    )
     _common(p, seed=False)
     p.add_argument("face", help="geometry: face file (.nfe)")
     p.add_argument("--appearance", required=True, help="appearance donor: face file (.nfe)")
@@ -81,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "invert", help="turn a photo into a face (landmarks, alignment, pose, W/W+ optimisation, pivotal tuning)"
     )
-    _common(p, seed=False)
+    _common(p, seed=False, precision=True)
     p.add_argument("photo", help="photo with one face (PNG, JPEG, ...)")
     p.add_argument("--out", required=True, help="face file (.nfe); the generator tuning is written beside it")
     p.add_argument(
@@ -99,8 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
         "no detection or alignment; the pose is --yaw/--pitch (default frontal)",
     )
 
-    p = sub.add_parser("mesh", help="extract a face's head as a mesh with UVs, baked texture and part labels")
-    _common(p, seed=False)
+    p = sub.add_parser(
+        "mesh",
+        help="extract a face's head as a mesh with UVs, baked texture and part labels (density only, no labels, "
+        "for models without a geometry decoder: EG3D weights)",
+    )
+    _common(p, seed=False, precision=True)
     p.add_argument("face", help="face file (.nfe)")
     p.add_argument(
         "--out", required=True, help="mesh file: .glb (texture embedded), .obj (+ .mtl, .png) or .ply (vertex colours)"
@@ -113,7 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--level",
         type=FINITE.parse,
         default=None,
-        help="raw density of the surface (default: read off the face's renders; EG3D's models: 10)",
+        help="raw density of the surface, as the decoder gives it before its softplus (default: read off the "
+        "face's renders for a NeRFFaceEditing model; 10, as EG3D's shape extraction, for a model without a "
+        "geometry decoder)",
     )
     p.add_argument("--max-faces", type=int, default=None, help="decimate the untextured mesh to this many faces")
     p.add_argument(
@@ -127,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     p = sub.add_parser("worker", help="serve JSON requests on stdin (one per line) for the Blender add-on")
-    _common(p, seed=False)
+    _common(p, seed=False, precision=True)
 
     p = sub.add_parser("convert", help="import an EG3D / NeRFFaceEditing network pickle safely")
     _common(p, seed=False)
@@ -193,7 +215,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks")
     _common(p)
-    p.add_argument("what", choices=("render", "synth", "mesh", "edit", "invert", "train"))
+    p.add_argument(
+        "--precision",
+        default="auto",
+        choices=PRECISIONS,
+        help="mesh, edit, invert: the model's precision, as for those commands (render times fp32 and bf16 "
+        "side by side; default auto)",
+    )
+    p.add_argument(
+        "what",
+        choices=("render", "synth", "mesh", "mesh-memory", "edit", "invert", "train"),
+        help="mesh-memory: the mesh at the defaults on --model and init:nfe_ffhq64, the reference bake beside the "
+        "chunked one, each in its own process (seconds, peak memory, texture difference)",
+    )
     p.add_argument("--steps", type=int, default=100, help="edit: optimisation steps")
     p.add_argument("--photo", default="astronaut", help="invert: astronaut, grace_hopper or an image path")
     p.add_argument("--batch", type=int, default=8, help="synth: heads per batch")
@@ -233,7 +267,6 @@ def _train_parsers(train: argparse.ArgumentParser) -> None:
     )
     _common(p)
     add_config_options(p, WorldTrainConfig, skip=("seed",), choices=CHOICES)
-    p.add_argument("--cache", default=None, help="folder for the rendered training views (default out/world_views)")
     p.add_argument("--point-cache", default=None, help="folder for the 3-D truth of the heads (default out/point_data)")
     _run_options(p, "run folder (checkpoint, log, world.safetensors)")
 
@@ -270,7 +303,7 @@ def _engine(args):
     """The loader of --model on --device (operations load it once the outputs are checked)."""
     from .engine import Engine
 
-    return lambda: Engine.load(args.model, args.device)
+    return lambda: Engine.load(args.model, args.device, precision=getattr(args, "precision", "auto"))
 
 
 def _job(args):
@@ -401,7 +434,7 @@ def _cmd_mesh(args):
 def _cmd_worker(args) -> dict:
     from .worker import serve
 
-    serve(args.model, args.device)
+    serve(args.model, args.device, precision=args.precision)
     raise SystemExit(0)
 
 
@@ -507,13 +540,12 @@ def _cmd_train(args) -> dict:
         cfg = config_from_args(FinetuneConfig, args)
         return train_finetune(cfg, args.base, args.out, args.device, args.max_minutes, not args.no_resume, log)
     if args.stage == "world":
-        from .training.world import POINT_DATA, WORLD_VIEWS, WorldTrainConfig, train_world
+        from .training.world import POINT_DATA, WorldTrainConfig, train_world
 
         cfg = config_from_args(WorldTrainConfig, args)
         return train_world(
             cfg,
             args.out,
-            args.cache or WORLD_VIEWS,
             args.point_cache or POINT_DATA,
             args.device,
             args.max_minutes,
@@ -627,18 +659,22 @@ def _cmd_weights(args) -> dict:
 
 
 def _cmd_bench(args) -> dict:
+    if args.what == "mesh-memory":
+        from .evaluation.bench import bench_mesh_large
+
+        return bench_mesh_large(tuple(dict.fromkeys((args.model, "init:nfe_ffhq64"))))
     if args.what == "mesh":
         from .evaluation.bench import bench_mesh
 
-        return bench_mesh(args.model, grid_preset=args.preset or "ffhq512", seed=args.seed)
+        return bench_mesh(args.model, grid_preset=args.preset or "ffhq512", seed=args.seed, precision=args.precision)
     if args.what == "edit":
         from .evaluation.bench import bench_edit
 
-        return bench_edit(args.model, steps=args.steps)
+        return bench_edit(args.model, steps=args.steps, precision=args.precision)
     if args.what == "invert":
         from .evaluation.bench import bench_invert
 
-        return bench_invert(args.model, photo=args.photo)
+        return bench_invert(args.model, photo=args.photo, precision=args.precision)
     if args.what == "train":
         from .evaluation.bench import bench_train
 

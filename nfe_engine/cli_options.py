@@ -3,7 +3,8 @@
 Each plain field (int, float, str, bool, optional or a tuple of str) becomes `--field-name` with the
 field's default, its type, and the comment written beside (or just above) the field as its help. A
 bool is `on`/`off`; a tuple of str is a repeatable option named in the singular (`ablations` ->
-`--ablation`). Fields of other types (dicts of loss weights, Adam betas) stay settings of the code.
+`--ablation`), and so is a dict of loss weights, one `NAME=VALUE` at a time over its defaults
+(`weights` -> `--weight occupancy=1`). Fields of other types (Adam betas) stay settings of the code.
 """
 
 from __future__ import annotations
@@ -45,7 +46,27 @@ def _kind(hint) -> tuple[type | None, bool]:
         return hint, False
     if typing.get_origin(hint) is tuple and typing.get_args(hint) == (str, ...):
         return str, True
+    if hint is dict or typing.get_origin(hint) is dict:
+        return dict, True
     return None, False
+
+
+def _weight(names: list[str]):
+    """The type of a `NAME=VALUE` option whose names are `names`."""
+
+    def parse(text: str) -> tuple[str, float]:
+        name, sep, value = text.partition("=")
+        if not sep or name not in names:
+            raise argparse.ArgumentTypeError(f"expected NAME=VALUE with NAME one of {', '.join(names)}, got {text!r}")
+        try:
+            number = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a number") from None
+        if not number >= 0 or number == float("inf"):
+            raise argparse.ArgumentTypeError(f"{name}: a weight is a finite number >= 0, got {value}")
+        return name, number
+
+    return parse
 
 
 def _on_off(text: str) -> bool:
@@ -68,7 +89,18 @@ def add_config_options(
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         help_text = comments.get(f.name, "")
         accepted = (choices or {}).get(f.name)
-        if repeatable:
+        if kind is dict:
+            shown = ", ".join(f"{k}={v:g}" for k, v in default.items())
+            parser.add_argument(
+                "--" + f.name.removesuffix("s").replace("_", "-"),
+                dest=f.name,
+                action="append",
+                default=[],
+                type=_weight(list(default)),
+                metavar="NAME=VALUE",
+                help=f"{help_text} (repeatable; default {shown})",
+            )
+        elif repeatable:
             flag = "--" + f.name.removesuffix("s").replace("_", "-")
             parser.add_argument(
                 flag,
@@ -104,7 +136,13 @@ def config_from_args(cls, args: argparse.Namespace, **values):
     """An instance of `cls` from the options `add_config_options` added (and `values` for the rest)."""
     names = {f.name for f in dataclasses.fields(cls)}
     given = {name: getattr(args, name) for name in names if hasattr(args, name)}
+    defaults = {
+        f.name: f.default_factory() for f in dataclasses.fields(cls) if f.default_factory is not dataclasses.MISSING
+    }
     for name, hint in typing.get_type_hints(cls).items():
-        if name in given and _kind(hint)[1]:
+        kind, repeatable = _kind(hint)
+        if name in given and kind is dict:
+            given[name] = {**defaults[name], **dict(given[name])}
+        elif name in given and repeatable:
             given[name] = tuple(given[name])
     return cls(**{**given, **values})

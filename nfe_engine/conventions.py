@@ -16,7 +16,7 @@ FRONTAL_PIVOT = (0.0, 0.0, 0.2)
 # The engine's release; the extension of the same release carries its wheel and refuses an engine of another
 # (pyproject.toml reads it from here, `make addon` checks blender_manifest.toml's version against it)
 ENGINE_VERSION = "0.1.0"
-WORKER_PROTOCOL = 2  # `nfe worker`'s request/event format; the add-on's client speaks this one
+WORKER_PROTOCOL = 3  # `nfe worker`'s request/event format; the add-on's client speaks this one
 
 
 def tuning_file_name(face_file_name: str) -> str:

@@ -83,6 +83,7 @@ class Engine:
         NeRFFaceEditing network pickle (.pkl, imported without executing it). `precision`: see
         `resolve_precision`."""
         dev = resolve_device(device)
+        resolve_precision(precision, dev)  # a wrong name is refused before the model is read
         model = str(model)
         if model.startswith("init:"):
             cfg = preset(model[5:])
@@ -304,7 +305,9 @@ class Engine:
 
     def style(self, geometry: Face, appearance: Face, mix: float = 1.0) -> Face:
         """`geometry`'s face with `appearance`'s F_app (the CAM); `mix` in [0, 1] interpolates the statistics
-        from the face's own (0) to the donor's (1). The W+ latent, hence the geometry, is kept exactly."""
+        from the face's own (0) to the donor's (1). The W+ latent is kept exactly: on a NeRFFaceEditing model
+        the geometry with it; on a model without disentangled decoders (EG3D) F_app feeds the density too, so
+        the geometry changes (`style_changes_geometry`)."""
         if not 0.0 <= mix <= 1.0:  # (NaN fails too)
             raise NFEError(f"mix must be between 0 (the face's own look) and 1 (the donor's), got {mix}")
         stats = geometry.appearance.lerp(appearance.appearance, float(mix))
@@ -317,6 +320,18 @@ class Engine:
             geometry.truncation,
             [*geometry.history, op],
             geometry.tuning,
+        )
+
+    def style_changes_geometry(self) -> str | None:
+        """The warning for a style transfer on a model whose one decoder reads the de-normalised planes (EG3D
+        weights): the donor's F_app moves density, depth and silhouette too. None for NeRFFaceEditing models,
+        whose Psi_geo sees the normalised planes only."""
+        if self.generator.disentangled:
+            return None
+        return (
+            f"model {self.model_id} has no disentangled decoders (EG3D weights): its density reads the appearance "
+            "too, so the styled face's geometry (depth, silhouette) changes as well as its look; a NeRFFaceEditing "
+            "model keeps the geometry exactly"
         )
 
     def provenance(self, face: Face) -> dict:

@@ -143,7 +143,7 @@ def generate(
             )
             outputs["thumbnail"] = thumbnail
         face.save(out, claim)
-    return job.result(outputs, model_id=engine.model_id, seed=seed, truncation=truncation)
+    return job.result(outputs, model_id=engine.model_id, seed=seed, truncation=truncation, precision=engine.precision)
 
 
 def _check_writable(outputs) -> None:
@@ -192,7 +192,12 @@ def render(
     geometry = load_face(engine, face, job)
     donor = load_face(engine, appearance, job) if appearance else None
     out = engine.render(geometry, camera, size=size, outputs=list(paths), appearance=donor, jitter=jitter, seed=seed)
-    return job.result(write_render(out, paths), model_id=engine.model_id, size=size or engine.cfg.image_resolution)
+    return job.result(
+        write_render(out, paths),
+        model_id=engine.model_id,
+        size=size or engine.cfg.image_resolution,
+        precision=engine.precision,
+    )
 
 
 def edit(
@@ -226,16 +231,22 @@ def edit(
     edited.save(out)
     for note in edit_warnings(edited.history[-1]):
         job.warn(note)
-    return job.result({"face": out}, edit=edited.history[-1], mask_pixels=int(np.prod(target.shape)))
+    return job.result(
+        {"face": out}, edit=edited.history[-1], mask_pixels=int(np.prod(target.shape)), precision=engine.precision
+    )
 
 
 def style(engine, face: str, appearance: str, out: str, mix: float = 1.0, job: Job | None = None) -> Result:
-    """The face file `face` with the appearance of `appearance` (the CAM; `mix` 0..1 interpolates), to `out`."""
+    """The face file `face` with the appearance of `appearance` (the CAM; `mix` 0..1 interpolates), to `out`;
+    on a model without disentangled decoders it is done with a warning that the geometry changes too."""
     job = job or Job()
     check_face_output(out, "result")
     engine = _loaded(engine)
     styled = engine.style(load_face(engine, face, job), load_face(engine, appearance, job), mix)
     styled.save(out)
+    note = engine.style_changes_geometry()
+    if note:
+        job.warn(note)
     return job.result({"face": out}, mix=mix)
 
 
@@ -274,7 +285,12 @@ def invert(
     if face.tuning:
         outputs["tuning"] = str(Path(out).with_name(tuning_file_name(Path(out).name)))
     return job.result(
-        outputs, yaw=info["yaw"], pitch=info["pitch"], estimated_pose=info["estimated_pose"], losses=info["losses"]
+        outputs,
+        yaw=info["yaw"],
+        pitch=info["pitch"],
+        estimated_pose=info["estimated_pose"],
+        losses=info["losses"],
+        precision=engine.precision,
     )
 
 
@@ -285,7 +301,8 @@ def mesh(
     engine, face: str, out: str, resolution: int = 256, texture_size: int = 2048, job: Job | None = None, **options
 ) -> Result:
     """The face file's head as a mesh file `out` (.glb, .obj or .ply) with its companions; `options` as
-    `mesh.extract.MeshConfig` (level, max_faces, uv_faces, scale)."""
+    `mesh.extract.MeshConfig` (level, max_faces, uv_faces, scale). A model without a geometry decoder gives a
+    density-only mesh, with a warning that it has no labels."""
     from .mesh.export import check_mesh_output, export
 
     job = job or Job()
@@ -300,4 +317,10 @@ def mesh(
         progress=lambda stage: job.progress(MESH_STAGES.index(stage) / len(MESH_STAGES), f"mesh: {stage}"),
     )
     job.progress(0.95, "mesh: writing")
-    return job.result(export(built, out), mesh=built.stats)
+    written = export(built, out)
+    if built.vertex_labels is None:
+        job.warn(
+            f"model {engine.model_id} has no geometry decoder (EG3D weights): the mesh is its density only, with "
+            "colour but no part labels (no label texture, no vertex labels, no vertex groups in Blender)"
+        )
+    return job.result(written, mesh=built.stats, precision=engine.precision)

@@ -16,11 +16,13 @@ Requests run one at a time in order; cancel is handled as soon as it arrives, sh
 running job ends (the add-on's client waits 5 s for it, then ends the process). The model stays loaded between
 requests (`load` changes it; a model that fails to load leaves the one before in place).
 
-Ops: ping, load {model, device}, generate {seed, truncation, out, thumbnail?, thumbnail_size?},
+Ops: ping, load {model, device, precision?}, generate {seed, truncation, out, thumbnail?, thumbnail_size?},
 render {face, camera, size?, outputs?, appearance?, out_dir}, edit {face, mask, camera, steps?, roi?, out},
 style {face, appearance, mix?, out},
 invert {photo, out, yaw?, pitch?, w_steps?, wplus_steps?, tune_steps?, aligned?, framed?},
-mesh {face, out, resolution?, texture_size?}, shutdown.
+mesh {face, out, resolution?, texture_size?, level?}, shutdown.
+`precision` (fp32 | bf16 | auto, as `nfe --precision`) is the loaded model's: `nfe worker --precision`, or `load`
+(a load without it keeps the worker's).
 A camera is {"yaw", "pitch"} in degrees or {"cam2world": 16 floats (OpenCV, row-major), "intrinsics": 9}.
 """
 
@@ -45,8 +47,8 @@ MAX_MESSAGE = 1000  # characters of an error event's message
 
 
 class Worker:
-    def __init__(self, model: str = "default", device: str = "cpu", out=sys.stdout):
-        self.model, self.device = model, device
+    def __init__(self, model: str = "default", device: str = "cpu", out=sys.stdout, precision: str = "auto"):
+        self.model, self.device, self.precision = model, device, precision
         self.engine = None
         self.out = out
         self.lock = threading.Lock()
@@ -93,7 +95,7 @@ class Worker:
         if self.engine is None:
             from .engine import Engine
 
-            self.engine = Engine.load(self.model, self.device)
+            self.engine = Engine.load(self.model, self.device, precision=self.precision)
         return self.engine
 
     def _job(self, job: str):
@@ -124,15 +126,22 @@ class Worker:
             "version": ENGINE_VERSION,
             "model_id": e.model_id if e else None,
             "model": self.model,
+            "precision": e.precision if e else self.precision,
         }
 
     def op_load(self, job, p):
         from .engine import Engine
 
         model, device = p.get("model", self.model), p.get("device", self.device)
-        e = Engine.load(model, device)  # a model that fails to load leaves the one loaded before in place
-        self.model, self.device, self.engine = model, device, e
-        return {"model_id": e.model_id, "image_resolution": e.cfg.image_resolution, "labels": e.generator.disentangled}
+        precision = p.get("precision", self.precision)
+        e = Engine.load(model, device, precision=precision)  # a model that fails to load leaves the one before
+        self.model, self.device, self.precision, self.engine = model, device, precision, e
+        return {
+            "model_id": e.model_id,
+            "image_resolution": e.cfg.image_resolution,
+            "labels": e.generator.disentangled,
+            "precision": e.precision,
+        }
 
     def op_generate(self, job, p):
         from . import operations
@@ -220,6 +229,7 @@ class Worker:
             WHOLE.read(p, "resolution", 256),
             WHOLE.read(p, "texture_size", 2048),
             self._job(job),
+            level=FINITE.read(p, "level"),
         )
 
     # -- loop ---------------------------------------------------------------------------------------
@@ -282,8 +292,10 @@ def _cancel(worker: Worker, request: dict) -> None:
         worker.emit({"id": request.get("id"), "event": "result", "result": {"cancelling": str(target)}})
 
 
-def serve(model: str = "default", device: str = "cpu", stdin=sys.stdin, stdout=sys.stdout) -> int:
-    worker = Worker(model, device, stdout)
+def serve(
+    model: str = "default", device: str = "cpu", stdin=sys.stdin, stdout=sys.stdout, precision: str = "auto"
+) -> int:
+    worker = Worker(model, device, stdout, precision)
     requests: queue.Queue = queue.Queue()
 
     def read():

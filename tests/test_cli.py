@@ -1,10 +1,12 @@
 """The `nfe` command line: outputs, --json, and one-line errors with exit code 2."""
 
+import argparse
 import json
 import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from nfe_engine.cli import main
 from nfe_engine.formats.image_io import read_image
@@ -155,3 +157,102 @@ def test_bench_edit_times_a_real_edit(capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["steps"] == 2 and result["painted_pixels"] > 50 and result["seconds"] > 0
     assert result["model"].startswith("tiny_nfe:")
+
+
+def test_an_eg3d_model_meshes_density_only_and_styles_with_a_warning(tmp_path, capsys):
+    from .eg3d_tiny import SEED, eg3d_tiny_file
+
+    model = ["--model", eg3d_tiny_file(tmp_path / "eg3d.safetensors")]
+    a, b = tmp_path / "a.nfe", tmp_path / "b.nfe"
+    assert main(["generate", *model, "--seed", str(SEED), "--out", str(a)]) == 0
+    assert main(["generate", *model, "--seed", "2", "--out", str(b)]) == 0
+    capsys.readouterr()
+    head = tmp_path / "head.glb"
+    args = ["mesh", str(a), *model, "--resolution", "48", "--texture-size", "64", "--uv-faces", "1000"]
+    assert main([*args, "--out", str(head), "--json"]) == 0
+    captured = capsys.readouterr()
+    result = json.loads(captured.out)
+    assert result["outputs"] == {"mesh": str(head)} and head.is_file()  # no label texture, no vertex labels
+    assert result["mesh"]["labels"] is False and result["mesh"]["level"] == 10.0 and result["mesh"]["faces"] > 500
+    (note,) = result["warnings"]
+    assert "no geometry decoder" in note and "no part labels" in note and note in captured.err
+    assert main([*args, "--level", "1e6", "--out", str(tmp_path / "none.glb")]) == 2
+    err = capsys.readouterr().err
+    assert "never reaches the surface level 1e+06" in err and "--level" in err and "Auto Level" in err
+    assert main(["style", str(a), *model, "--appearance", str(b), "--out", str(tmp_path / "s.nfe"), "--json"]) == 0
+    (note,) = json.loads(capsys.readouterr().out)["warnings"]
+    assert "no disentangled decoders" in note and "geometry" in note and (tmp_path / "s.nfe").is_file()
+    from nfe_engine.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    helps = {c.dest: c.help for c in sub._choices_actions}
+    assert "EG3D weights" in helps["style"] and "the geometry changes too, with a warning" in helps["style"]
+    assert "density only, no labels" in helps["mesh"]
+    level = next(a for a in sub.choices["mesh"]._actions if a.dest == "level")
+    assert "10, as EG3D's shape extraction, for a model without a geometry decoder" in level.help
+
+
+def test_precision_is_a_choice_of_every_command_that_runs_the_model(tmp_path, capsys):
+    from nfe_engine.cli import build_parser
+
+    parser = build_parser()
+    for command in (
+        ["generate", "--out", "f.nfe"],
+        ["render", "f.nfe", "--out", "r.png"],
+        ["edit", "f.nfe", "--mask", "m.png", "--out", "e.nfe"],
+        ["invert", "p.png", "--out", "i.nfe"],
+        ["mesh", "f.nfe", "--out", "m.glb"],
+        ["worker"],
+        ["bench", "edit"],
+    ):
+        assert parser.parse_args([*command, "--precision", "bf16"]).precision == "bf16", command
+        assert parser.parse_args(command).precision == "auto", command
+    face = tmp_path / "f.nfe"
+    args = ["--model", "init:tiny", "--json"]
+    assert main(["generate", "--out", str(face), "--precision", "fp32", *args]) == 0
+    assert json.loads(capsys.readouterr().out)["precision"] == "fp32"
+    images = {}
+    for precision in ("fp32", "bf16"):
+        out = tmp_path / f"{precision}.png"
+        render = ["render", str(face), "--size", "64", "--no-jitter", "--out", str(out), *args]
+        assert main([*render, "--precision", precision]) == 0
+        assert json.loads(capsys.readouterr().out)["precision"] == precision
+        images[precision] = read_image(out).astype(np.float32)
+    difference = np.abs(images["fp32"] - images["bf16"])
+    assert 0 < difference.mean() < 2.0  # bf16 super-resolution: the same image, not the same bits (0..255)
+    assert main(["render", str(face), "--precision", "fp16", "--out", str(tmp_path / "x.png"), *args]) == 2
+    assert "invalid choice: 'fp16'" in capsys.readouterr().err
+
+
+def test_missing_weights_name_the_command_that_fetches_them(tmp_path, monkeypatch, capsys):
+    """The weights folder missing (a fresh machine): the message says what is missing and the command, plainly."""
+    from nfe_engine.errors import NFEError
+    from nfe_engine.losses.lpips import LPIPS
+
+    monkeypatch.setenv("NFE_DATA_DIR", str(tmp_path / "no_data"))
+    with pytest.raises(NFEError) as caught:
+        LPIPS.pretrained()
+    message = str(caught.value)
+    assert message.startswith("LPIPS weights are not installed: run `nfe weights fetch lpips_vgg16` once")
+    assert "VGG16 backbone" not in message and "mask edits, photo inversion and training need them" in message
+    assert main(["weights", "list", "--json"]) == 0  # the name in the message is one `nfe weights fetch` takes
+    assert json.loads(capsys.readouterr().out)["lpips_vgg16"]["present"] is False
+
+
+def test_loss_weights_are_options_over_their_defaults():
+    """`--weight NAME=VALUE` sets one loss weight of a stage (the others keep their defaults); a name the
+    stage has not, a non-number or a negative weight is refused by the parser."""
+    import argparse
+
+    from nfe_engine.cli_options import add_config_options, config_from_args
+    from nfe_engine.training.configs import WorldTrainConfig
+
+    parser = argparse.ArgumentParser(exit_on_error=False)
+    add_config_options(parser, WorldTrainConfig)
+    cfg = config_from_args(WorldTrainConfig, parser.parse_args(["--weight", "occupancy=1", "--weight", "lpips=0.5"]))
+    defaults = WorldTrainConfig().weights
+    assert cfg.weights == {**defaults, "occupancy": 1.0, "lpips": 0.5} and defaults["occupancy"] == 0.0
+    assert config_from_args(WorldTrainConfig, parser.parse_args([])).weights == defaults
+    for bad in ("fog=1", "occupancy", "occupancy=much", "occupancy=-1", "occupancy=inf"):
+        with pytest.raises(argparse.ArgumentError):
+            parser.parse_args(["--weight", bad])

@@ -46,6 +46,7 @@ def test_nerffaceediting_layout_loads_into_its_preset(tmp_path):
     write_network_pickle(path, g, neural_rendering_resolution=64)
     imported, _ = import_generator(path)
     assert imported.cfg.name == "nfe_ffhq64" and imported.disentangled
+    assert not imported.cfg.rendering.background_vote  # labelled as the authors' code does: the plain argmax
     assert imported.cfg.rendering.neural_rendering_resolution == 64
     assert "decoder.geo_net.2.weight" in imported.state_dict()
     assert torch.equal(imported.state_dict()["decoder.app_net.2.weight"], g.state_dict()["decoder.app_net.2.weight"])

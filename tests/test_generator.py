@@ -1,5 +1,6 @@
 """Shapes and dtypes of every stage and output, for both presets."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -84,3 +85,40 @@ def test_bf16_convolutions_stay_close_to_fp32(tiny_generator):
     assert low.dtype == torch.float32
     mse = torch.mean((low - ref) ** 2).item()
     assert 10 * torch.log10(torch.tensor(4.0 / mse)).item() > 40.0  # PSNR over the [-1, 1] range
+
+
+def test_the_background_vote_is_the_config_s_and_the_authors_models_take_the_plain_argmax():
+    """Models trained here add 10 x (1 - opacity) to the background logit (their label loss saw it); the authors'
+    NeRFFaceEditing preset renders the plain composited logits, as their code labels pixels."""
+    import dataclasses
+    import json
+
+    from nfe_engine.engine import EMBEDDED_MODEL, Engine
+    from nfe_engine.model.config import GeneratorConfig
+    from nfe_engine.model.generator import BACKGROUND_LOGIT
+
+    assert preset("tiny").rendering.background_vote and not preset("nfe_ffhq64").rendering.background_vote
+    tiny = preset("tiny")
+    plain_cfg = dataclasses.replace(tiny, rendering=dataclasses.replace(tiny.rendering, background_vote=False))
+    assert not GeneratorConfig.from_json(plain_cfg.to_json()).rendering.background_vote
+    older = json.loads(plain_cfg.to_json())
+    del older["rendering"]["background_vote"]  # a model file written before the field: trained here, with the vote
+    assert GeneratorConfig.from_json(json.dumps(older)).rendering.background_vote
+    torch.manual_seed(0)
+    voting = TriPlaneGenerator(tiny).eval()
+    plain = TriPlaneGenerator(plain_cfg).eval()
+    plain.load_state_dict(voting.state_dict())
+    cam = Camera.orbit(20, 5)
+    c = torch.from_numpy(cam.label())[None]
+    with torch.no_grad():
+        ws = voting.mapping(torch.randn(1, 128), c)
+        a, b = (g(ws, c, jitter=False) for g in (voting, plain))
+    torch.testing.assert_close(a["opacity"], b["opacity"])
+    assert torch.equal(a["logits"][:, 1:], b["logits"][:, 1:])
+    torch.testing.assert_close(a["logits"][:, :1] - b["logits"][:, :1], BACKGROUND_LOGIT * (1 - b["opacity"]))
+    engine = Engine(plain, "test:plain", torch.device("cpu"), precision="fp32")
+    face = engine.generate(seed=2)
+    out = engine.render(face, cam, 32, ("labels", "logits"), jitter=False)  # 32: the neural size, no resizing
+    np.testing.assert_array_equal(out["labels"], out["logits"].argmax(0))
+    if EMBEDDED_MODEL.is_file():  # the default model was trained with the vote and keeps it
+        assert Engine.load("default").cfg.rendering.background_vote

@@ -14,9 +14,9 @@ from nfe_engine.labels import label_index
 
 
 class Client:
-    def __init__(self):
+    def __init__(self, *flags: str):
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "nfe_engine", "worker", "--model", "init:tiny"],
+            [sys.executable, "-m", "nfe_engine", "worker", "--model", "init:tiny", *flags],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -261,3 +261,41 @@ def test_malformed_requests_are_answered_and_end_of_input_ends_the_worker(tmp_pa
     assert len(unnamed) == 2 and all("one JSON object per line" in e["message"] for e in unnamed)
     assert events[-1] == {"id": None, "event": "result", "result": {"shutdown": True}}  # end of input: a clean exit
     assert list(tmp_path.iterdir()) == []  # no face without its thumbnail
+
+
+def test_an_eg3d_model_s_mesh_takes_the_level_and_precision_is_the_loaded_model_s(tmp_path):
+    from .eg3d_tiny import SEED, eg3d_tiny_file
+
+    c = Client("--precision", "fp32")
+    try:
+        c.send("p", "ping")
+        assert c.until_done("p")[-1]["result"]["precision"] == "fp32"
+        model = eg3d_tiny_file(tmp_path / "eg3d.safetensors")
+        c.send("l0", "load", model=model, precision="fp16")  # refused before the model is read; the one before stays
+        assert "unknown precision 'fp16'" in c.until_done("l0")[-1]["message"]
+        c.send("l", "load", model=model, precision="bf16")
+        loaded = c.until_done("l")[-1]["result"]
+        assert loaded["labels"] is False and loaded["precision"] == "bf16"
+        c.send("l2", "load", model=model)  # a load without precision keeps the worker's last
+        assert c.until_done("l2")[-1]["result"]["precision"] == "bf16"
+        for name, seed in (("a", SEED), ("b", 2)):
+            c.send(name, "generate", seed=seed, out=str(tmp_path / f"{name}.nfe"))
+            assert c.until_done(name)[-1]["result"]["precision"] == "bf16"
+        mesh = {"face": str(tmp_path / "a.nfe"), "resolution": 48, "texture_size": 64}
+        c.send("m", "mesh", **mesh, out=str(tmp_path / "m.glb"), level=5.0)
+        result = c.until_done("m")[-1]["result"]
+        assert result["outputs"] == {"mesh": str(tmp_path / "m.glb")} and result["mesh"]["level"] == 5.0
+        assert result["mesh"]["labels"] is False and "no geometry decoder" in result["warnings"][0]
+        c.send("n", "mesh", **mesh, out=str(tmp_path / "n.glb"), level=1e6)
+        message = c.until_done("n")[-1]["message"]
+        assert "never reaches the surface level" in message and "Auto Level" in message
+        c.send("bad", "mesh", **mesh, out=str(tmp_path / "n.glb"), level="high")
+        assert "level must be a number" in c.until_done("bad")[-1]["message"]
+        c.send(
+            "s", "style", face=str(tmp_path / "a.nfe"), appearance=str(tmp_path / "b.nfe"), out=str(tmp_path / "s.nfe")
+        )
+        assert "geometry" in c.until_done("s")[-1]["result"]["warnings"][0]
+        assert not (tmp_path / "n.glb").exists()
+    finally:
+        c.send("bye", "shutdown")
+        assert c.proc.wait(timeout=60) == 0

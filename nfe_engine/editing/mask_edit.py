@@ -9,7 +9,7 @@ region of interest stays as it was.
 The paper's loss is the first and last lines. With a mask decoder that is unsure of its own labels
 everywhere, the whole-image mean is lowered fastest by sharpening the logits the edit does not touch,
 and a small painted change (a lock of hair, a nose) barely moves (measured in docs/editing.md); the
-ROI term gives the painted pixels the weight of the whole image.
+ROI term gives the painted pixels the weight of the whole image. LPIPS is taken at most at 256² (`lpips_size`).
 
 I0 is the face's render before the edit, r the region of interest: the pixels whose label changes,
 dilated by `dilate` pixels, unless given. The change is found at the target's own size (a mask painted
@@ -37,6 +37,7 @@ from ..errors import Cancelled, NFEError
 from ..face import Face
 from ..labels import LABEL_NAMES, NUM_LABELS
 from ..model.precision import training_autocast
+from ..rendering.renderer import coarse_gradients
 
 
 @dataclass
@@ -52,6 +53,13 @@ class EditConfig:
     dilate: int = 3  # pixels the label change is grown by to make the region of interest
     size: int | None = None  # image size the losses are taken at (default: the model's output)
     seed: int = 0  # draws the offset's start and the rays' jitter
+    # LPIPS on the images area-shrunk to at most this many pixels a side, as EG3D's and StyleGAN2's projectors
+    # take it at 256 (VGG's features are learnt near 224 px): at 512 px it is a quarter of a large model's step
+    # (docs/benchmarks.md). None: at the loss size (the reference path); no change where `size` <= lpips_size.
+    lpips_size: int | None = 256
+    # False: the coarse (stratified) samples enter the march as constants (training's `coarse_grad=False`): the
+    # loss's value is the reference's, its gradient leaves out the coarse pass's backward. True: the reference.
+    coarse_grad: bool = True
 
 
 def dilate_mask(mask: torch.Tensor, pixels: int) -> torch.Tensor:
@@ -147,8 +155,9 @@ def edit_face(
     cam2world = torch.from_numpy(camera.cam2world).to(dev)[None]
     intrinsics = torch.from_numpy(camera.intrinsics).to(dev)[None]
     lpips = engine.lpips()
+    lpips_input = _lpips_shrink(size, cfg.lpips_size)
     with torch.no_grad(), training_autocast(dev, engine.precision):  # in the precision of each step's features
-        reference = lpips.features(image0 * keep)  # the outside of the ROI as it was: fixed, so made once
+        reference = lpips.features(lpips_input(image0 * keep))  # the outside of the ROI as it was: fixed, made once
     gen = torch.Generator(device=dev).manual_seed(cfg.seed)
     for step in range(1, cfg.steps + 1):
         if cancel is not None and cancel():
@@ -156,7 +165,8 @@ def edit_face(
         ws = ws0 + delta
         with training_autocast(dev, engine.precision):  # the decoders and LPIPS-VGG in bf16 where native
             normalised, _ = g.normalised_planes(ws)
-            out = g.render_field(g.field(normalised, stats), cam2world, intrinsics, jitter=False, generator=gen)
+            with coarse_gradients(cfg.coarse_grad):
+                out = g.render_field(g.field(normalised, stats), cam2world, intrinsics, jitter=False, generator=gen)
             logits = F.interpolate(out["logits"], size=(size, size), mode="bilinear", align_corners=False)
             image = g.superresolve(out["feature_image"], ws)
             if image.shape[-1] != size:
@@ -166,7 +176,7 @@ def edit_face(
                 "ce": ce.mean(),
                 "ce_roi": ce[roi_d].mean(),
                 "mse": ((image - image0) * keep).square().mean(),
-                "lpips": lpips.distance(image * keep, reference).mean(),
+                "lpips": lpips.distance(lpips_input(image * keep), reference).mean(),
             }
         loss = cfg.ce * terms["ce"] + cfg.ce_roi * terms["ce_roi"] + cfg.mse * terms["mse"] + cfg.lpips * terms["lpips"]
         opt.zero_grad(set_to_none=True)
@@ -197,6 +207,14 @@ def edit_face(
     }
     edited.history.append(op)
     return edited
+
+
+def _lpips_shrink(size: int, lpips_size: int | None) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The map LPIPS's inputs (1, 3, size, size) go through: an area shrink to `lpips_size` (EG3D's projector's
+    `mode="area"`), or the identity where no shrink is asked for or needed (the reference path, bit for bit)."""
+    if lpips_size is None or size <= lpips_size:
+        return lambda x: x
+    return lambda x: F.interpolate(x, size=(lpips_size, lpips_size), mode="area")
 
 
 def painted_iou(target: np.ndarray, before: np.ndarray, after: np.ndarray, roi: np.ndarray) -> dict[str, float]:

@@ -129,7 +129,12 @@ def bench_synth(batch: int = 8, size: int = 128, repeats: int = 3) -> dict:
 
 
 def bench_mesh(
-    model: str = "default", resolution: int = 256, texture_size: int = 2048, grid_preset: str = "ffhq512", seed: int = 0
+    model: str = "default",
+    resolution: int = 256,
+    texture_size: int = 2048,
+    grid_preset: str = "ffhq512",
+    seed: int = 0,
+    precision: str = "auto",
 ) -> dict:
     """The whole mesh pipeline on `model` (grid + marching cubes + UVs + bake, seconds per stage), and the
     density grid of `grid_preset` (untrained weights drawn from `seed`) coarse-to-fine against dense
@@ -138,12 +143,13 @@ def bench_mesh(
 
     from ..mesh import grid, surface
 
-    engine = Engine.load(model)
+    engine = Engine.load(model, precision=precision)
     face = engine.generate(seed=seed, truncation=0.7)
     t0 = time.perf_counter()
     mesh = engine.mesh(face, resolution, texture_size)
     pipeline = {
         "model": engine.model_id,
+        "precision": engine.precision,
         "resolution": resolution,
         "texture_size": texture_size,
         "seconds": round(time.perf_counter() - t0, 2),
@@ -187,14 +193,25 @@ def bench_mesh(
     }
 
 
-def bench_edit(model: str = "default", steps: int = 100, seed: int = 900_003, size: int | None = None) -> dict:
+def bench_edit(
+    model: str = "default",
+    steps: int = 100,
+    seed: int = 900_003,
+    size: int | None = None,
+    precision: str = "auto",
+    **options,
+) -> dict:
     """One mask-guided edit of `steps` steps at the model's resolution: the hair of a held-out head
-    brought 12 rows lower over the forehead at the frontal camera (the edit docs/editing.md times)."""
+    brought 12 rows lower over the forehead at the frontal camera (the edit docs/editing.md times).
+    `options`: EditConfig fields (e.g. `lpips_size=None`, the reference path). Also gives the hair's IoU
+    and the PSNR outside the region of interest (issue 5's measures) to compare the paths."""
     import numpy as np
 
+    from ..editing.mask_edit import dilate_mask
     from ..labels import label_index
+    from .model_eval import image_psnr
 
-    engine = Engine.load(model)
+    engine = Engine.load(model, precision=precision)
     face = engine.generate(seed=seed, truncation=1.0)
     cam = Camera.orbit(0.0, 0.0)
     size = size or engine.cfg.image_resolution
@@ -214,17 +231,67 @@ def bench_edit(model: str = "default", steps: int = 100, seed: int = 900_003, si
     target[band] = hair
     engine.lpips()  # loaded once, as the worker keeps it
     t0 = time.perf_counter()
-    engine.edit(face, cam, target, steps=steps, size=size)
+    edited = engine.edit(face, cam, target, steps=steps, size=size, **options)
     seconds = time.perf_counter() - t0
+    roi = dilate_mask(torch.from_numpy(band), 3).numpy()  # the edit's own ROI: the painted pixels, grown by 3
+    before, after = (engine.render(f, cam, size, ("rgb",), jitter=False)["rgb"] for f in (face, edited))
     return {
         "model": engine.model_id,
+        "precision": engine.precision,
         "steps": steps,
         "size": size,
         "seconds": round(seconds, 2),
         "per_step_s": round(seconds / steps, 3),
         "painted_pixels": int(band.sum()),
+        "iou": edited.history[-1]["iou"],
+        "psnr_outside_roi": round(image_psnr(after[~roi], before[~roi]), 2),
         "peak_rss_mb": _peak_rss_mb(),
     }
+
+
+EDIT_PATHS = {  # the mask edit's paths `bench_edit_paths` times: EditConfig fields
+    "reference": {"lpips_size": None},
+    "default": {},
+    "lpips_size=256, coarse_grad=False": {"coarse_grad": False},
+}
+
+
+def bench_edit_paths(model: str = "init:nfe_ffhq64", steps: int = 4, precision: str = "auto") -> dict:
+    """Seconds per step of a mask edit along each of `EDIT_PATHS`, in one process: a 64-row band painted hair
+    (or skin where it is hair) at the frontal camera, any weights (random ones render no face, so no skin is
+    needed). The mean of the steps after the first (whose time holds the setup renders)."""
+    import numpy as np
+
+    if steps < 2:
+        raise NFEError(f"the edit's paths are timed over the steps after the first: steps must be >= 2, got {steps}")
+
+    from ..labels import label_index
+
+    engine = Engine.load(model, precision=precision)
+    engine.lpips()
+    face = engine.generate(seed=3, truncation=1.0)
+    cam = Camera.orbit(0.0, 0.0)
+    size = engine.cfg.image_resolution
+    own = engine.render(face, cam, size, ("labels",), jitter=False)["labels"]
+    rows, cols = slice(3 * size // 16, 5 * size // 16), slice(size // 4, 3 * size // 4)
+    hair = label_index("hair")
+    target = own.copy()
+    target[rows, cols] = hair if (own[rows, cols] != hair).any() else label_index("skin")
+    out = {"model": engine.model_id, "precision": engine.precision, "size": size, "steps": steps, "paths": {}}
+    for name, options in EDIT_PATHS.items():
+        stamps = [time.perf_counter()]
+        engine.edit(
+            face,
+            cam,
+            target,
+            steps=steps,
+            size=size,
+            progress=lambda *_, t=stamps: t.append(time.perf_counter()),
+            **options,
+        )
+        per_step = float(np.mean(np.diff(stamps[1:])))
+        out["paths"][name] = {"per_step_s": round(per_step, 2), "100_steps_min": round(100 * per_step / 60, 1)}
+    return out
 
 
 def _training_steps(batch: int = 4):
@@ -389,11 +456,11 @@ def sample_photo(name: str):
     return read_image(name)
 
 
-def bench_invert(model: str = "default", photo: str = "astronaut") -> dict:
+def bench_invert(model: str = "default", photo: str = "astronaut", precision: str = "auto") -> dict:
     """Inversion of a photo (`sample_photo`) with the default steps (W 200, W+ 100, pivotal tuning 200):
     landmarks, alignment and pose included (in the total, and in the first stage's time)."""
     image = sample_photo(photo)
-    engine = Engine.load(model)
+    engine = Engine.load(model, precision=precision)
     engine.lpips()
     stages: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -408,6 +475,7 @@ def bench_invert(model: str = "default", photo: str = "astronaut") -> dict:
     seconds = time.perf_counter() - t0
     return {
         "model": engine.model_id,
+        "precision": engine.precision,
         "photo": photo,
         "seconds": round(seconds, 1),
         "stages_s": stages,
@@ -426,3 +494,110 @@ def _chamfer(a, b, sample: int = 20000) -> float:
     a = a[rng.choice(len(a), min(sample, len(a)), replace=False)]
     b = b[rng.choice(len(b), min(sample, len(b)), replace=False)]
     return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2)
+
+
+def mesh_run(
+    model: str = "default",
+    reference: bool = False,
+    level_percentile: float = 90.0,
+    seed: int = 0,
+    resolution: int = 256,
+    texture_size: int = 2048,
+    out: str | None = None,
+) -> dict:
+    """One `Engine.mesh` at the given sizes in this process: seconds, stages and peak resident memory (run it in
+    a fresh process, as `bench_mesh_large` does, so the peak is the mesh's own). `reference`: the bake of
+    `mesh.bake.project_views_reference` (all points at once, renders at the model's output, raster 4x that).
+    Untrained weights (`init:...`) render a half-transparent fog: their surface is the level at
+    `level_percentile` of their density on a trimmed 64^3 grid (90: a surface spanning the box, more than a
+    head's). `out`: the mesh's arrays saved there (npz) for comparison."""
+    import numpy as np
+
+    from ..mesh import bake, grid
+
+    engine = Engine.load(model)
+    face = engine.generate(seed=seed, truncation=0.7)
+    options = {}
+    if model.startswith("init:"):
+        normalised, _ = engine._synthesise(face.ws)
+        field = engine.generator.field(normalised, face.appearance)
+        with torch.no_grad():
+            values = grid.trim_box(grid.dense_grid(lambda p: field.density(p[None])[0, :, 0].float(), 64))
+        options["level"] = float(np.percentile(values, level_percentile))
+    if reference:  # this process only: the bake as first written
+        size = engine.cfg.image_resolution
+        bake.project_views = lambda *a, **k: bake.project_views_reference(*a[:4], size, *a[5:], **k)
+    before = _peak_rss_mb()
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    t0 = time.perf_counter()
+    mesh = engine.mesh(face, resolution, texture_size, **options)
+    seconds = time.perf_counter() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    if out:
+        np.savez(out, vertices=mesh.vertices, faces=mesh.faces, texture=mesh.texture, label_texture=mesh.label_texture)
+    return {
+        "model": engine.model_id,
+        "path": "reference" if reference else "chunked",
+        "seconds": round(seconds, 2),
+        # CPU time of this process (the unwrapper's not counted): on a shared machine steadier than the wall clock
+        "cpu_seconds": round(cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime, 2),
+        "stages": mesh.stats["seconds"],
+        "level": mesh.stats["level"],
+        "faces": mesh.stats["faces"],
+        "uv_coverage": round(mesh.stats["uv_coverage"], 4),
+        "peak_rss_mb": round(_peak_rss_mb()),
+        "rss_before_mesh_mb": round(before),
+        "unwrapper_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0),
+    }
+
+
+def bench_mesh_large(
+    models: tuple[str, ...] = ("default", "init:nfe_ffhq64"), resolution: int = 256, texture_size: int = 2048
+) -> dict:
+    """`mesh_run` for each model, the reference bake and the chunked one each in its own process (so each
+    peak is its own), with the chunked mesh against the reference's: vertices and faces equal, texture PSNR
+    (over [0, 1]) and maximum difference, label texels equal."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    import numpy as np
+
+    code = (
+        "import json, sys; from nfe_engine.evaluation.bench import mesh_run; "
+        "print(json.dumps(mesh_run(**json.loads(sys.argv[1]))))"
+    )
+    report = {}
+    with tempfile.TemporaryDirectory() as folder:
+        for model in models:
+            runs, meshes = {}, {}
+            for reference in (True, False):
+                path = f"{folder}/{len(report)}_{int(reference)}.npz"
+                kwargs = dict(
+                    model=model, reference=reference, resolution=resolution, texture_size=texture_size, out=path
+                )
+                proc = subprocess.run(
+                    [sys.executable, "-c", code, json.dumps(kwargs)], capture_output=True, text=True, check=False
+                )
+                if proc.returncode:
+                    raise NFEError(f"mesh benchmark of {model} failed: {proc.stderr.strip()[-400:]}")
+                run = json.loads(proc.stdout.strip().splitlines()[-1])
+                runs[run["path"]] = run
+                meshes[run["path"]] = np.load(path)
+            a, b = meshes["chunked"], meshes["reference"]
+            same = a["vertices"].shape == b["vertices"].shape and bool(
+                (a["vertices"] == b["vertices"]).all() and (a["faces"] == b["faces"]).all()
+            )
+            diff = np.abs(a["texture"] - b["texture"]) if same else None
+            report[model] = {
+                **runs,
+                "same_vertices_and_faces": same,
+                "texture_psnr_db": psnr(torch.from_numpy(a["texture"]), torch.from_numpy(b["texture"]), 1.0)
+                if same
+                else None,
+                "texture_max_difference": float(diff.max()) if same else None,
+                "label_texels_equal": float((a["label_texture"] == b["label_texture"]).mean()) if same else None,
+                "speedup": round(runs["reference"]["seconds"] / runs["chunked"]["seconds"], 2),
+            }
+    return report

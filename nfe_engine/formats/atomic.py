@@ -13,7 +13,8 @@ command that cannot write its output must say so before minutes of work, not aft
   full disk).
 - Temporary files are named `.<output name>.nfe-part-<pid>-<random><suffix>` (a digest of the name where
   the name leaves no room): checking or writing an output removes those of its name whose process has
-  ended, so a killed command leaves nothing behind for good.
+  ended, so a killed command leaves nothing behind for good. `temporary_folder(path)`, for work that
+  makes an output (a download), is named so too, ending in `.work`.
 - An OSError is an `OutputError` naming the output and saying why (the disk is full, the filesystem is
   read-only, permission denied) and what to do.
 """
@@ -25,6 +26,7 @@ import errno
 import hashlib
 import os
 import re
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -139,21 +141,54 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def _temporary(path: Path) -> Path:
-    """A new empty temporary file beside `path`, once the ones a killed process left for it are removed."""
+def _prefix(path: Path, suffix: str) -> str:
+    """The start of the names of `path`'s temporaries that end in `suffix` (then pid, '-', random characters,
+    `suffix`): `path`'s name, or a digest of it where the name leaves no room."""
     prefix = f".{path.name}{PART}"
-    if len(os.fsencode(prefix + path.suffix)) + 20 > _limits(path.parent)[0]:  # pid, '-', 8 random characters
+    if len(os.fsencode(prefix + suffix)) + 20 > _limits(path.parent)[0]:  # pid, '-', 8 random characters
         prefix = f".{hashlib.sha1(os.fsencode(path.name)).hexdigest()[:16]}{PART}"
-    leftover = re.compile(re.escape(prefix) + r"(\d+)-[^/]*" + re.escape(path.suffix) + "$")
+    return prefix
+
+
+def _remove_leftovers(path: Path, prefix: str, suffix: str, remove) -> None:
+    """`remove` each of `path`'s temporaries whose process has ended (a killed one's)."""
+    leftover = re.compile(re.escape(prefix) + r"(\d+)-[^/]*" + re.escape(suffix) + "$")
     with contextlib.suppress(OSError):
         for name in os.listdir(path.parent):
             found = name.startswith(prefix) and leftover.match(name)
             if found and not _alive(int(found.group(1))):
                 with contextlib.suppress(OSError):
-                    os.unlink(path.parent / name)
+                    remove(path.parent / name)
+
+
+def _temporary(path: Path) -> Path:
+    """A new empty temporary file beside `path`, once the ones a killed process left for it are removed."""
+    prefix = _prefix(path, path.suffix)
+    _remove_leftovers(path, prefix, path.suffix, os.unlink)
     fd, tmp = tempfile.mkstemp(prefix=f"{prefix}{os.getpid()}-", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     return Path(tmp)
+
+
+WORK_SUFFIX = ".work"  # a temporary folder's, so that a file's temporaries (the output's suffix) are never taken for it
+
+
+@contextlib.contextmanager
+def temporary_folder(path: str | os.PathLike) -> Iterator[Path]:
+    """A new folder beside `path` for the work that makes it (a download, an unpacked archive), removed when
+    the block ends. Named as the temporary files are, with `WORK_SUFFIX`: the next one made for `path`
+    removes those that killed processes left. `path`'s folder must exist."""
+    path = Path(path)
+    prefix = _prefix(path, WORK_SUFFIX)
+    try:
+        _remove_leftovers(path, prefix, WORK_SUFFIX, shutil.rmtree)
+        folder = Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-", suffix=WORK_SUFFIX, dir=path.parent))
+    except OSError as exc:
+        raise output_error(path, exc) from exc
+    try:
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _write_all(path: Path, data: bytes) -> None:

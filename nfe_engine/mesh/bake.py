@@ -4,9 +4,13 @@ from the geometry decoder); empty texels near charts are filled by dilation so s
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
+import trimesh
 
 
 def rasterize_uv(
@@ -93,7 +97,124 @@ BAKE_VIEWS = (
 )
 
 
+VISIBILITY_RASTER = 512  # the visibility test's raster is at most this size (1.2e-3 world units a pixel at the head)
+POINT_CHUNK = 1 << 22  # points projected at a time: ~160 B each of working tensors, at most ~0.65 GB
+
+
+@dataclass
+class BakeView:
+    """One bake view, rendered once: camera (4, 4) and intrinsics (3, 3), the image (3, S, S) projected onto
+    the points, and the mesh's own nearest depth (R, R) that decides what the view sees."""
+
+    cam2world: torch.Tensor
+    intrinsics: torch.Tensor
+    image: torch.Tensor
+    zbuf: torch.Tensor
+
+
+def render_size(engine, area: float, points: int) -> int:
+    """The size of the bake's renders: that at which a pixel at the camera's distance is as wide as the
+    spacing of the points to colour (texels and vertices spread over a surface of `area`), capped at the
+    model's output (the super-resolved image, resized with antialiasing where less is needed). The neural
+    image alone is not enough at any size: baked from it, the default model's texture is 31 dB from the one
+    baked from the super-resolved image (docs/benchmarks.md)."""
+    r = engine.cfg.rendering
+    spacing = math.sqrt(max(area, 1e-12) / max(points, 1))
+    needed = r.camera_radius / (r.focal * spacing)  # pixel side at distance d and size S: d / (focal * S)
+    return int(min(engine.cfg.image_resolution, max(16, math.ceil(needed))))
+
+
+def render_views(
+    engine,
+    face,
+    size: int,
+    superresolved: bool,
+    mesh_vertices: np.ndarray,
+    mesh_faces: np.ndarray,
+    views=BAKE_VIEWS,
+    raster_size: int | None = None,
+) -> list[BakeView]:
+    """Every bake view rendered once at `size` (the super-resolved output resized to it, or the neural image,
+    which is at the neural rendering size) and the mesh rasterised at `raster_size` (default: 4x the render
+    size, at most VISIBILITY_RASTER), its depth min-pooled over 3x3 pixels: the nearest surface around each."""
+    from ..camera import Camera
+    from ..rendering.raster import rasterize
+
+    raster_size = raster_size or min(4 * size, VISIBILITY_RASTER)
+    verts = torch.from_numpy(np.ascontiguousarray(mesh_vertices, np.float32))
+    faces = torch.from_numpy(np.ascontiguousarray(mesh_faces, np.int64))
+    out = []
+    for yaw, pitch in views:
+        cam = Camera.orbit(yaw, pitch)
+        name = "rgb" if superresolved else "rgb_raw"
+        image = engine.render(face, cam, size if superresolved else None, (name,), jitter=False)[name]
+        c2w, K = torch.from_numpy(cam.cam2world).float(), torch.from_numpy(cam.intrinsics).float()
+        frag = rasterize(verts, faces, c2w, K, raster_size)
+        zbuf = torch.where(frag.triangle >= 0, frag.depth, torch.full_like(frag.depth, 1e9))
+        del frag
+        zbuf = -F.max_pool2d(-zbuf[None, None], 3, stride=1, padding=1)[0, 0]
+        out.append(BakeView(c2w, K, torch.from_numpy(image).permute(2, 0, 1).float().contiguous(), zbuf))
+    return out
+
+
 def project_views(
+    engine,
+    face,
+    points: np.ndarray,
+    normals: np.ndarray,
+    size: int | None,
+    mesh_vertices: np.ndarray,
+    mesh_faces: np.ndarray,
+    views=BAKE_VIEWS,
+    tolerance: float = 0.01,
+    sharpness: float = 4.0,
+    superresolved: bool = True,
+    raster_size: int | None = None,
+    chunk: int = POINT_CHUNK,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Colour of surface points (K, 3) with normals (K, 3) from the renders of `views`: each view's pixel
+    where the point projects, if the point is visible there (its distance to the camera within `tolerance`
+    of the mesh's own depth in that view), weighted by cos(angle between normal and view ray)^sharpness.
+    -> colours (K, 3), weight sums (K,).
+
+    The views are rendered once (`render_views`; `size` None: `render_size`; `superresolved=False`: the
+    neural image, at its own size) and the points
+    projected `chunk` at a time, each view's lookups only for the points facing it inside its frame, so
+    memory stays bounded whatever the texture size. Equal to `project_views_reference` at the same render
+    and raster sizes (tests/mesh)."""
+    from ..rendering.raster import project
+
+    if size is None:
+        size = render_size(engine, float(trimesh.Trimesh(mesh_vertices, mesh_faces, process=False).area), len(points))
+    rendered = render_views(engine, face, size, superresolved, mesh_vertices, mesh_faces, views, raster_size)
+    colours = np.empty((len(points), 3), np.float32)
+    weights = np.empty(len(points), np.float32)
+    for start in range(0, len(points), chunk):
+        p = torch.from_numpy(np.ascontiguousarray(points[start : start + chunk], np.float32))
+        n = torch.from_numpy(np.ascontiguousarray(normals[start : start + chunk], np.float32))
+        acc = torch.zeros(len(p), 3)
+        wsum = torch.zeros(len(p))
+        for view in rendered:
+            s = view.image.shape[-1]
+            xy, z = project(p, view.cam2world, view.intrinsics, s)
+            to_cam = view.cam2world[:3, 3] - p
+            dist = to_cam.norm(dim=-1)
+            cos = (n * to_cam).sum(-1) / dist.clamp(min=1e-9)
+            facing = torch.nonzero((cos > 0) & (xy >= 0).all(-1) & (xy < s).all(-1) & (z > 0)).squeeze(1)
+            grid = (xy[facing] / s * 2 - 1)[None, None]  # pixel centres at +0.5: align_corners=False
+            depth = F.grid_sample(view.zbuf[None, None], grid, mode="nearest", align_corners=False)[0, 0, 0]
+            seen = (dist[facing] - depth).abs() < tolerance
+            idx, grid = facing[seen], grid[:, :, seen]
+            rgb = F.grid_sample(view.image[None], grid, align_corners=False)[0, :, 0].T
+            w = cos[idx] ** sharpness
+            acc[idx] += w[:, None] * rgb
+            wsum[idx] += w
+        colours[start : start + len(p)] = (acc / wsum.clamp(min=1e-9)[:, None]).numpy()
+        weights[start : start + len(p)] = wsum.numpy()
+    return colours, weights
+
+
+def project_views_reference(
     engine,
     face,
     points: np.ndarray,
@@ -104,11 +225,11 @@ def project_views(
     views=BAKE_VIEWS,
     tolerance: float = 0.01,
     sharpness: float = 4.0,
+    raster_size: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Colour of surface points from super-resolved renders: each view's pixel where the point projects,
-    if the point is visible there (its distance to the camera within `tolerance` of the mesh's own depth
-    in that view, rasterised at 4x the render size), weighted by cos(angle between normal and view
-    ray)^sharpness. -> colours (K, 3), weight sums (K,)."""
+    """The reference of `project_views`, as it was first written: all points at once, every view's
+    super-resolved render at `size` and the mesh rasterised at `raster_size` (default 4x the render size).
+    -> colours (K, 3), weight sums (K,)."""
     from ..camera import Camera
     from ..rendering.raster import project, rasterize
 
@@ -130,7 +251,7 @@ def project_views(
             torch.from_numpy(mesh_faces).long(),
             c2w,
             torch.from_numpy(cam.intrinsics).float(),
-            4 * size,
+            raster_size or 4 * size,
         )
         zbuf = torch.where(frag.triangle >= 0, frag.depth, torch.full_like(frag.depth, 1e9))
         zbuf = -F.max_pool2d(-zbuf[None, None], 3, stride=1, padding=1)[0, 0]  # nearest surface around the pixel

@@ -4,7 +4,8 @@ Every file is written atomically, and a mesh's files together: all or none (`for
 is checked before the work (`check_mesh_output`). Texture files are PNGs written by OpenImageIO
 (`image_io`); the GLB embeds the same pixels as a PNG. Per-vertex labels travel as a custom vertex
 attribute `_LABEL` (GLB), a `label` property (PLY), a `<name>_labels.png` label texture and `<name>_vertex_labels.npz`
-(vertex positions and labels, for importers that reorder vertices) beside OBJ/GLB files.
+(vertex positions and labels, for importers that reorder vertices) beside OBJ/GLB files. A density-only
+mesh (`vertex_labels` None: a model without a geometry decoder) is written without any of these.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def _companion_stem(stem: str) -> str:
 
 def companions(path: Path) -> dict[str, Path]:
     """The files written beside mesh file `path` where its format and the mesh have them: {"vertex_labels"
-    (positions + labels, .npz), "label_texture", "material" (.mtl), "texture"}."""
+    (positions + labels, .npz), "label_texture" (both for a labelled mesh only), "material" (.mtl), "texture"}."""
     if path.suffix.lower() == ".ply":
         return {}
     files = {
@@ -96,21 +97,24 @@ def _export(mesh: HeadMesh, path: Path, suffix: str, claim) -> dict[str, str]:
         tm.visual.vertex_colors = np.concatenate(
             [np.round(mesh.vertex_colours * 255), np.full((len(mesh.vertices), 1), 255)], 1
         ).astype(np.uint8)
-        tm.vertex_attributes["label"] = mesh.vertex_labels.astype(np.uint8)
+        if mesh.vertex_labels is not None:
+            tm.vertex_attributes["label"] = mesh.vertex_labels.astype(np.uint8)
         write_file(claim(path), tm.export(file_type="ply", include_attributes=True))
         return {"mesh": str(path)}
     written = {"mesh": path}
     files = companions(path)
-    table = io.BytesIO()  # made in memory, then written with its counts checked
-    np.savez(table, vertices=mesh.vertices.astype(np.float32), labels=mesh.vertex_labels.astype(np.uint8))
-    write_file(claim(files["vertex_labels"]), table.getvalue())
-    written["vertex_labels"] = files["vertex_labels"]
+    if mesh.vertex_labels is not None:
+        table = io.BytesIO()  # made in memory, then written with its counts checked
+        np.savez(table, vertices=mesh.vertices.astype(np.float32), labels=mesh.vertex_labels.astype(np.uint8))
+        write_file(claim(files["vertex_labels"]), table.getvalue())
+        written["vertex_labels"] = files["vertex_labels"]
     if mesh.label_texture is not None:
         write_png(claim(files["label_texture"]), colourise_labels(mesh.label_texture))
         written["label_texture"] = files["label_texture"]
     tm = _textured(mesh, _companion_stem(path.stem))
     if suffix == ".glb":
-        tm.vertex_attributes["_LABEL"] = mesh.vertex_labels.astype(np.float32)
+        if mesh.vertex_labels is not None:
+            tm.vertex_attributes["_LABEL"] = mesh.vertex_labels.astype(np.float32)
         write_file(claim(path), tm.export(file_type="glb", include_normals=True))
         return {k: str(v) for k, v in written.items()}
     # OBJ + MTL + PNG: trimesh names the companions as `companions` does

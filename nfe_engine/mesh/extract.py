@@ -6,6 +6,10 @@ decimated to `uv_faces` for xatlas (in a child process, `uv.py`), the texture ba
 points the texels map to (colour from the appearance decoder with the face's F_app, seams dilated,
 `bake.py`), per-vertex colours and labels from the same decoders. Vertices are in world units (y up,
 the face toward +z, as glTF), `scale` multiplies them.
+
+A model without a geometry decoder (EG3D weights) has no labels: its mesh is density only, as EG3D's
+own shape extraction (its one decoder's density, marching cubes at level 10 unless `level` is given),
+with colour but no label texture or vertex labels.
 """
 
 from __future__ import annotations
@@ -29,7 +33,9 @@ SCALE_RANGE = (1e-6, 1e6)  # vertices in engine units (about 1) times this stay 
 @dataclass
 class MeshConfig:
     resolution: int = 256
-    level: float | None = None  # raw density of the surface; None: calibrated per face (see `calibrate_level`)
+    # raw density of the surface; None: calibrated per face (`calibrate_level`), or EG3D's 10 for a model without
+    # a geometry decoder
+    level: float | None = None
     coarse: int = 64
     trim: float = grid.EG3D_TRIM
     keep_fraction: float = 0.01  # components smaller than this fraction of the largest (by area) are dropped
@@ -40,7 +46,7 @@ class MeshConfig:
     bake: str = (
         "views"  # "views": project super-resolved renders (see bake.project_views); "decoder": the field's colour
     )
-    bake_render_size: int | None = None  # size of the renders projected (default: the model's output)
+    bake_render_size: int | None = None  # size of the renders projected (default: bake.render_size)
     scale: float = 1.0
     chunk: int = 1 << 18
 
@@ -52,22 +58,38 @@ class HeadMesh:
     normals: np.ndarray  # (V, 3) smooth vertex normals
     uvs: np.ndarray | None  # (V, 2) in [0, 1], v up
     texture: np.ndarray | None  # (T, T, 3) float in [0, 1], sRGB, row 0 = v 1
-    label_texture: np.ndarray | None  # (T, T) uint8
+    label_texture: np.ndarray | None  # (T, T) uint8; None without labels (density only)
     vertex_colours: np.ndarray  # (V, 3) float in [0, 1]
-    vertex_labels: np.ndarray  # (V,) uint8
+    vertex_labels: np.ndarray | None  # (V,) uint8; None without labels (density only)
     stats: dict = field(default_factory=dict)
 
 
-def _query(field_, points: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarray]:
-    """Colour (M, 3) in [0, 1] and label (M,) of the field at world points (M, 3)."""
+def _query(field_, points: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Colour (M, 3) in [0, 1] and label (M,) of the field at world points (M, 3); labels None for a field
+    without a geometry decoder."""
     colours, labels = [], []
     with torch.no_grad():
         for i in range(0, len(points), chunk):
             p = torch.from_numpy(np.ascontiguousarray(points[i : i + chunk], np.float32))[None]
             _, feats = field_(p)
             colours.append(feats[0, :, :3].clamp(0, 1).numpy())
-            labels.append(feats[0, :, 32:].argmax(-1).to(torch.uint8).numpy())
-    return np.concatenate(colours), np.concatenate(labels)
+            if field_.disentangled:
+                labels.append(feats[0, :, 32:].argmax(-1).to(torch.uint8).numpy())
+    return np.concatenate(colours), np.concatenate(labels) if labels else None
+
+
+LEVEL_HINT = "set the surface level yourself: `nfe mesh --level L`, or in Blender untick Auto Level under Mesh"
+
+
+def density_range(field_, box: float, device, resolution: int = 32) -> tuple[float, float]:
+    """The lowest and highest raw density on a `resolution`^3 lattice inside EG3D's trimmed box: any level
+    between gives a surface (for the messages that ask the user for one)."""
+    inner = box / 2 * (1 - 2 * grid.EG3D_TRIM)
+    axis = torch.linspace(-inner, inner, resolution)
+    pts = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(1, -1, 3)
+    with torch.no_grad():
+        sigma = field_.density(pts.to(device))[0, :, 0].float()
+    return float(sigma.min()), float(sigma.max())
 
 
 SURFACE_OPACITY = 0.3  # the accumulated opacity along a ray at which the mesh's surface sits
@@ -110,7 +132,12 @@ def calibrate_level(engine, face, field_, resolution: int = 32, samples: int = 1
         levels.append(sigma[torch.arange(len(first)), first][reached.any(1)].numpy())
     levels = np.concatenate(levels) if levels else np.zeros(0)
     if not levels.size:
-        raise NFEError("the face renders no opaque pixel from the front or the sides: there is no surface to mesh")
+        low, high = density_range(field_, rcfg.box_warp, engine.device)
+        raise NFEError(
+            "the face renders no opaque pixel from the front or the sides, so no surface level can be read off "
+            f"its renders; {LEVEL_HINT} (this face's raw density runs from {low:.3g} to {high:.3g} inside the "
+            "box: a level between gives a surface)"
+        )
     return float(np.median(levels))
 
 
@@ -126,7 +153,7 @@ def _colours(
             face,
             points,
             normals,
-            cfg.bake_render_size or engine.cfg.image_resolution,
+            cfg.bake_render_size,
             np.asarray(mesh.vertices, np.float32),
             np.asarray(mesh.faces, np.int64),
         )
@@ -138,8 +165,6 @@ def _colours(
 def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> HeadMesh:
     cfg = cfg or MeshConfig()
     g = engine.generator_for(face)
-    if not g.disentangled:
-        raise NFEError(f"model {engine.model_id} has no geometry decoder; meshes need one (for labels)")
     if cfg.bake not in ("views", "decoder"):
         raise NFEError(
             f"bake must be 'views' (project the renders) or 'decoder' (the field's colour), got {cfg.bake!r}"
@@ -166,10 +191,19 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         with torch.no_grad():
             return field_.density(points[None].to(engine.device))[0, :, 0].float().cpu()
 
-    level = calibrate_level(engine, face, field_) if cfg.level is None else float(cfg.level)
+    if cfg.level is not None:
+        level = float(cfg.level)
+    else:  # EG3D's weights mesh at its shape extraction's level; NeRFFaceEditing's get theirs read off the renders
+        level = calibrate_level(engine, face, field_) if g.disentangled else grid.EG3D_LEVEL
     report("density grid")
     values, counts = grid.coarse_to_fine_grid(density, cfg.resolution, box, level, cfg.coarse, chunk=cfg.chunk)
     grid.trim_box(values, cfg.trim)
+    if not values.max() > level:
+        low, high = density_range(field_, box, engine.device)
+        raise NFEError(
+            f"the face's raw density never reaches the surface level {level:g} inside the box, so there is no "
+            f"surface to mesh; {LEVEL_HINT} (here it runs from {low:.3g} to {high:.3g}: a level between gives one)"
+        )
     t_grid = time.perf_counter()
     report("surface")
     verts, faces = surface.marching_cubes(values, level, box)
@@ -204,16 +238,20 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
             cfg,
             mesh,
         )
-        vertex_colours, vertex_labels = colours[len(points) :], labels[len(points) :]
-        colours, labels = colours[: len(points)], labels[: len(points)]
+        vertex_colours, colours = colours[len(points) :], colours[: len(points)]
         size = cfg.texture_size
         texture = np.zeros((size, size, 3), np.float32)
-        label_texture = np.zeros((size, size), np.uint8)
         covered = np.zeros((size, size), bool)
         texture[rows, cols] = colours
-        label_texture[rows, cols] = labels
         covered[rows, cols] = True
-        texture, label_texture = bake.dilate(covered, max(4, size // 128), texture, label_texture)
+        if labels is None:  # density only
+            vertex_labels = None
+            (texture,) = bake.dilate(covered, max(4, size // 128), texture)
+        else:
+            vertex_labels, labels = labels[len(points) :], labels[: len(points)]
+            label_texture = np.zeros((size, size), np.uint8)
+            label_texture[rows, cols] = labels
+            texture, label_texture = bake.dilate(covered, max(4, size // 128), texture, label_texture)
         coverage = float(covered.mean())
     else:
         t_uv = t_surface
@@ -223,6 +261,7 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
     stats = {
         **counts,
         "level": level,
+        "labels": vertex_labels is not None,  # False: density only (a model without a geometry decoder)
         "faces": int(len(mesh.faces)),
         "vertices": int(len(mesh.vertices)),
         "watertight": watertight,

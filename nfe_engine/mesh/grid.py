@@ -7,7 +7,9 @@ running marching cubes at level 10. Here the same grid is filled in two passes: 
 the level), grown by one cell so that features thinner than a coarse cell near a crossing are not
 missed, and only the fine nodes of those cells are evaluated, each once. Cells wholly outside keep the
 coarse values' interpolation (all below the level), cells wholly inside likewise (all above). Points
-are evaluated in chunks, so memory stays bounded at 512^3 (the grid itself is float32: 512 MB there).
+are evaluated `chunk` at a time, so memory stays bounded at 512^3 (the grid itself is float32: 512 MB
+there); the default 2^18 points take about 0.26 GB of working memory through the NeRFFaceEditing-ffhq-64
+field (the grid stage's peak above the loaded model's at 256^3, docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -84,6 +84,11 @@ class RenderingConfig:
     camera_pivot: tuple[float, float, float] = (0.0, 0.0, 0.2)
     focal: float = 4.2647  # normalised by image size, as in EG3D's FFHQ labels
     white_back: bool = False
+    # the labels' background logit gains 10 x the light a ray leaves unabsorbed (TriPlaneGenerator.render_field):
+    # on for the models trained here, whose rays leave the synthetic head into empty space and whose label loss
+    # was taken on logits with this vote; off for the authors' NeRFFaceEditing models (the plain argmax of the
+    # rendered logits, as their code labels pixels; FFHQ's backdrop is opaque)
+    background_vote: bool = True
 
 
 @dataclass(frozen=True)
@@ -165,7 +170,9 @@ PRESETS: dict[str, GeneratorConfig] = {
     "ffhq512": GeneratorConfig(name="ffhq512", disentangled=False),
     "ffhq512_nfe": GeneratorConfig(name="ffhq512_nfe", disentangled=True),
     "nfe_ffhq64": GeneratorConfig(
-        name="nfe_ffhq64", rendering=RenderingConfig(neural_rendering_resolution=64), disentangled=True
+        name="nfe_ffhq64",
+        rendering=RenderingConfig(neural_rendering_resolution=64, background_vote=False),
+        disentangled=True,
     ),
     "tiny": _tiny(),
 }

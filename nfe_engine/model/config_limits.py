@@ -51,7 +51,7 @@ LIMITS: dict[str, tuple[str, float, float]] = {
     "decoder_lr_multiplier": (FLOAT, 1e-6, 100.0),
 }
 OPTIONAL = {"synthesis.conv_clamp", "superresolution.conv_clamp"}  # None: no clamp
-FLAGS = ("superresolution.antialias", "rendering.white_back", "disentangled")
+FLAGS = ("superresolution.antialias", "rendering.white_back", "rendering.background_vote", "disentangled")
 
 
 def _field(cfg, dotted: str):

@@ -185,10 +185,11 @@ class TriPlaneGenerator(nn.Module):
             "opacity": image(opacity),
         }
         if field.disentangled:
-            # what the rays do not hit is background: the light left over after the march votes for it
-            # (EG3D-style models are opaque everywhere through their backdrop, so this changes nothing there)
             logits = image(feats[..., PLANE_CHANNELS:])
-            out["logits"] = torch.cat([logits[:, :1] + BACKGROUND_LOGIT * (1 - out["opacity"]), logits[:, 1:]], dim=1)
+            if self.cfg.rendering.background_vote:  # models trained here: see RenderingConfig.background_vote
+                # what the rays do not hit is background: the light left over after the march votes for it
+                logits = torch.cat([logits[:, :1] + BACKGROUND_LOGIT * (1 - out["opacity"]), logits[:, 1:]], dim=1)
+            out["logits"] = logits
         return out
 
     def superresolve(self, feature_image: torch.Tensor, ws: torch.Tensor, reference: bool = False) -> torch.Tensor:

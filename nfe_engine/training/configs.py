@@ -80,7 +80,7 @@ class ParserTrainConfig:
     init: str | None = None  # start from this parser file's weights (a detail decoder it lacks starts fresh)
 
 
-WORLD_HEADS, WORLD_VIEWS = 10_000, 2  # the world stage's training set: heads 1,000,000 .. and views of each
+WORLD_HEADS, WORLD_VIEWS = 10_000, 8  # the world stage's training set: heads 1,000,000 .. and the cameras of each
 POINT_TERMS = ("occupancy", "colour", "labels")  # the world stage's loss terms at points, then on images
 IMAGE_TERMS = ("l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim", "patch")
 CHOICES["without"] = POINT_TERMS + IMAGE_TERMS
@@ -90,7 +90,7 @@ CHOICES["without"] = POINT_TERMS + IMAGE_TERMS
 class WorldTrainConfig:
     preset: str = "tiny"  # generator preset of a model trained from random weights (ignored with --init)
     heads: int = WORLD_HEADS  # synthetic training heads (seeds 1,000,000 ..; the held-out heads are 900,000 ..)
-    views: int = WORLD_VIEWS  # rendered views of each training head, for the image terms
+    views: int = WORLD_VIEWS  # cameras of each training head (rendered when drawn), for the image terms
     batch: int = 3  # heads rendered per step (the paper's B = 3 for L_Sim)
     point_heads: int = 8  # heads taught at points per step (the first --batch of them are also rendered)
     surface_points: int = 2048  # surface points per head and step (colour and label; rare labels drawn more)
@@ -102,13 +102,14 @@ class WorldTrainConfig:
     betas: tuple[float, float] = (0.9, 0.99)
     mapping_lr_scale: float = 100.0  # factor on the mapping's learning rate (undoes EG3D's lr_multiplier 0.01)
     swap_prob: float = 0.5  # probability of conditioning the mapping on a random pose instead of the rendering camera
-    # loss weights; a weight of 0 turns its term off (the points: occupancy, colour, labels; the images:
+    # loss weights; a weight of 0 turns its term off (the points: occupancy, off by default as it fogs free space
+    # and slows every image term, see the model card's ablation; colour, labels; the images:
     # l1_raw neural image, l1 and lpips super-resolved image at full size, depth, opacity, ce the world's
     # labels on the rendered logits, sim the paper's L_Sim, patch the field at full resolution: colour, opacity
     # and labels of a rendered patch)
     weights: dict = field(
         default_factory=lambda: {
-            "occupancy": 1.0,
+            "occupancy": 0.0,
             "colour": 5.0,
             "labels": 1.0,
             "l1_raw": 1.0,

@@ -20,11 +20,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from safetensors import safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 from .. import weights
 from ..errors import CheckpointError, NFEError
 from ..evaluation.parser_eval import evaluate_parser
+from ..formats.atomic import write_file
 from ..formats.image_io import atomic_path
 from ..labels import NUM_LABELS
 from ..networks.face_parser import DETAIL_LEVELS, IMAGENET_MEAN, IMAGENET_STD, BiSeNet, FaceParser
@@ -47,8 +48,7 @@ def save_parser(path: str | os.PathLike, net: BiSeNet, input_size: int, extra: d
         "extra": json.dumps(extra or {}),
     }
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=meta)
+    write_file(path, save(tensors, metadata=meta))  # in memory: safetensors would hide ENOSPC in its own error
 
 
 def load_parser(path: str | os.PathLike = EMBEDDED_PARSER) -> FaceParser:

@@ -40,22 +40,53 @@ class ViewSet:
         return [Camera.orbit(float(y), float(p)) for y, p in zip(yaws, pitches)]
 
 
+def _head_views(world, vs: ViewSet, seed: int, views: list[int] | None = None) -> dict[str, np.ndarray]:
+    """The world's renders of head `seed` from its cameras `views` (all by default), stored as the cache
+    stores them: rgb (V, S, S, 3) and opacity (V, S, S) uint8, depth (V, S, S) float16, labels (V, S, S),
+    cameras (V, 25)."""
+    from ..synthetic.world import SyntheticWorld
+
+    cams = vs.cameras(seed)
+    cams = cams if views is None else [cams[v] for v in views]
+    r = world.render([SyntheticWorld.params(seed=seed)] * len(cams), cams, vs.size)
+    return {
+        "rgb": np.round(r["rgb"] * 255).astype(np.uint8),
+        "depth": r["depth"].astype(np.float16),
+        "opacity": np.round(r["opacity"] * 255).astype(np.uint8),
+        "labels": r["labels"],
+        "cameras": np.stack([c.label() for c in cams]).astype(np.float32),
+    }
+
+
+class LiveViews:
+    """A view set rendered when asked instead of cached: the world renders a head in tens of milliseconds,
+    less than a training step's tenth, and a run then starts at once and can draw many views of each head."""
+
+    def __init__(self, vs: ViewSet):
+        from ..synthetic.world import SyntheticWorld
+
+        self.vs, self.world = vs, SyntheticWorld()
+
+    def views(self, heads: np.ndarray, views: np.ndarray) -> dict[str, np.ndarray]:
+        """View `views[i]` of head `heads[i]` (indices into the set) as a view set of one view per head:
+        arrays shaped (B, 1, ...) and seeds (B,), for `view_targets(..., np.arange(B), ...)`."""
+        seeds = self.vs.first_seed + np.asarray(heads)
+        rows = [_head_views(self.world, self.vs, int(s), [int(v)]) for s, v in zip(seeds, views)]
+        return {"seeds": seeds, **{k: np.stack([r[k] for r in rows]) for k in rows[0]}}
+
+    def cameras(self, heads: np.ndarray, views: np.ndarray) -> np.ndarray:
+        """(B, 25) camera labels of those views, without rendering them."""
+        return np.stack([self.vs.cameras(self.vs.first_seed + int(h))[int(v)].label() for h, v in zip(heads, views)])
+
+
 def _render_chunk(args) -> str:
     vs, start, count, path = args
     torch.set_num_threads(1)  # one thread a chunk: the chunks are the parallelism
     from ..synthetic.world import SyntheticWorld
 
     world = SyntheticWorld()
-    out = {"rgb": [], "depth": [], "opacity": [], "labels": [], "cameras": []}
-    for h in range(start, start + count):
-        seed = vs.first_seed + h
-        cams = vs.cameras(seed)
-        r = world.render([SyntheticWorld.params(seed=seed)] * len(cams), cams, vs.size)
-        out["rgb"].append(np.round(r["rgb"] * 255).astype(np.uint8))
-        out["depth"].append(r["depth"].astype(np.float16))
-        out["opacity"].append(np.round(r["opacity"] * 255).astype(np.uint8))
-        out["labels"].append(r["labels"])
-        out["cameras"].append(np.stack([c.label() for c in cams]).astype(np.float32))
+    rows = [_head_views(world, vs, vs.first_seed + h) for h in range(start, start + count)]
+    out = {k: [r[k] for r in rows] for k in rows[0]}
     with atomic_path(path) as tmp:
         np.savez(
             tmp,

@@ -34,6 +34,7 @@ from ..model.disentangle import AppearanceStats
 from ..model.generator import TriPlaneGenerator
 from ..model.precision import resolve_precision
 from ..synthetic.point_truth import PointSet, build_point_set
+from ..synthetic.world import world_latent
 from .base import TRAIN_SET, mode_pool, pose_conditioning, view_targets
 from .configs import IMAGE_TERMS, WorldTrainConfig
 from .field_losses import field_losses, point_batch
@@ -50,9 +51,9 @@ from .loop import (
     stop_together,
     training_step,
 )
-from .view_sets import ViewSet, render_view_set
+from .view_sets import LiveViews, ViewSet
 
-WORLD_VIEWS, POINT_DATA = "out/world_views", "out/point_data"  # where the stage caches by default
+POINT_DATA = "out/point_data"  # where the stage caches the 3-D truth by default
 PATCH_SHARES = (0.25, 0.5)  # a patch spans this share of the image's side (0.25: at the world's full 128²)
 
 
@@ -138,6 +139,21 @@ def world_losses(
     return total, {k: float(v.detach()) for k, v in terms.items()}
 
 
+def world_targets(
+    live: LiveViews, heads: np.ndarray, views: np.ndarray, rendered: int, raw_size: int, white_back: bool, rng
+) -> dict[str, torch.Tensor]:
+    """A step's targets: view `views[i]` of head `heads[i]` (P,), the first `rendered` of them rendered by
+    the world now (`view_targets` and `patch_targets`), every head's latent z (P, 512) and camera (P, 25)."""
+    t: dict[str, torch.Tensor] = {}
+    if rendered:
+        t = view_targets(live.views(heads[:rendered], views[:rendered]), np.arange(rendered), raw_size, white_back)
+        t.update(patch_targets(t, rendered, raw_size, white_back, rng))
+    seeds = live.vs.first_seed + heads
+    t["z"] = torch.from_numpy(np.stack([world_latent(int(s)).reshape(-1) for s in seeds])).float()
+    t["camera"] = torch.from_numpy(live.cameras(heads, views)).float()
+    return t
+
+
 def world_generator(cfg: WorldTrainConfig) -> TriPlaneGenerator:
     """The generator a run starts from: `--init`'s NeRFFaceEditing model, or the preset's random weights,
     its planes grown to `--plane-resolution`."""
@@ -157,7 +173,6 @@ def world_generator(cfg: WorldTrainConfig) -> TriPlaneGenerator:
 def train_world(
     cfg: WorldTrainConfig,
     out_dir: str | os.PathLike,
-    view_cache: str | os.PathLike = WORLD_VIEWS,
     point_cache: str | os.PathLike = POINT_DATA,
     device: str = "cpu",
     max_minutes: float | None = None,
@@ -165,7 +180,7 @@ def train_world(
     log=print,
 ) -> dict:
     """Train (or resume) the world stage; writes checkpoint.pt, log.jsonl, loss_curve.png and
-    world.safetensors in out_dir."""
+    world.safetensors in out_dir. The 3-D truth is cached in `point_cache`; the views are rendered as drawn."""
     started = time.time()  # a STOP file touched from now on stops the run, during the setup too
     if cfg.batch > cfg.point_heads:
         raise NFEError(
@@ -176,10 +191,7 @@ def train_world(
     out_dir.mkdir(parents=True, exist_ok=True)
     quiet = log if rank == 0 else None
     truth = build_point_set(PointSet(TRAIN_SET.first_seed, cfg.heads), point_cache, cfg.point_cache_gb, log=quiet)
-    vs = ViewSet(TRAIN_SET.first_seed, cfg.heads, cfg.views, TRAIN_SET.size, TRAIN_SET.yaw_range)
-    data = render_view_set(vs, view_cache, log=quiet)
-    if not np.array_equal(truth["seeds"], data["seeds"]):
-        raise NFEError(f"{point_cache} and {view_cache} hold different heads; remove one of them")
+    live = LiveViews(ViewSet(TRAIN_SET.first_seed, cfg.heads, cfg.views, TRAIN_SET.size, TRAIN_SET.yaw_range))
     torch.manual_seed(cfg.seed)
     G = world_generator(cfg).to(dev).train().requires_grad_(True)
     cfg = dataclasses.replace(cfg, precision=resolve_precision(cfg.precision, dev))  # recorded as it ran
@@ -207,12 +219,13 @@ def train_world(
     t0 = time.time()
     raw_size = G.cfg.rendering.neural_rendering_resolution
     counts = (cfg.surface_points, cfg.near_points, cfg.free_points)
+    images = any(cfg.weights.get(k, 0) > 0 and k not in cfg.without for k in IMAGE_TERMS)
+    rendered = cfg.batch if images else 0
     while step < min(cfg.steps, cfg.until or cfg.steps) and not stop_together(deadline):
         set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         heads = rng.choice(cfg.heads, size=cfg.point_heads, replace=False)
-        idx = heads * cfg.views + rng.integers(0, cfg.views, cfg.point_heads)
-        t = view_targets(data, idx, raw_size, G.cfg.rendering.white_back)
-        t = {**t, **patch_targets(t, cfg.batch, raw_size, G.cfg.rendering.white_back, rng)}
+        views = rng.integers(0, cfg.views, cfg.point_heads)
+        t = world_targets(live, heads, views, rendered, raw_size, G.cfg.rendering.white_back, rng)
         t = {k: v.to(dev) for k, v in t.items()}
         points = {k: v.to(dev) for k, v in point_batch(truth, heads, counts, rng).items()}
         cond = pose_conditioning(t["camera"].cpu(), rng, cfg.swap_prob).to(dev)

@@ -6,39 +6,20 @@ import os
 import sys
 
 import bpy
+from session_common import Layout, front_camera, install
 
 zip_path, model, work = sys.argv[1:4]
 do_mesh = "--mesh" in sys.argv
 report = {}
 
-bpy.ops.wm.read_factory_settings(use_empty=True)
-bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
-pkg = "bl_ext.user_default.nerf_face_editing"
-prefs = bpy.context.preferences.addons[pkg].preferences
-prefs.python = sys.executable
-prefs.model = model
+pkg = install(zip_path, model)
 report["operators"] = sorted(name for name in dir(bpy.ops.nfe) if not name.startswith("_"))
-
-
-class _Layout:  # records what the panel draws (headless Blender draws no UI)
-    def __init__(self):
-        self.drawn = []
-
-    def __getattr__(self, name):
-        def call(*args, **kwargs):
-            if name in ("prop", "operator"):
-                self.drawn.append(args[1] if name == "prop" else args[0])
-            elif name == "label" and kwargs.get("text", "").startswith("History"):
-                self.drawn.append(kwargs["text"])
-            return self
-
-        return call
 
 
 def panel_drawn():
     from importlib import import_module
 
-    panel = type("Panel", (), {"layout": _Layout()})()
+    panel = type("Panel", (), {"layout": Layout()})()
     panels = import_module(pkg + ".panels")
     panels.NFE_PT_face.draw(panel, bpy.context)
     for item in bpy.context.scene.nfe_faces:  # the faces list's rows
@@ -47,14 +28,9 @@ def panel_drawn():
 
 
 scene = bpy.context.scene
-scene.render.resolution_x = scene.render.resolution_y = 64
-cam_data = bpy.data.cameras.new("Cam")
-cam_data.lens = 4.2647 * cam_data.sensor_width  # the engine's frontal focal
-cam = bpy.data.objects.new("Cam", cam_data)
-scene.collection.objects.link(cam)
-scene.camera = cam
-cam.location = (0.0, -2.7 * 0.45, 0.2 * 0.45)  # engine (0, 0.2, 2.7) -> Blender metres
-cam.rotation_euler = (1.5707963, 0.0, 0.0)
+front_camera(scene)
+cam = scene.camera
+cam_data = cam.data
 
 bpy.ops.nfe.generate(seed=7, truncation=0.7)
 bpy.ops.nfe.preview(size=64)

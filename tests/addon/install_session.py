@@ -17,6 +17,7 @@ import time
 import zipfile
 
 import bpy
+from session_common import Layout  # copied beside this script
 
 zip_path, repo = sys.argv[1:3]
 report = {"sys_path_clean": importlib.util.find_spec("nfe_engine") is None and repo not in sys.path}
@@ -28,23 +29,8 @@ installer = importlib.import_module(pkg + ".installer")
 panels = importlib.import_module(pkg + ".panels")
 
 
-class _Layout:  # records what the panel draws (headless Blender draws no UI)
-    def __init__(self):
-        self.drawn = []
-
-    def __getattr__(self, name):
-        def call(*args, **kwargs):
-            if name in ("prop", "operator"):
-                self.drawn.append(args[1] if name == "prop" else args[0])
-            elif name == "label":
-                self.drawn.append(kwargs.get("text", ""))
-            return self
-
-        return call
-
-
 def panel_drawn():
-    panel = type("Panel", (), {"layout": _Layout()})()
+    panel = type("Panel", (), {"layout": Layout(labels="")})()
     panels.NFE_PT_face.draw(panel, bpy.context)
     return panel.layout.drawn
 

@@ -24,14 +24,14 @@ def addon_zip():
     return next((ROOT / "dist").glob("nerf_face_editing-*.zip"))
 
 
-def _session(addon_zip, tmp_path, model, *flags):
+def _session(addon_zip, tmp_path, model, *flags, script="blender_session.py"):
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
     work = tmp_path / "work"
     work.mkdir()
     proc = subprocess.run(
         [
             sys.executable,
-            str(ROOT / "tests" / "addon" / "blender_session.py"),
+            str(ROOT / "tests" / "addon" / script),
             str(addon_zip),
             model,
             str(work),
@@ -114,6 +114,41 @@ def test_generate_preview_paint_edit_style_save_reopen(addon_zip, tmp_path):
     )  # a warning report
 
 
+def test_painted_strokes_reach_the_engine_as_their_labels(addon_zip, tmp_path):
+    """Strokes of Blender's own paint operator (`paint.image_paint`, in an Image Editor in Paint mode) with the
+    add-on's palette and brush, one per label, then Apply Edit: the mask the engine reads holds, at every pixel a
+    stroke changed, the label whose swatch was picked, in its exact palette colour, and elsewhere the rendered
+    mask's labels. Blender's default brush blends stroke edges (anti-aliasing), and Blender 5.0 converts an older
+    file's palette to scene linear: either would put colours off the palette."""
+    import numpy as np
+
+    from nfe_engine.formats.image_io import read_image, read_label_mask
+    from nfe_engine.labels import PALETTE
+
+    r = _session(addon_zip, tmp_path, "init:tiny", script="paint_session.py")
+    assert r["brush"] and r["brush_antialiasing_before"]  # Blender's default brush: what the add-on corrects
+    assert not r["brush_antialiasing"] and r["brush_falloff"] == "CONSTANT"
+    assert r["mask_colorspace"] == "Non-Color"
+    # the stale palette (a 4.x file's, converted to linear by 5.0) is the add-on's one again, with exact values
+    assert r["palette"] == ["NFE Labels", len(PALETTE), True]
+    assert np.allclose(r["palette_values"], PALETTE, atol=1e-3)
+    assert np.allclose(r["palette_values_after_reopen"], PALETTE, atol=1e-3)  # and in a file opened with such a one
+    (x0, y0), (x1, y1) = r["mapped"]
+    assert x1 > x0 and y1 > y0, r["mapped"]  # the editor's view maps the mask onto the region
+    for label, result, changed, colours in r["strokes"]:  # each stroke painted its own colour only
+        assert result == ["FINISHED"] and changed > 100 and colours == [list(PALETTE[label])], (label, changed)
+    expected = np.load(tmp_path / "work" / "expected.npy")
+    painted = expected >= 0
+    assert set(np.unique(expected[painted])) == set(range(len(PALETTE)))  # every label's stroke left pixels
+    raw = read_image(r["painted_file"], 4096, "painted mask")
+    assert raw.dtype == np.uint8 and raw.shape[:2] == expected.shape
+    assert (raw[..., :3][painted] == np.asarray(PALETTE)[expected[painted]]).all()  # not one value off the palette
+    arrived, rendered = read_label_mask(r["painted_file"]), read_label_mask(r["mask_file"])  # the engine's reading
+    assert (arrived[painted] == expected[painted]).all()
+    assert (arrived[~painted] == rendered[~painted]).all()
+    assert r["edited"] and r["history"]["op"] == "edit" and r["history"]["steps"] == 1
+
+
 def test_import_mesh_with_the_default_model(addon_zip, tmp_path):
     from nfe_engine.engine import EMBEDDED_MODEL
 
@@ -148,6 +183,7 @@ def test_install_engine_from_the_zip_alone_then_a_face_and_its_mesh(addon_zip, t
     work = tmp_path / "work"
     work.mkdir()
     script = shutil.copy(ROOT / "tests" / "addon" / "install_session.py", work / "install_session.py")
+    shutil.copy(ROOT / "tests" / "addon" / "session_common.py", work / "session_common.py")
     zip_copy = shutil.copy(addon_zip, work / addon_zip.name)
     env = {k: v for k, v in os.environ.items() if not k.startswith("NFE_") and k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if not p.startswith(str(ROOT)))

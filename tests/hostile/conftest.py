@@ -5,6 +5,7 @@ temporary file left)."""
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import resource
 import shutil
@@ -54,6 +55,23 @@ def nfe(capsys):
         return Refusal(code, out.out, out.err)
 
     return run
+
+
+def cut_writes_short(monkeypatch) -> list[int]:
+    """The first write over 4 KiB writes half and every later one fails with ENOSPC, as write(2) does on a
+    disk that fills; -> the file descriptors cut short (empty if no write was that large)."""
+    write, short = os.write, []
+
+    def half(fd, data):
+        if short:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        if len(data) > 4096:
+            short.append(fd)
+            return write(fd, data[: len(data) // 2])
+        return write(fd, data)
+
+    monkeypatch.setattr(os, "write", half)
+    return short
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:

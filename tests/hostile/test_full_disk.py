@@ -21,7 +21,7 @@ from nfe_engine.mesh.export import companions, export
 from nfe_engine.model.config import preset
 from nfe_engine.model.generator import TriPlaneGenerator
 
-from .conftest import TINY, Refusal, leftovers, old_files, snapshot
+from .conftest import TINY, Refusal, cut_writes_short, leftovers, old_files, snapshot
 
 pytestmark = pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")  # "Exception ignored"
 
@@ -42,14 +42,17 @@ def _model(folder, inputs):
 RENDER = ["--size", "128", "--no-jitter"]
 CASES = {  # name -> (folder, inputs) -> (what to run: CLI arguments or a call, the outputs it writes)
     "generate": lambda d, i: (["generate", *TINY, "--out", d / "keep.nfe"], ["keep.nfe"]),
-    "render": lambda d, i: (["render", i.face, *TINY, *RENDER, "--out", d / "keep.png"], ["keep.png"]),
+    "render": lambda d, i: (
+        ["render", i.face, *TINY, "--size", "256", "--no-jitter", "--out", d / "keep.png"],
+        ["keep.png"],
+    ),
     "render_all": lambda d, i: (
         ["render", i.face, *TINY, *RENDER, "--out", d / "a.png", "--raw", d / "r.png"]
         + ["--labels", d / "l.png", "--depth", d / "d.exr"],
         ["a.png", "r.png", "l.png", "d.exr"],
     ),
     "render_large": lambda d, i: (
-        ["render", i.face, *TINY, "--size", "256", "--out", d / "big.png"],
+        ["render", i.face, *TINY, "--size", "512", "--out", d / "big.png"],
         ["big.png"],
     ),
     "style": lambda d, i: (["style", i.face, "--appearance", i.face, *TINY, "--out", d / "s.nfe"], ["s.nfe"]),
@@ -63,7 +66,7 @@ CASES = {  # name -> (folder, inputs) -> (what to run: CLI arguments or a call, 
     "mesh_ply": _mesh_case(".ply"),
     "model": _model,
 }
-# the cases whose outputs cannot fit in 4 KiB, and those that cannot fit in 16 KiB
+# the cases whose outputs cannot fit in 4 KiB, and those that cannot fit in 16 KiB (render: 9.6 KB, render_large: 23 KB)
 OVER_4K = [name for name in CASES if name != "segment"]
 OVER_16K = ["render_all", "render_large", "synth", "mesh_glb", "mesh_obj", "model"]
 REAL = [(name, 0) for name in CASES] + [(name, 4096) for name in OVER_4K] + [(name, 16384) for name in OVER_16K]
@@ -122,16 +125,6 @@ def test_a_short_write_is_a_full_disk(tmp_path, inputs, nfe, monkeypatch, name):
     """Writes larger than the check's block write half, then the disk is full (what write(2) does)."""
     run, outputs = CASES[name](tmp_path, inputs)
     before = old_files(tmp_path, *outputs)
-    write, short = os.write, []
-
-    def half(fd, data):
-        if short:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        if len(data) > 4096:
-            short.append(fd)
-            return write(fd, data[: len(data) // 2])
-        return write(fd, data)
-
-    monkeypatch.setattr(os, "write", half)
+    short = cut_writes_short(monkeypatch)
     assert_refused(tmp_path, before, attempt(run, nfe), outputs)
     assert short, "no write was cut short"

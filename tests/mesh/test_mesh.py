@@ -183,8 +183,8 @@ def test_export_glb_obj_ply(tmp_path):
 
 def test_engine_mesh_on_tiny(tiny_engine):
     face = tiny_engine.generate(seed=1)
-    with pytest.raises(NFEError, match="no opaque pixel"):  # untrained weights: a transparent fog
-        tiny_engine.mesh(face, resolution=64, texture_size=128)
+    with pytest.raises(NFEError, match=r"no opaque pixel.*--level L.*Auto Level.*runs from -?[\d.]+ to"):
+        tiny_engine.mesh(face, resolution=64, texture_size=128)  # untrained weights: a transparent fog
     normalised, _ = tiny_engine._synthesise(face.ws)
     field = tiny_engine.generator.field(normalised, face.appearance)
     with torch.no_grad():
@@ -209,3 +209,111 @@ def test_dilation_grows_charts_by_their_nearest_texel():
     np.testing.assert_array_equal(grown[5, 7], (0, 0, 1))
     assert not grown[4, 4].any() and not grown[0, 0].any()  # two texels away from both: stays empty
     assert grown_labels[3, 3] == 3 and grown_labels[5, 5] == 7 and grown_labels[4, 4] == 0
+
+
+def test_an_eg3d_model_gives_a_density_only_mesh_at_eg3d_s_level(tmp_path):
+    """No geometry decoder: the one decoder's density at level 10 (EG3D's shape extraction), colour, no labels."""
+    from nfe_engine.engine import Engine
+
+    from ..eg3d_tiny import SEED, eg3d_tiny
+
+    engine = Engine(eg3d_tiny(), "tiny_eg3d:test", torch.device("cpu"), precision="fp32")
+    face = engine.generate(seed=SEED)
+    m = engine.mesh(face, resolution=64, texture_size=128, uv_faces=2000)
+    assert m.stats["level"] == grid.EG3D_LEVEL and m.stats["labels"] is False
+    assert len(m.faces) >= 1000 and m.stats["watertight"]
+    extent = m.vertices.max(0) - m.vertices.min(0)
+    assert (extent > 0.2).all() and (np.abs(m.vertices) < 0.5).all()  # a solid inside the box, not a speck
+    assert m.texture.shape == (128, 128, 3) and m.uvs is not None and m.texture.std() > 0
+    assert m.label_texture is None and m.vertex_labels is None
+    assert export(m, tmp_path / "head.glb") == {"mesh": str(tmp_path / "head.glb")}
+    geom = next(iter(trimesh.load(tmp_path / "head.glb").geometry.values()))
+    assert len(geom.faces) == len(m.faces) and "_LABEL" not in geom.vertex_attributes
+    assert set(export(m, tmp_path / "head.obj")) == {"mesh", "material", "texture"}
+    export(m, tmp_path / "head.ply")
+    assert b"label" not in (tmp_path / "head.ply").read_bytes().split(b"end_header")[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["head.glb", "head.mtl", "head.obj", "head.ply", "head.png"]
+    lower = engine.mesh(face, resolution=64, texture_size=0, level=5.0)  # a lower level grows the mesh
+    assert lower.stats["level"] == 5.0 and np.ptp(lower.vertices, 0).sum() > extent.sum()
+
+
+def test_a_face_without_a_surface_at_the_level_asks_for_one():
+    from nfe_engine.engine import Engine
+
+    from ..eg3d_tiny import eg3d_tiny
+
+    engine = Engine(eg3d_tiny(surface=False), "tiny_eg3d:fog", torch.device("cpu"), precision="fp32")
+    face = engine.generate(seed=1)
+    with pytest.raises(NFEError, match=r"never reaches the surface level 10 .*--level L.*Auto Level.*runs from"):
+        engine.mesh(face, resolution=32, texture_size=0)
+
+
+def _tiny_surface(tiny_engine, seed=1):
+    face = tiny_engine.generate(seed=seed)
+    normalised, _ = tiny_engine._synthesise(face.ws)
+    field = tiny_engine.generator.field(normalised, face.appearance)
+    with torch.no_grad():
+        values = grid.dense_grid(lambda p: field(p[None])[0][0, :, 0], 32)
+    return face, float(np.percentile(values, 90))  # untrained weights: some surface inside the fog
+
+
+def test_chunked_bake_equals_the_reference(tiny_engine, monkeypatch):
+    """The bake that renders each view once and projects the points in chunks (only those facing a view)
+    gives the mesh of the all-at-once reference: same vertices and faces, texture and vertex colours
+    equal to float rounding, same labels; and the planned renders are the model's super-resolved output."""
+    face, level = _tiny_surface(tiny_engine)
+    options = dict(resolution=64, texture_size=256, uv_faces=2000, level=level)
+    calls = []
+    chunked = bake.project_views
+
+    def small_chunks(*args, **kwargs):
+        calls.append(args[4])
+        return chunked(*args, **kwargs, chunk=5000)  # many chunks: the texels and vertices are ~40k points
+
+    monkeypatch.setattr(bake, "project_views", small_chunks)
+    fast = tiny_engine.mesh(face, **options)
+    monkeypatch.setattr(
+        bake,
+        "project_views",
+        lambda *a, **k: bake.project_views_reference(*a[:4], tiny_engine.cfg.image_resolution, *a[5:], **k),
+    )
+    ref = tiny_engine.mesh(face, **options)
+    assert calls == [None]  # the size is planned inside the bake
+    np.testing.assert_array_equal(fast.vertices, ref.vertices)
+    np.testing.assert_array_equal(fast.faces, ref.faces)
+    np.testing.assert_allclose(fast.texture, ref.texture, atol=1e-5)
+    np.testing.assert_allclose(fast.vertex_colours, ref.vertex_colours, atol=1e-5)
+    np.testing.assert_array_equal(fast.label_texture, ref.label_texture)
+    assert fast.texture.std() > 0.01
+
+
+def test_render_size_is_what_the_points_need_up_to_the_output(tiny_engine):
+    r = tiny_engine.cfg.rendering
+    assert bake.render_size(tiny_engine, 1.0, 2_000_000) == tiny_engine.cfg.image_resolution  # a 2048^2 texture
+    points = int((r.focal * 100 / r.camera_radius) ** 2)  # spaced as 100-pixel renders' pixels
+    assert bake.render_size(tiny_engine, 1.0, points) in (100, 101)
+    assert bake.render_size(tiny_engine, 4.0, 4 * points) in (100, 101)  # density, not count
+
+
+def test_raw_views_and_a_smaller_raster_bake_close_to_the_reference(tiny_engine):
+    """Chunks leave the projection as the reference's; a coarser visibility raster moves little of the view
+    weight; the neural image instead of the super-resolved one keeps the weights and changes the colours."""
+    face, level = _tiny_surface(tiny_engine)
+    m = tiny_engine.mesh(face, resolution=64, texture_size=0, level=level)
+    args = (m.vertices, m.normals)
+    mesh = (m.vertices, m.faces)
+    ref, w_ref = bake.project_views_reference(tiny_engine, face, *args, 128, *mesh)
+    fast, w = bake.project_views(tiny_engine, face, *args, 128, *mesh, superresolved=True, chunk=777)
+    np.testing.assert_allclose(fast, ref, atol=1e-5)
+    np.testing.assert_allclose(w, w_ref, rtol=1e-5, atol=1e-6)
+    small, w_small = bake.project_views(tiny_engine, face, *args, 128, *mesh, raster_size=256)
+    assert np.abs(w_small - w_ref).sum() < 0.02 * w_ref.sum()  # measured 0.6 %: views at grazing angles
+    raw, w_raw = bake.project_views(tiny_engine, face, *args, 128, *mesh, superresolved=False)
+    np.testing.assert_allclose(w_raw, w_ref, rtol=1e-5, atol=1e-6)  # visibility does not depend on the image
+    assert raw.shape == ref.shape and np.isfinite(raw).all() and not np.allclose(raw, ref, atol=0.01)
+
+
+def test_grid_chunks_do_not_change_the_grid():
+    a, _ = grid.coarse_to_fine_grid(blob, 65, level=10.0, coarse=17)
+    b, _ = grid.coarse_to_fine_grid(blob, 65, level=10.0, coarse=17, chunk=999)
+    np.testing.assert_array_equal(a, b)

@@ -31,7 +31,7 @@ from nfe_engine.training.loop import (
     stop_together,
 )
 from nfe_engine.training.parser import EMBEDDED_PARSER
-from nfe_engine.training.view_sets import ViewSet, render_view_set
+from nfe_engine.training.view_sets import LiveViews, ViewSet, render_view_set
 from nfe_engine.training.world import patch_targets, train_world
 
 
@@ -346,9 +346,23 @@ def test_each_rank_draws_its_own_batches_after_a_resume(tmp_path):
     assert not torch.equal(draws[0][1], draws[1][1])  # ray jitter too
 
 
-def test_world_training_teaches_points_and_images_and_resumes(tmp_path, tiny_views):
-    """Two heads' 3-D truth and views: a grown tiny model trains, checkpoints, resumes; image terms can
-    be turned off; a batch larger than the point heads is refused before any work."""
+def test_live_views_are_the_cached_views(tiny_views):
+    """The world stage renders its views as it draws them: the same pixels, depths, labels and cameras as
+    the cached view set of the other stages."""
+    vs = ViewSet(1_000_000, 2, 2, 128, 40.0)
+    data = render_view_set(vs, tiny_views, workers=1)
+    heads, views = np.array([1, 0]), np.array([0, 1])
+    live = LiveViews(vs)
+    got = live.views(heads, views)
+    assert got["seeds"].tolist() == [1_000_001, 1_000_000]
+    for key in ("rgb", "depth", "opacity", "labels", "cameras"):
+        assert np.array_equal(got[key][:, 0], data[key][heads, views]), key
+    assert np.array_equal(live.cameras(heads, views), data["cameras"][heads, views])
+
+
+def test_world_training_teaches_points_and_images_and_resumes(tmp_path):
+    """Two heads' 3-D truth and views rendered as drawn: a grown tiny model trains, checkpoints, resumes;
+    image terms can be turned off; a batch larger than the point heads is refused before any work."""
     torch.manual_seed(0)
     G = TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=True))
     save_model(tmp_path / "init.safetensors", G)
@@ -367,13 +381,13 @@ def test_world_training_teaches_points_and_images_and_resumes(tmp_path, tiny_vie
     )
     points = tmp_path / "points"
     log = []
-    r1 = train_world(cfg, tmp_path / "run", tiny_views, points, log=log.append)
+    r1 = train_world(cfg, tmp_path / "run", points, log=log.append)
     assert r1["steps"] == 2 and any("3-D truth: building 1 chunks" in m for m in log)
     rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert {"occupancy", "colour", "labels", "l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim", "patch"} <= set(
         rows[-1]
     )
-    r2 = train_world(dataclasses.replace(cfg, steps=3), tmp_path / "run", tiny_views, points, log=log.append)
+    r2 = train_world(dataclasses.replace(cfg, steps=3), tmp_path / "run", points, log=log.append)
     assert r2["steps"] == 3  # resumed from step 2's checkpoint
     assert [json.loads(x)["step"] for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()][-1] == 3
     trained, meta = load_model(tmp_path / "run" / "world.safetensors")
@@ -384,11 +398,11 @@ def test_world_training_teaches_points_and_images_and_resumes(tmp_path, tiny_vie
         32,
     )
     points_only = dataclasses.replace(cfg, steps=1, without=IMAGE_TERMS)
-    train_world(points_only, tmp_path / "points_only", tiny_views, points, log=log.append)
+    train_world(points_only, tmp_path / "points_only", points, log=log.append)
     row = json.loads((tmp_path / "points_only" / "log.jsonl").read_text())
     assert "occupancy" in row and "l1" not in row  # no image rendered
     with pytest.raises(NFEError, match="--batch 3 is over --point-heads 2"):
-        train_world(dataclasses.replace(cfg, batch=3), tmp_path / "bad", tiny_views, points)
+        train_world(dataclasses.replace(cfg, batch=3), tmp_path / "bad", points)
     assert not (tmp_path / "bad").exists()
 
 

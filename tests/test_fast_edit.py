@@ -1,0 +1,68 @@
+"""Fast paths of the mask edit (issue 24) held against the reference path on the tiny preset."""
+
+import numpy as np
+import torch
+
+from nfe_engine.camera import Camera
+from nfe_engine.editing.mask_edit import _lpips_shrink
+from nfe_engine.labels import label_index
+
+CAM = Camera.orbit(20, 5)
+
+
+def _edit(engine, face, size, steps, **options):
+    labels = engine.render(face, CAM, size, ("labels",), jitter=False)["labels"]
+    target = labels.copy()
+    s = size // 64
+    target[8 * s : 24 * s, 16 * s : 48 * s] = label_index("hair")
+    target[40 * s : 52 * s, 24 * s : 40 * s] = label_index("lip")
+    return engine.edit(face, CAM, target, steps=steps, size=size, **options)
+
+
+def test_lpips_shrink_is_the_identity_where_no_shrink_is_needed(tiny_engine):
+    x = torch.rand(1, 3, 64, 64)
+    assert _lpips_shrink(64, None)(x) is x and _lpips_shrink(64, 64)(x) is x and _lpips_shrink(64, 256)(x) is x
+    assert _lpips_shrink(128, 64)(torch.rand(1, 3, 128, 128)).shape == (1, 3, 64, 64)
+    face = tiny_engine.generate(seed=3)
+    reference = _edit(tiny_engine, face, 64, 3, lpips_size=None)
+    for lpips_size in (64, 256):  # the default (256) leaves an edit at or under 256 px bit-identical
+        assert _edit(tiny_engine, face, 64, 3, lpips_size=lpips_size).ws.equal(reference.ws)
+
+
+def test_lpips_at_half_size_edits_as_the_reference(tiny_engine):
+    """LPIPS on the image shrunk 2x (as 512 -> 256 on a large model) moves the latent as the reference path
+    does: the two offsets agree at cosine > 0.9 and the edited masks on > 97 % of pixels (measured on the
+    tiny preset's random weights: cosine 0.9996, every pixel)."""
+    face = tiny_engine.generate(seed=3)
+    ref = _edit(tiny_engine, face, 128, 8, lpips_size=None)
+    fast = _edit(tiny_engine, face, 128, 8, lpips_size=64)
+    d_ref, d_fast = (e.ws - face.ws for e in (ref, fast))
+    cosine = float(torch.nn.functional.cosine_similarity(d_ref.flatten(), d_fast.flatten(), dim=0))
+    masks = [tiny_engine.render(e, CAM, 128, ("labels",), jitter=False)["labels"] for e in (ref, fast)]
+    agree = float(np.mean(masks[0] == masks[1]))
+    print(f"cosine {cosine:.4f}, mask agreement {agree:.4f}")
+    assert not fast.ws.equal(ref.ws)  # the shortcut is taken
+    assert cosine > 0.9 and agree > 0.97
+
+
+def test_an_edit_without_the_coarse_gradients_takes_the_reference_loss_and_direction(tiny_engine):
+    """Leaving out the coarse pass's gradients keeps each step's loss value (the first step's, before the
+    paths part, exactly) and moves the offset as the reference does: cosine > 0.95 after 8 steps (measured
+    on the tiny preset's random weights: 0.989)."""
+    face = tiny_engine.generate(seed=3)
+    runs = []
+    for options in ({}, {"coarse_grad": False}):
+        losses = []
+        edited = _edit(tiny_engine, face, 64, 8, progress=lambda s, n, t, out=losses: out.append(t), **options)
+        runs.append((edited.ws - face.ws, losses))
+    (ref_delta, ref_losses), (delta, losses) = runs
+    assert losses[0] == ref_losses[0] and not delta.equal(ref_delta)
+    cosine = float(torch.nn.functional.cosine_similarity(ref_delta.flatten(), delta.flatten(), dim=0))
+    assert cosine > 0.95
+
+
+def test_bench_edit_paths_times_each_path():
+    from nfe_engine.evaluation.bench import EDIT_PATHS, bench_edit_paths
+
+    out = bench_edit_paths("init:tiny", steps=2)
+    assert set(out["paths"]) == set(EDIT_PATHS) and all(p["per_step_s"] > 0 for p in out["paths"].values())
