@@ -60,7 +60,7 @@ def _after_load(*_):
     for scene in bpy.data.scenes:  # a file saved while a job ran: no job runs in this session
         if scene.library is None:  # a scene linked from another file is read-only
             properties.reset_job_state(scene)
-    palette = bpy.data.palettes.get("NFE Labels")
+    palette = bpy.data.palettes.get(scene_build.LABEL_PALETTE)
     if palette is not None and palette.library is None:  # Blender 5.0 converts a 4.x file's palette to linear
         scene_build.label_palette()
 

@@ -61,12 +61,15 @@ def set_camera_background(camera_obj, image) -> None:
     )
 
 
+LABEL_PALETTE = "NFE Labels"
+
+
 def label_palette() -> bpy.types.Palette:
     """The palette "NFE Labels": the 15 label colours as the values a mask's pixels hold (byte / 255). Blender
     paints a brush colour into a Non-Color image as it is, whether the colour is sRGB (Blender 4.x) or scene
     linear (5.0), so these values are the ones painted in both. Rewritten whenever they differ: a 4.x file opened
     in 5.0 has its palette colours converted to linear, which would paint other values, off the palette."""
-    palette = bpy.data.palettes.get("NFE Labels") or bpy.data.palettes.new("NFE Labels")
+    palette = bpy.data.palettes.get(LABEL_PALETTE) or bpy.data.palettes.new(LABEL_PALETTE)
     wanted = [[v / 255.0 for v in rgb] for rgb in PALETTE]
     held = [list(c.color) for c in palette.colors]
     if len(held) != len(wanted) or any(abs(a - b) > 1e-6 for h, w in zip(held, wanted) for a, b in zip(h, w)):

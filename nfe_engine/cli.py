@@ -213,15 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="fetch again even when present")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
-    p = sub.add_parser("bench", help="benchmarks")
-    _common(p)
-    p.add_argument(
-        "--precision",
-        default="auto",
-        choices=PRECISIONS,
-        help="mesh, edit, invert: the model's precision, as for those commands (render times fp32 and bf16 "
-        "side by side; default auto)",
-    )
+    p = sub.add_parser("bench", help="benchmarks (--precision: mesh, edit and invert; render times both)")
+    _common(p, precision=True)
     p.add_argument(
         "what",
         choices=("render", "synth", "mesh", "mesh-memory", "edit", "invert", "train"),

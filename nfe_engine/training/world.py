@@ -97,6 +97,11 @@ def patch_targets(
     }
 
 
+def active_weights(cfg: WorldTrainConfig) -> dict[str, float]:
+    """The weights of the terms a run trains: those over 0 and not turned off with --without."""
+    return {k: v for k, v in cfg.weights.items() if v > 0 and k not in cfg.without}
+
+
 def world_losses(
     G: TriPlaneGenerator,
     t: dict[str, torch.Tensor],
@@ -107,7 +112,7 @@ def world_losses(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Weighted sum of the terms for one step and each term. t: view targets of the point heads
     (`view_targets`, the first cfg.batch rendered); points: their `point_batch`; cond (P, 25)."""
-    weights = {k: v for k, v in cfg.weights.items() if v > 0 and k not in cfg.without}
+    weights = active_weights(cfg)
     ws = G.backbone.mapping(t["z"], cond)
     normalised, stats = G.normalised_planes(ws)
     terms = field_losses(G.field(normalised, stats), points, sample_delta(G))
@@ -219,8 +224,7 @@ def train_world(
     t0 = time.time()
     raw_size = G.cfg.rendering.neural_rendering_resolution
     counts = (cfg.surface_points, cfg.near_points, cfg.free_points)
-    images = any(cfg.weights.get(k, 0) > 0 and k not in cfg.without for k in IMAGE_TERMS)
-    rendered = cfg.batch if images else 0
+    rendered = cfg.batch if any(k in active_weights(cfg) for k in IMAGE_TERMS) else 0
     while step < min(cfg.steps, cfg.until or cfg.steps) and not stop_together(deadline):
         set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         heads = rng.choice(cfg.heads, size=cfg.point_heads, replace=False)
