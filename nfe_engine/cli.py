@@ -147,6 +147,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="multiply vertex positions (world units: the head is about 0.5 tall)",
     )
+    p.add_argument(
+        "--template",
+        choices=("anny",),
+        default=None,
+        help="anny: Anny's head (MakeHuman topology with its quads, UVs, eyes, 52 ARKit expressions) fitted to the "
+        "face, textured from it; hair, hat, glasses, cloth and jewellery as the sculpt's pieces. GLB: expressions "
+        "as named morph targets; OBJ (quads, one object per part) and PLY (quads, vertex colours): no expressions. "
+        "Beside it: <name>_template.npz (every part, shape keys included) and the textures as PNGs",
+    )
+    p.add_argument("--no-parts", action="store_true", help="with --template: leave out hair, hat, glasses, cloth")
+    p.add_argument("--expression", action="store_true", help="with --template: fit the face's expression too")
 
     p = sub.add_parser("worker", help="serve JSON requests on stdin (one per line) for the Blender add-on")
     _common(p, seed=False, precision=True)
@@ -417,6 +428,9 @@ def _cmd_mesh(args):
         args.resolution,
         args.texture_size,
         job=_job(args),
+        topology="template" if args.template else "sculpt",
+        parts=not args.no_parts,
+        expression=args.expression,
         level=args.level,
         max_faces=args.max_faces,
         uv_faces=args.uv_faces,

@@ -339,12 +339,41 @@ class Engine:
         where it was another (the result is this model's face, and records this model's id)."""
         return {"from_model": face.model_id} if face.model_id and face.model_id != self.model_id else {}
 
-    def mesh(self, face: Face, resolution: int = 256, texture_size: int = 2048, progress=None, **options):
-        """The face's head as a `mesh.extract.HeadMesh` (vertices, faces, normals, UVs, baked texture,
-        label texture, per-vertex colours and labels); options as `mesh.extract.MeshConfig`."""
+    def mesh(
+        self,
+        face: Face,
+        resolution: int = 256,
+        texture_size: int = 2048,
+        progress=None,
+        topology: str = "sculpt",
+        parts: bool = True,
+        expression: bool = False,
+        **options,
+    ):
+        """The face's head as a mesh; options as `mesh.extract.MeshConfig`.
+        topology "sculpt": a `mesh.extract.HeadMesh` (marching cubes: vertices, faces, normals, UVs, baked
+        texture, label texture, per-vertex colours and labels); "template": a `mesh.template.TemplateMesh`, Anny's
+        head fitted to the face (quads, MakeHuman UVs, baked texture, 52 expressions as shape keys, eyes), with
+        the sculpt's hair, hat, glasses, cloth and jewellery as parts unless `parts` is False; `expression`: the
+        fit fits an expression too (else neutral)."""
         from .mesh.extract import MeshConfig, build_mesh
 
-        return build_mesh(self, face, MeshConfig(resolution=resolution, texture_size=texture_size, **options), progress)
+        cfg = MeshConfig(resolution=resolution, texture_size=texture_size, **options)
+        if topology == "sculpt":
+            return build_mesh(self, face, cfg, progress)
+        if topology != "template":
+            raise NFEError(f"topology must be 'sculpt' (marching cubes) or 'template' (Anny's head), got {topology!r}")
+        from .mesh.template import build_template_mesh
+        from .mesh.template_fit import FitConfig
+
+        return build_template_mesh(self, face, cfg, FitConfig(expression=expression), parts, progress=progress)
+
+    def fit_template(self, face: Face, progress=None, **options):
+        """Anny's head fitted to the face's own geometry (`mesh.template_fit`) -> TemplateFit (Anny's parameters,
+        the similarity placing it, the fitted vertices (V, 3), figures); options as `FitConfig`."""
+        from .mesh.template_fit import FitConfig, fit_template
+
+        return fit_template(self, face, FitConfig(**options), progress=progress)
 
     def invert(
         self,

@@ -295,28 +295,48 @@ def invert(
 
 
 MESH_STAGES = ("density grid", "surface", "uv unwrap", "bake")
+TEMPLATE_STAGES = ("fit", "sculpt", "bake")
 
 
 def mesh(
-    engine, face: str, out: str, resolution: int = 256, texture_size: int = 2048, job: Job | None = None, **options
+    engine,
+    face: str,
+    out: str,
+    resolution: int = 256,
+    texture_size: int = 2048,
+    job: Job | None = None,
+    topology: str = "sculpt",
+    parts: bool = True,
+    expression: bool = False,
+    **options,
 ) -> Result:
     """The face file's head as a mesh file `out` (.glb, .obj or .ply) with its companions; `options` as
-    `mesh.extract.MeshConfig` (level, max_faces, uv_faces, scale). A model without a geometry decoder gives a
-    density-only mesh, with a warning that it has no labels."""
+    `mesh.extract.MeshConfig` (level, max_faces, uv_faces, scale). topology "template": Anny's head fitted to the
+    face (`Engine.mesh`), written with its bundle and textures (`mesh.template_export`). A model without a
+    geometry decoder gives a density-only sculpt, with a warning that it has no labels."""
     from .mesh.export import check_mesh_output, export
+    from .mesh.template_export import check_template_output, export_template
 
     job = job or Job()
-    check_mesh_output(out)
+    template = topology == "template"
+    (check_template_output if template else check_mesh_output)(out)
     engine = _loaded(engine)
     head = load_face(engine, face, job)
+    stages = TEMPLATE_STAGES if template else MESH_STAGES
     built = engine.mesh(
         head,
         resolution,
         texture_size,
+        topology=topology,
+        parts=parts,
+        expression=expression,
         **options,
-        progress=lambda stage: job.progress(MESH_STAGES.index(stage) / len(MESH_STAGES), f"mesh: {stage}"),
+        progress=lambda stage: job.progress(stages.index(stage) / len(stages), f"mesh: {stage}"),
     )
     job.progress(0.95, "mesh: writing")
+    if template:
+        written = export_template(built, out)
+        return job.result(written, mesh=built.stats, precision=engine.precision)
     written = export(built, out)
     if built.vertex_labels is None:
         job.warn(

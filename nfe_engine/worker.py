@@ -20,7 +20,7 @@ Ops: ping, load {model, device, precision?}, generate {seed, truncation, out, th
 render {face, camera, size?, outputs?, appearance?, out_dir}, edit {face, mask, camera, steps?, roi?, out},
 style {face, appearance, mix?, out},
 invert {photo, out, yaw?, pitch?, w_steps?, wplus_steps?, tune_steps?, aligned?, framed?},
-mesh {face, out, resolution?, texture_size?, level?}, shutdown.
+mesh {face, out, resolution?, texture_size?, level?, topology? (sculpt | template), parts?}, shutdown.
 `precision` (fp32 | bf16 | auto, as `nfe --precision`) is the loaded model's: `nfe worker --precision`, or `load`
 (a load without it keeps the worker's).
 A camera is {"yaw", "pitch"} in degrees or {"cam2world": 16 floats (OpenCV, row-major), "intrinsics": 9}.
@@ -44,6 +44,14 @@ from .params import FINITE, PITCH, SEED, STEPS, STEPS_OR_NONE, WHOLE
 
 MAX_ID = 200  # characters of a request's id
 MAX_MESSAGE = 1000  # characters of an error event's message
+
+
+def _flag(params: dict, key: str, default: bool) -> bool:
+    """A true/false parameter: JSON's true or false only (a string "false" is not taken for true)."""
+    value = params.get(key, default)
+    if not isinstance(value, bool):
+        raise NFEError(f"{key} must be true or false, got {json.dumps(value)[:60]}")
+    return value
 
 
 class Worker:
@@ -229,6 +237,8 @@ class Worker:
             WHOLE.read(p, "resolution", 256),
             WHOLE.read(p, "texture_size", 2048),
             self._job(job),
+            topology=p.get("topology", "sculpt"),  # checked by Engine.mesh
+            parts=_flag(p, "parts", True),
             level=FINITE.read(p, "level"),
         )
 

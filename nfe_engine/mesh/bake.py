@@ -171,6 +171,7 @@ def project_views(
     superresolved: bool = True,
     raster_size: int | None = None,
     chunk: int = POINT_CHUNK,
+    rendered: list[BakeView] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Colour of surface points (K, 3) with normals (K, 3) from the renders of `views`: each view's pixel
     where the point projects, if the point is visible there (its distance to the camera within `tolerance`
@@ -181,18 +182,22 @@ def project_views(
     neural image, at its own size) and the points
     projected `chunk` at a time, each view's lookups only for the points facing it inside its frame, so
     memory stays bounded whatever the texture size. Equal to `project_views_reference` at the same render
-    and raster sizes (tests/mesh)."""
+    and raster sizes (tests/mesh). `rendered`: views already rendered, whose images may have any number of
+    channels C (e.g. one-hot labels, to vote): -> (K, C)."""
     from ..rendering.raster import project
 
-    if size is None:
-        size = render_size(engine, float(trimesh.Trimesh(mesh_vertices, mesh_faces, process=False).area), len(points))
-    rendered = render_views(engine, face, size, superresolved, mesh_vertices, mesh_faces, views, raster_size)
-    colours = np.empty((len(points), 3), np.float32)
+    if rendered is None:
+        if size is None:
+            area = float(trimesh.Trimesh(mesh_vertices, mesh_faces, process=False).area)
+            size = render_size(engine, area, len(points))
+        rendered = render_views(engine, face, size, superresolved, mesh_vertices, mesh_faces, views, raster_size)
+    channels = rendered[0].image.shape[0]
+    colours = np.empty((len(points), channels), np.float32)
     weights = np.empty(len(points), np.float32)
     for start in range(0, len(points), chunk):
         p = torch.from_numpy(np.ascontiguousarray(points[start : start + chunk], np.float32))
         n = torch.from_numpy(np.ascontiguousarray(normals[start : start + chunk], np.float32))
-        acc = torch.zeros(len(p), 3)
+        acc = torch.zeros(len(p), channels)
         wsum = torch.zeros(len(p))
         for view in rendered:
             s = view.image.shape[-1]

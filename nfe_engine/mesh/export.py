@@ -71,10 +71,11 @@ def companions(path: Path) -> dict[str, Path]:
     return files
 
 
-def check_mesh_output(path: str | os.PathLike) -> Path:
-    """`path` once it and every companion it may have can be written (before the work: `check_output`)."""
+def check_mesh_output(path: str | os.PathLike, companions_of=companions) -> Path:
+    """`path` once it and every companion it may have (`companions_of(path)`) can be written (before the work:
+    `check_output`)."""
     path = check_output(path, FORMATS, "mesh")
-    for companion in companions(path).values():
+    for companion in companions_of(path).values():
         check_output(companion, None, "mesh's companion file")
     return path
 

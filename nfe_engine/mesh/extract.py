@@ -162,6 +162,43 @@ def _colours(
     return colours.astype(np.float32), labels
 
 
+def face_field(engine, face):
+    """The face's radiance field (its planes, de-normalised with its own appearance) for point queries."""
+    g = engine.generator_for(face)
+    normalised, _ = engine._synthesise(face.ws, g)
+    return g.field(normalised, face.appearance.to(engine.device))
+
+
+def bake_surface(engine, face, field_, v, f, uvs, normals, cfg: MeshConfig, occluder: trimesh.Trimesh):
+    """The texture of a mesh with UVs: vertices v (V, 3), triangles f (F, 3), uvs (V, 2), normals (V, 3), baked at
+    cfg.texture_size from the field (and the renders that see each point past `occluder`, cfg.bake == "views");
+    seams dilated. -> texture (T, T, 3), label texture (T, T) or None, vertex colours (V, 3), vertex labels (V,)
+    or None (a field without labels), the share of texels covered."""
+    rows, cols, fids, bary = bake.rasterize_uv(uvs, f, cfg.texture_size)
+    points = np.einsum("kj,kjd->kd", bary, v[f[fids]])
+    texel_normals = np.einsum("kj,kjd->kd", bary, normals[f[fids]])
+    texel_normals /= np.linalg.norm(texel_normals, axis=1, keepdims=True).clip(1e-9)
+    # texels and vertices in one pass: the bake views are rendered and rasterised once
+    colours, labels = _colours(
+        engine, face, field_, np.concatenate([points, v]), np.concatenate([texel_normals, normals]), cfg, occluder
+    )
+    vertex_colours, colours = colours[len(points) :], colours[: len(points)]
+    size = cfg.texture_size
+    texture = np.zeros((size, size, 3), np.float32)
+    covered = np.zeros((size, size), bool)
+    texture[rows, cols] = colours
+    covered[rows, cols] = True
+    label_texture = vertex_labels = None
+    if labels is None:  # density only
+        (texture,) = bake.dilate(covered, max(4, size // 128), texture)
+    else:
+        vertex_labels, labels = labels[len(points) :], labels[: len(points)]
+        label_texture = np.zeros((size, size), np.uint8)
+        label_texture[rows, cols] = labels
+        texture, label_texture = bake.dilate(covered, max(4, size // 128), texture, label_texture)
+    return texture, label_texture, vertex_colours, vertex_labels, float(covered.mean())
+
+
 def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> HeadMesh:
     cfg = cfg or MeshConfig()
     g = engine.generator_for(face)
@@ -183,8 +220,7 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         )
     report = progress or (lambda stage: None)
     t0 = time.perf_counter()
-    normalised, _ = engine._synthesise(face.ws, g)
-    field_ = g.field(normalised, face.appearance.to(engine.device))
+    field_ = face_field(engine, face)
     box = g.cfg.rendering.box_warp
 
     def density(points: torch.Tensor) -> torch.Tensor:
@@ -224,35 +260,9 @@ def build_mesh(engine, face, cfg: MeshConfig | None = None, progress=None) -> He
         mesh = trimesh.Trimesh(v, f, process=False)
         t_uv = time.perf_counter()
         report("bake")
-        rows, cols, fids, bary = bake.rasterize_uv(uvs, f, cfg.texture_size)
-        points = np.einsum("kj,kjd->kd", bary, v[f[fids]])
-        texel_normals = np.einsum("kj,kjd->kd", bary, normals[f[fids]])
-        texel_normals /= np.linalg.norm(texel_normals, axis=1, keepdims=True).clip(1e-9)
-        # texels and vertices in one pass: the bake views are rendered and rasterised once
-        colours, labels = _colours(
-            engine,
-            face,
-            field_,
-            np.concatenate([points, np.asarray(mesh.vertices)]),
-            np.concatenate([texel_normals, normals]),
-            cfg,
-            mesh,
+        texture, label_texture, vertex_colours, vertex_labels, coverage = bake_surface(
+            engine, face, field_, v, f, uvs, normals, cfg, mesh
         )
-        vertex_colours, colours = colours[len(points) :], colours[: len(points)]
-        size = cfg.texture_size
-        texture = np.zeros((size, size, 3), np.float32)
-        covered = np.zeros((size, size), bool)
-        texture[rows, cols] = colours
-        covered[rows, cols] = True
-        if labels is None:  # density only
-            vertex_labels = None
-            (texture,) = bake.dilate(covered, max(4, size // 128), texture)
-        else:
-            vertex_labels, labels = labels[len(points) :], labels[: len(points)]
-            label_texture = np.zeros((size, size), np.uint8)
-            label_texture[rows, cols] = labels
-            texture, label_texture = bake.dilate(covered, max(4, size // 128), texture, label_texture)
-        coverage = float(covered.mean())
     else:
         t_uv = t_surface
         coverage = 0.0

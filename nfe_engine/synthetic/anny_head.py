@@ -183,6 +183,23 @@ class AnnyHead:
 
 
 @functools.lru_cache(maxsize=1)
+def anny_quads() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Anny's head with its quads kept (the "head-quads" topology: the same vertices as the head's triangles)
+    -> quads (Q, 4), their corner UV indices (Q, 4) and the UVs (T, 2)."""
+    import anny
+
+    anny_head()  # the cache folder is set, the assets are in place
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = anny.Anny(rig="makehuman-head", topology="head-quads", local_changes="none", facial_actions="none")
+    return (
+        model.faces.long().numpy(),
+        model.face_texture_coordinate_indices.long().numpy(),
+        model.texture_coordinates.float().numpy(),
+    )
+
+
+@functools.lru_cache(maxsize=1)
 def anny_head() -> AnnyHead:
     """The process-wide head model (loading is the expensive part)."""
     return AnnyHead()
