@@ -104,9 +104,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--yaw", type=FINITE.parse, default=None, help="camera yaw in degrees (default: estimated from the landmarks)"
     )
     p.add_argument("--pitch", type=PITCH.parse, default=None, help="camera pitch in degrees (default: estimated)")
-    p.add_argument("--w-steps", type=STEPS.parse, default=200)
-    p.add_argument("--wplus-steps", type=STEPS_OR_NONE.parse, default=100)
-    p.add_argument("--tune-steps", type=STEPS_OR_NONE.parse, default=200, help="pivotal tuning steps (0: none)")
+    p.add_argument("--w-steps", type=STEPS.parse, default=100, help="the most W steps")
+    p.add_argument("--wplus-steps", type=STEPS_OR_NONE.parse, default=50, help="the most W+ steps")
+    p.add_argument(
+        "--tune-steps", type=STEPS_OR_NONE.parse, default=100, help="the most pivotal tuning steps (0: none)"
+    )
+    p.add_argument(
+        "--patience",
+        type=STEPS_OR_NONE.parse,
+        default=20,
+        help="a stage stops when its smoothed loss has not fallen 0.5%% for this many steps; the step counts are "
+        "each stage's most (0: every step runs)",
+    )
     p.add_argument("--aligned", help="also write the aligned crop (.png)")
     p.add_argument(
         "--framed",
@@ -228,11 +237,25 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p, precision=True)
     p.add_argument(
         "what",
-        choices=("render", "synth", "mesh", "mesh-memory", "edit", "invert", "train"),
+        choices=(
+            "render",
+            "synth",
+            "mesh",
+            "mesh-memory",
+            "template",
+            "edit",
+            "edit-paths",
+            "invert",
+            "invert-paths",
+            "train",
+        ),
         help="mesh-memory: the mesh at the defaults on --model and init:nfe_ffhq64, the reference bake beside the "
-        "chunked one, each in its own process (seconds, peak memory, texture difference)",
+        "chunked one, each in its own process (seconds, peak memory, texture difference); edit-paths, "
+        "invert-paths: seconds per step of each fast path beside the reference path, in one run (the large "
+        "configuration: --model init:nfe_ffhq64); template: the template head of --seed's face at the defaults "
+        "(fit, sculpt, 2048² bake) in its own process (seconds, peak memory)",
     )
-    p.add_argument("--steps", type=int, default=100, help="edit: optimisation steps")
+    p.add_argument("--steps", type=int, default=None, help="edit: optimisation steps (100); *-paths: steps timed")
     p.add_argument("--photo", default="astronaut", help="invert: astronaut, grace_hopper or an image path")
     p.add_argument("--batch", type=int, default=8, help="synth: heads per batch")
     p.add_argument("--size", type=int, default=128, help="synth: image size")
@@ -414,6 +437,7 @@ def _cmd_invert(args):
         w_steps=args.w_steps,
         wplus_steps=args.wplus_steps,
         tune_steps=args.tune_steps,
+        patience=args.patience or None,
         job=_job(args),
     )
 
@@ -666,6 +690,10 @@ def _cmd_weights(args) -> dict:
 
 
 def _cmd_bench(args) -> dict:
+    if args.what == "template":
+        from .evaluation.bench import bench_template
+
+        return bench_template(args.model, seed=args.seed, precision=args.precision)
     if args.what == "mesh-memory":
         from .evaluation.bench import bench_mesh_large
 
@@ -677,7 +705,13 @@ def _cmd_bench(args) -> dict:
     if args.what == "edit":
         from .evaluation.bench import bench_edit
 
-        return bench_edit(args.model, steps=args.steps, precision=args.precision)
+        return bench_edit(args.model, steps=args.steps or 100, precision=args.precision)
+    if args.what in ("edit-paths", "invert-paths"):
+        from .evaluation import bench
+
+        if args.what == "edit-paths":
+            return bench.bench_edit_paths(args.model, args.steps or 4, args.precision, rounds=args.repeats)
+        return bench.bench_invert_paths(args.model, steps=args.steps or 3, precision=args.precision)
     if args.what == "invert":
         from .evaluation.bench import bench_invert
 

@@ -4,7 +4,7 @@ import numpy as np
 import torch
 
 from nfe_engine.camera import Camera
-from nfe_engine.editing.mask_edit import _lpips_shrink
+from nfe_engine.editing.mask_edit import lpips_shrink
 from nfe_engine.labels import label_index
 
 CAM = Camera.orbit(20, 5)
@@ -19,10 +19,10 @@ def _edit(engine, face, size, steps, **options):
     return engine.edit(face, CAM, target, steps=steps, size=size, **options)
 
 
-def test_lpips_shrink_is_the_identity_where_no_shrink_is_needed(tiny_engine):
+def testlpips_shrink_is_the_identity_where_no_shrink_is_needed(tiny_engine):
     x = torch.rand(1, 3, 64, 64)
-    assert _lpips_shrink(64, None)(x) is x and _lpips_shrink(64, 64)(x) is x and _lpips_shrink(64, 256)(x) is x
-    assert _lpips_shrink(128, 64)(torch.rand(1, 3, 128, 128)).shape == (1, 3, 64, 64)
+    assert lpips_shrink(64, None)(x) is x and lpips_shrink(64, 64)(x) is x and lpips_shrink(64, 256)(x) is x
+    assert lpips_shrink(128, 64)(torch.rand(1, 3, 128, 128)).shape == (1, 3, 64, 64)
     face = tiny_engine.generate(seed=3)
     reference = _edit(tiny_engine, face, 64, 3, lpips_size=None)
     for lpips_size in (64, 256):  # the default (256) leaves an edit at or under 256 px bit-identical
@@ -66,3 +66,37 @@ def test_bench_edit_paths_times_each_path():
 
     out = bench_edit_paths("init:tiny", steps=2)
     assert set(out["paths"]) == set(EDIT_PATHS) and all(p["per_step_s"] > 0 for p in out["paths"].values())
+    turns = bench_edit_paths("init:tiny", steps=2, rounds=2, paths=("default",))  # the reference always beside
+    assert set(turns["paths"]) == {"reference", "default"}
+    assert all(len(p["rounds_s"]) == 2 for p in turns["paths"].values())
+
+
+def test_an_edit_with_modulated_activations_is_the_weight_forms_edit(tiny_engine):
+    """The synthesis layers' activation form of the modulated convolution (the default) edits as the weight
+    form (the reference for it): each step's losses agree to float rounding and the offsets point the same
+    way (Adam's first steps are nearly sign steps, so a latent gradient entry within rounding of 0 may
+    differ: the offsets are compared by direction, not entry by entry)."""
+    from nfe_engine.networks.layers import set_modulation
+
+    face = tiny_engine.generate(seed=3)
+    runs = {}
+    try:
+        for modulate in ("weights", "activations"):
+            set_modulation(tiny_engine.generator, modulate)
+            losses = []
+            edited = _edit(tiny_engine, face, 64, 4, progress=lambda s, n, t, out=losses: out.append(t))
+            runs[modulate] = (edited.ws - face.ws, losses)
+    finally:
+        set_modulation(tiny_engine.generator, "auto")
+    (d_w, l_w), (d_a, l_a) = runs["weights"], runs["activations"]
+    for a, b in zip(l_a, l_w, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5)
+    assert float(torch.nn.functional.cosine_similarity(d_a.flatten(), d_w.flatten(), dim=0)) > 0.99
+
+
+def test_bench_invert_paths_times_each_path():
+    from nfe_engine.evaluation.bench import INVERT_PATHS, bench_invert_paths
+
+    out = bench_invert_paths("init:tiny", steps=2)
+    assert set(out["paths"]) == set(INVERT_PATHS)
+    assert all(p["w_step_s"] > 0 and p["tuning_step_s"] > 0 for p in out["paths"].values())

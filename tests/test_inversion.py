@@ -99,3 +99,64 @@ def test_framed_image_skips_detection_and_keeps_the_crop(tiny_engine):
     assert np.allclose(info["aligned"], expected[0].permute(1, 2, 0).numpy(), atol=1e-4)  # the whole image, resized
     with pytest.raises(NFEError, match="square"):
         tiny_engine.invert(image[:80], framed=True, w_steps=1, wplus_steps=0, tune_steps=0)
+
+
+def test_plateau_stops_a_flat_loss_after_its_patience_and_never_a_falling_one():
+    from nfe_engine.editing.inversion import Plateau
+
+    falling = Plateau(patience=3, tolerance=0.01, smoothing=0.8)
+    assert not any(falling.update(0.97**i) for i in range(200))  # 3 % a step: always more than the tolerance
+    flat = Plateau(patience=3, tolerance=0.01, smoothing=0.0)  # no smoothing: the raw loss
+    stops = [flat.update(v) for v in (1.0, 0.5, 0.499, 0.498, 0.497)]
+    assert stops == [False, False, False, False, True]  # 0.5 is the last fall of more than 1 %
+    noisy = Plateau(patience=10, tolerance=0.005, smoothing=0.8)
+    rng = np.random.default_rng(0)
+    steps = next(i for i in range(1, 1000) if noisy.update(0.3 + 0.05 * rng.random()))  # noise around a level
+    assert 10 <= steps < 60
+    with pytest.raises(NFEError, match="patience"):
+        Plateau(patience=0, tolerance=0.01, smoothing=0.8)
+
+
+def _framed(engine, **options):
+    image = np.random.default_rng(0).random((96, 96, 3)).astype(np.float32)
+    stages = []
+    face, info = engine.invert(
+        image, framed=True, progress=lambda s, n, stage, losses: stages.append((stage, losses)), **options
+    )
+    return face, info, stages
+
+
+def test_a_stage_stopped_on_its_plateau_is_the_reference_run_of_as_many_steps(tiny_engine):
+    """The early stop only chooses how many steps run: the stopped run (patience 1, so each stage stops at its
+    second step) equals bit for bit the every-step reference path run for those counts; and a patience longer
+    than the stages changes nothing."""
+    stopped, info, stages = _framed(tiny_engine, w_steps=5, wplus_steps=5, tune_steps=5, patience=1, tolerance=0.5)
+    assert [s for s, _ in stages] == ["w", "w", "w+", "w+", "tuning", "tuning"]
+    assert info["steps"] == {"w": 2, "w+": 2, "tuning": 2} and stopped.history[-1]["steps"] == [2, 2, 2]
+    reference, _, _ = _framed(tiny_engine, w_steps=2, wplus_steps=2, tune_steps=2, patience=None)
+    assert stopped.ws.equal(reference.ws) and stopped.tuning.keys() == reference.tuning.keys()
+    assert all(stopped.tuning[k].equal(reference.tuning[k]) for k in reference.tuning)
+    patient, _, _ = _framed(tiny_engine, w_steps=2, wplus_steps=2, tune_steps=2, patience=50)
+    assert patient.ws.equal(reference.ws)
+
+
+def test_inversion_shortcuts_keep_the_reference_loss(tiny_engine):
+    """LPIPS at a size the output does not exceed is the reference path bit for bit; without the coarse
+    gradients the first step's losses are the reference's exactly (the paths part after its update)."""
+    options = {"w_steps": 2, "wplus_steps": 0, "tune_steps": 0, "patience": None}
+    reference, _, ref_stages = _framed(tiny_engine, lpips_size=None, **options)
+    assert tiny_engine.cfg.image_resolution <= 256
+    same, _, _ = _framed(tiny_engine, lpips_size=256, **options)
+    assert same.ws.equal(reference.ws)
+    _, _, stages = _framed(tiny_engine, coarse_grad=False, **options)
+    assert stages[0] == ref_stages[0]
+    shrunk, _, stages = _framed(tiny_engine, lpips_size=tiny_engine.cfg.image_resolution // 2, **options)
+    assert stages[0][1]["mse"] == ref_stages[0][1]["mse"] and stages[0][1]["lpips"] != ref_stages[0][1]["lpips"]
+
+
+def test_bench_invert_reports_the_steps_run_and_the_fit():
+    from nfe_engine.evaluation.bench import bench_invert
+
+    out = bench_invert("init:tiny", "astronaut", w_steps=2, wplus_steps=1, tune_steps=0, patience=None)
+    assert out["steps"] == {"w": 2, "w+": 1, "tuning": 0} and set(out["losses"]) == {"w", "w+"}
+    assert np.isfinite(out["psnr_input_view"]) and out["seconds"] > 0

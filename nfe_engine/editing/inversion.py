@@ -12,6 +12,14 @@
    then W+ (per layer), then pivotal tuning: a copy of the generator's synthesis, decoder and
    super-resolution weights tuned with the latent fixed; the weight offsets travel with the face
    (`Face.tuning`, saved beside the face file).
+
+Each stage's step count is a ceiling: a stage stops when its loss stops falling (`Plateau`: the loss smoothed
+by an exponential moving average has not gone `tolerance` below its best for `patience` steps); `patience=None`
+runs every step (the reference path). LPIPS is taken on the images area-shrunk to at most `lpips_size` (256,
+as EG3D's projector; a model whose output is at most that is unchanged), and `coarse_grad=False` leaves the
+coarse pass's backward out as the mask edit's option does (off by default). The default model's figures under
+these defaults beside the first defaults' (200 / 100 / 200 steps): docs/benchmarks.md, "A photo inversion on a
+large model".
 """
 
 from __future__ import annotations
@@ -30,6 +38,8 @@ from ..errors import Cancelled, NFEError
 from ..face import Face
 from ..model.disentangle import AppearanceStats
 from ..model.precision import training_autocast
+from ..rendering.renderer import coarse_gradients
+from .mask_edit import lpips_shrink
 
 # MediaPipe FaceMesh indices
 LEFT_EYE = (33, 133, 160, 159, 158, 144, 145, 153)
@@ -45,13 +55,50 @@ PITCH_SLOPE = 0.8
 
 @dataclass
 class InversionConfig:
-    w_steps: int = 200
-    wplus_steps: int = 100
-    tune_steps: int = 200  # generator tuning steps (PTI); fewer keep less of the photo (docs/editing.md)
-    lr: float = 0.01
-    tune_lr: float = 3e-4
+    # The most steps of each stage (a stage stops sooner when its loss stops falling: `patience`). Half the
+    # steps of the first defaults (200 / 100 / 200 at lr 0.01 / 3e-4, whose losses still fell at every stage's
+    # end) at 5x / 3.3x the step sizes: the default model's photo figures as good (docs/benchmarks.md).
+    w_steps: int = 100
+    wplus_steps: int = 50
+    tune_steps: int = 100  # generator tuning steps (PTI); fewer keep less of the photo (docs/editing.md)
+    lr: float = 0.05
+    tune_lr: float = 1e-3
     lpips: float = 1.0
     mse: float = 1.0
+    # A stage stops once its smoothed loss has not fallen `tolerance` (relative) below its best for `patience`
+    # steps (`Plateau`); None: every step runs (the reference path).
+    patience: int | None = 20
+    tolerance: float = 0.005
+    smoothing: float = 0.8  # the moving average's factor: each step's loss counts 1 - smoothing
+    # LPIPS on the images area-shrunk to at most this many pixels a side (as EG3D's projector: 256); None: at
+    # the model's output size (the reference path); no change for a model whose output is at most this.
+    lpips_size: int | None = 256
+    coarse_grad: bool = True  # False: the coarse pass's backward left out (as `EditConfig.coarse_grad`)
+
+
+class Plateau:
+    """Whether a loss has stopped falling: its exponential moving average (factor `smoothing`, corrected for
+    its start as Adam's moments are) has not gone below (1 - `tolerance`) x its best for `patience` updates."""
+
+    def __init__(self, patience: int, tolerance: float, smoothing: float):
+        if patience < 1 or not 0 <= tolerance < 1 or not 0 <= smoothing < 1:
+            raise NFEError(
+                f"a plateau test needs patience >= 1, 0 <= tolerance < 1 and 0 <= smoothing < 1; got {patience}, "
+                f"{tolerance}, {smoothing}"
+            )
+        self.patience, self.tolerance, self.smoothing = patience, tolerance, smoothing
+        self.average, self.steps, self.best, self.since_best = 0.0, 0, math.inf, 0
+
+    def update(self, loss: float) -> bool:
+        """Take one step's loss; True when the stage should stop."""
+        self.steps += 1
+        self.average = self.smoothing * self.average + (1 - self.smoothing) * loss
+        smoothed = self.average / (1 - self.smoothing**self.steps)
+        if smoothed < self.best * (1 - self.tolerance):
+            self.best, self.since_best = smoothed, 0
+        else:
+            self.since_best += 1
+        return self.since_best >= self.patience
 
 
 def as_rgb_float(image: np.ndarray) -> np.ndarray:
@@ -171,8 +218,9 @@ def invert(
     dev = engine.device
     target = torch.from_numpy(aligned).permute(2, 0, 1)[None].to(dev) * 2 - 1
     lpips = engine.lpips()
+    lpips_input = lpips_shrink(size, cfg.lpips_size)
     with torch.no_grad(), training_autocast(dev, engine.precision):  # in the precision of each step's features
-        reference = lpips.features(target)  # the photo's VGG features: fixed, so made once
+        reference = lpips.features(lpips_input(target))  # the photo's VGG features: fixed, so made once
     cam = torch.from_numpy(camera.label())[None].float().to(dev)
     G = engine.generator
     total = cfg.w_steps + cfg.wplus_steps + cfg.tune_steps
@@ -180,18 +228,26 @@ def invert(
 
     def loss_of(g, ws):
         with training_autocast(dev, engine.precision):  # the decoders and LPIPS-VGG in bf16 where native
-            image_out = g(ws, cam, jitter=False)["image"]
+            with coarse_gradients(cfg.coarse_grad):
+                image_out = g(ws, cam, jitter=False)["image"]
             if image_out.shape[-1] != size:
                 image_out = F.interpolate(
                     image_out, size=(size, size), mode="bilinear", align_corners=False, antialias=True
                 )
-            terms = {"lpips": lpips.distance(image_out, reference).mean(), "mse": (image_out - target).square().mean()}
+            terms = {
+                "lpips": lpips.distance(lpips_input(image_out), reference).mean(),
+                "mse": (image_out - target).square().mean(),
+            }
         return cfg.lpips * terms["lpips"] + cfg.mse * terms["mse"], terms
+
+    steps_run: dict[str, int] = {}
 
     def run(stage: str, steps: int, params, g, make_ws, lr):
         nonlocal done
         opt = torch.optim.Adam(params, lr=lr)
-        terms = {}
+        plateau = Plateau(cfg.patience, cfg.tolerance, cfg.smoothing) if cfg.patience else None
+        terms, end = {}, done + steps
+        steps_run[stage] = 0
         for _ in range(steps):
             if cancel is not None and cancel():
                 raise Cancelled("inversion cancelled; nothing was written")
@@ -200,8 +256,12 @@ def invert(
             loss.backward()
             opt.step()
             done += 1
+            steps_run[stage] += 1
             if progress is not None:
                 progress(done, total, stage, {k: float(v.detach()) for k, v in terms.items()})
+            if plateau is not None and plateau.update(float(loss.detach())):
+                break
+        done = end  # a stage that stopped early leaves the progress fraction at its end
         return {k: float(v.detach()) for k, v in terms.items()}
 
     num_ws = engine.cfg.num_ws
@@ -235,7 +295,7 @@ def invert(
         "pitch": round(pitch, 2),
         "framed": framed,
         "estimated": None if framed else [round(est_yaw, 2), round(est_pitch, 2)],
-        "steps": [cfg.w_steps, cfg.wplus_steps, cfg.tune_steps],
+        "steps": [steps_run.get(stage, 0) for stage in ("w", "w+", "tuning")],  # as run (each stage's most: config)
     }
     face = Face(ws.cpu(), AppearanceStats(stats.mean.cpu(), stats.std.cpu()), engine.model_id, None, None, [op], tuning)
     return face, {
@@ -245,4 +305,5 @@ def invert(
         "quad": quad.tolist(),
         "aligned": aligned,
         "losses": losses,
+        "steps": {stage: steps_run.get(stage, 0) for stage in ("w", "w+", "tuning")},
     }

@@ -155,7 +155,7 @@ def edit_face(
     cam2world = torch.from_numpy(camera.cam2world).to(dev)[None]
     intrinsics = torch.from_numpy(camera.intrinsics).to(dev)[None]
     lpips = engine.lpips()
-    lpips_input = _lpips_shrink(size, cfg.lpips_size)
+    lpips_input = lpips_shrink(size, cfg.lpips_size)
     with torch.no_grad(), training_autocast(dev, engine.precision):  # in the precision of each step's features
         reference = lpips.features(lpips_input(image0 * keep))  # the outside of the ROI as it was: fixed, made once
     gen = torch.Generator(device=dev).manual_seed(cfg.seed)
@@ -209,7 +209,7 @@ def edit_face(
     return edited
 
 
-def _lpips_shrink(size: int, lpips_size: int | None) -> Callable[[torch.Tensor], torch.Tensor]:
+def lpips_shrink(size: int, lpips_size: int | None) -> Callable[[torch.Tensor], torch.Tensor]:
     """The map LPIPS's inputs (1, 3, size, size) go through: an area shrink to `lpips_size` (EG3D's projector's
     `mode="area"`), or the identity where no shrink is asked for or needed (the reference path, bit for bit)."""
     if lpips_size is None or size <= lpips_size:

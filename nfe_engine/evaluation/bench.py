@@ -17,6 +17,7 @@ import torch
 from ..camera import Camera
 from ..engine import EMBEDDED_MODEL, Engine
 from ..errors import NFEError
+from ..networks.layers import set_modulation
 
 
 def _peak_rss_mb() -> float:
@@ -249,17 +250,29 @@ def bench_edit(
     }
 
 
-EDIT_PATHS = {  # the mask edit's paths `bench_edit_paths` times: EditConfig fields
-    "reference": {"lpips_size": None},
+# The mask edit's paths `bench_edit_paths` times: EditConfig fields, and `modulate`, the synthesis layers' form of
+# the modulated convolution (networks/layers.py; "weights": per-sample weights; the default, "auto": the activation
+# form wherever a gradient is recorded, so in every timed step).
+EDIT_PATHS = {
+    "reference": {"lpips_size": None, "modulate": "weights"},
     "default": {},
-    "lpips_size=256, coarse_grad=False": {"coarse_grad": False},
+    "modulate=weights": {"modulate": "weights"},
+    "coarse_grad=False": {"coarse_grad": False},
 }
 
 
-def bench_edit_paths(model: str = "init:nfe_ffhq64", steps: int = 4, precision: str = "auto") -> dict:
-    """Seconds per step of a mask edit along each of `EDIT_PATHS`, in one process: a 64-row band painted hair
-    (or skin where it is hair) at the frontal camera, any weights (random ones render no face, so no skin is
-    needed). The mean of the steps after the first (whose time holds the setup renders)."""
+def bench_edit_paths(
+    model: str = "init:nfe_ffhq64",
+    steps: int = 4,
+    precision: str = "auto",
+    rounds: int = 1,
+    paths: tuple[str, ...] | None = None,
+) -> dict:
+    """Seconds per step of a mask edit along each of `EDIT_PATHS` (or the named `paths`; the reference always),
+    in one process: a 64-row band painted hair (or skin where it is hair) at the frontal camera, any weights
+    (random ones render no face, so no skin is needed). The mean of the steps after the first (whose time holds
+    the setup renders); with `rounds` > 1 the paths take turns, one edit each a round, and each path's figure
+    is its median over the rounds (a load that drifts meets every path alike)."""
     import numpy as np
 
     if steps < 2:
@@ -277,21 +290,119 @@ def bench_edit_paths(model: str = "init:nfe_ffhq64", steps: int = 4, precision: 
     hair = label_index("hair")
     target = own.copy()
     target[rows, cols] = hair if (own[rows, cols] != hair).any() else label_index("skin")
-    out = {"model": engine.model_id, "precision": engine.precision, "size": size, "steps": steps, "paths": {}}
-    for name, options in EDIT_PATHS.items():
-        stamps = [time.perf_counter()]
-        engine.edit(
-            face,
-            cam,
-            target,
-            steps=steps,
-            size=size,
-            progress=lambda *_, t=stamps: t.append(time.perf_counter()),
+    names = ["reference", *(n for n in (paths or EDIT_PATHS) if n != "reference")]
+    unknown = [n for n in names if n not in EDIT_PATHS]
+    if unknown:
+        raise NFEError(f"unknown edit paths {unknown}; known: {list(EDIT_PATHS)}")
+    out = {"model": engine.model_id, "precision": engine.precision, "size": size, "steps": steps, "rounds": rounds}
+    times: dict[str, list[float]] = {name: [] for name in names}
+    try:
+        for _ in range(rounds):
+            for name in names:
+                options = dict(EDIT_PATHS[name])
+                set_modulation(engine.generator, options.pop("modulate", "auto"))
+                stamps = [time.perf_counter()]
+                engine.edit(
+                    face,
+                    cam,
+                    target,
+                    steps=steps,
+                    size=size,
+                    progress=lambda *_, t=stamps: t.append(time.perf_counter()),
+                    **options,
+                )
+                times[name].append(float(np.mean(np.diff(stamps[1:]))))
+    finally:
+        set_modulation(engine.generator, "auto")
+    out["paths"] = {}
+    for name, seconds in times.items():
+        per_step = float(np.median(seconds))
+        out["paths"][name] = {"per_step_s": round(per_step, 2), "100_steps_min": round(100 * per_step / 60, 1)}
+        if rounds > 1:
+            out["paths"][name]["rounds_s"] = [round(t, 2) for t in seconds]
+    ref = out["paths"]["reference"]["per_step_s"]
+    for path in out["paths"].values():
+        path["x_reference"] = round(path["per_step_s"] / ref, 2)
+    return out
+
+
+# The inversion's paths `bench_invert_paths` times: InversionConfig fields and `modulate` (as EDIT_PATHS). The
+# reference is the path before issue 24 with its steps (200 / 100 / 200); each path's steps give `all_steps_min`.
+INVERT_PATHS = {
+    "reference": {"lpips_size": None, "modulate": "weights", "w_steps": 200, "wplus_steps": 100, "tune_steps": 200},
+    "default": {},
+    "default at the reference's steps": {"w_steps": 200, "wplus_steps": 100, "tune_steps": 200},
+}
+
+
+def bench_invert_paths(model: str = "init:nfe_ffhq64", steps: int = 3, precision: str = "auto") -> dict:
+    """Seconds per step of a photo inversion's latent stage (W) and its generator tuning along each of
+    `INVERT_PATHS`, in one process, on a framed crop of the astronaut photo (no landmarks: any weights): the
+    mean of the steps after the first of each stage, `steps` steps a stage, no early stop. With the
+    defaults' most steps (`InversionConfig`) it gives `all_steps_min`, the time of a run that never stops early."""
+    import numpy as np
+
+    if steps < 2:
+        raise NFEError(f"the inversion's paths are timed over the steps after the first: steps >= 2, got {steps}")
+    from ..editing.inversion import InversionConfig
+
+    engine = Engine.load(model, precision=precision)
+    engine.lpips()
+    photo = np.asarray(sample_photo("astronaut"))[:256, 96:352]  # her face, square
+    cfg = InversionConfig()
+    out = {"model": engine.model_id, "precision": engine.precision, "steps": steps, "paths": {}}
+    timed: dict[tuple, dict] = {}
+    for name, options in INVERT_PATHS.items():
+        options = dict(options)
+        modulate = options.pop("modulate", "auto")
+        most = [options.pop(k, getattr(cfg, k)) for k in ("w_steps", "wplus_steps", "tune_steps")]
+        key = (modulate, *sorted(options.items()))
+        if key in timed:  # a path that differs from one timed only by its steps: the same steps' times
+            per, seconds = timed[key]["per"], timed[key]["seconds"]
+        else:
+            per, seconds = _time_inversion(engine, photo, steps, modulate, options)
+            timed[key] = {"per": per, "seconds": seconds}
+        ceiling = (most[0] + most[1]) * per["w"] + most[2] * per["tuning"]
+        out["paths"][name] = {
+            "w_step_s": round(per["w"], 2),
+            "tuning_step_s": round(per["tuning"], 2),
+            "seconds": round(seconds, 1),
+            "steps_at_most": most,
+            "all_steps_min": round(ceiling / 60, 1),
+        }
+    set_modulation(engine.generator, "auto")
+    ref = out["paths"]["reference"]
+    for path in out["paths"].values():
+        path["x_reference"] = {k: round(path[k] / ref[k], 2) for k in ("w_step_s", "tuning_step_s", "all_steps_min")}
+    return out
+
+
+def _time_inversion(engine, photo, steps: int, modulate: str, options: dict) -> tuple[dict[str, float], float]:
+    """(mean seconds of the W and the tuning steps after each stage's first, seconds in all) of one framed
+    inversion of `steps` + 1 steps a stage, no early stop."""
+    import numpy as np
+
+    set_modulation(engine.generator, modulate)
+    stamps: dict[str, list[float]] = {}
+
+    def progress(step, total, stage, losses):
+        stamps.setdefault(stage, []).append(time.perf_counter())
+
+    t0 = time.perf_counter()
+    try:
+        engine.invert(
+            photo,
+            framed=True,
+            w_steps=steps + 1,
+            wplus_steps=0,
+            tune_steps=steps + 1,
+            patience=None,
+            progress=progress,
             **options,
         )
-        per_step = float(np.mean(np.diff(stamps[1:])))
-        out["paths"][name] = {"per_step_s": round(per_step, 2), "100_steps_min": round(100 * per_step / 60, 1)}
-    return out
+    finally:
+        set_modulation(engine.generator, "auto")
+    return {stage: float(np.mean(np.diff(t))) for stage, t in stamps.items()}, time.perf_counter() - t0
 
 
 def _training_steps(batch: int = 4):
@@ -456,9 +567,15 @@ def sample_photo(name: str):
     return read_image(name)
 
 
-def bench_invert(model: str = "default", photo: str = "astronaut", precision: str = "auto") -> dict:
-    """Inversion of a photo (`sample_photo`) with the default steps (W 200, W+ 100, pivotal tuning 200):
-    landmarks, alignment and pose included (in the total, and in the first stage's time)."""
+def bench_invert(model: str = "default", photo: str = "astronaut", precision: str = "auto", **options) -> dict:
+    """Inversion of a photo (`sample_photo`) at the defaults (`InversionConfig`: at most W 100, W+ 50, pivotal
+    tuning 100 steps, each stage stopping when its loss stops falling): landmarks, alignment and pose included
+    (in the total, and in the first stage's time); the steps each stage ran, each stage's last losses and the
+    PSNR of the inverted face at the estimated pose against the aligned crop (as `scripts/edit_report.py
+    --part photos`). `options`: InversionConfig fields (the first defaults: `w_steps=200, wplus_steps=100,
+    tune_steps=200, lr=0.01, tune_lr=3e-4, patience=None, lpips_size=None`)."""
+    from .model_eval import image_psnr
+
     image = sample_photo(photo)
     engine = Engine.load(model, precision=precision)
     engine.lpips()
@@ -471,14 +588,18 @@ def bench_invert(model: str = "default", photo: str = "astronaut", precision: st
         stages[stage] = round(stages.get(stage, 0.0) + now - last[0], 2)
         last[0] = now
 
-    face, info = engine.invert(image, progress=progress)
+    face, info = engine.invert(image, progress=progress, **options)
     seconds = time.perf_counter() - t0
+    view = engine.render(face, Camera.orbit(info["yaw"], info["pitch"]), None, ("rgb",), jitter=False)["rgb"]
     return {
         "model": engine.model_id,
         "precision": engine.precision,
         "photo": photo,
         "seconds": round(seconds, 1),
         "stages_s": stages,
+        "steps": info["steps"],
+        "losses": info["losses"],
+        "psnr_input_view": round(image_psnr(view, info["aligned"]), 2),
         "yaw": round(info["yaw"], 1),
         "pitch": round(info["pitch"], 1),
         "peak_rss_mb": _peak_rss_mb(),
@@ -549,6 +670,28 @@ def mesh_run(
         "rss_before_mesh_mb": round(before),
         "unwrapper_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0),
     }
+
+
+def bench_template(model: str = "default", seed: int = 0, precision: str = "auto") -> dict:
+    """The template head at the defaults (`Engine.mesh(topology="template")`: fit, sculpt, 2048² bake) for one
+    face, in a fresh process so that its peak memory is its own: seconds per stage and the peak resident size."""
+    import json
+    import subprocess
+    import sys
+
+    code = (
+        "import json, resource, sys, time; from nfe_engine.engine import Engine; "
+        "a = json.loads(sys.argv[1]); e = Engine.load(a['model'], precision=a['precision']); "
+        "f = e.generate(seed=a['seed']); t = time.perf_counter(); m = e.mesh(f, topology='template'); "
+        "print(json.dumps({'seconds': round(time.perf_counter() - t, 2), 'stages': m.stats['seconds'], "
+        "'fit': m.stats['fit']['seconds'], 'chamfer_face': m.stats['fit']['chamfer_face'], "
+        "'peak_memory_gb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}))"
+    )
+    args = json.dumps({"model": model, "seed": seed, "precision": precision})
+    proc = subprocess.run([sys.executable, "-c", code, args], capture_output=True, text=True, check=False)
+    if proc.returncode:
+        raise NFEError(f"template benchmark of {model} failed: {proc.stderr.strip()[-400:]}")
+    return {"model": model, "seed": seed, **json.loads(proc.stdout.strip().splitlines()[-1])}
 
 
 def bench_mesh_large(

@@ -47,7 +47,7 @@ class FitConfig:
     resolution: int = 128  # density grid of the target surface
     target_points: int = 24000  # target points kept (a random subset of the surface's vertices)
     trim: float = 0.08  # pairs farther apart than this fraction of the head's height are ignored
-    landmark_weight: float = 0.5
+    landmark_weight: float = 0.1
     shape_prior: float = 1e-5
     expression: bool = False  # also fit the 52 expressions (else neutral)
     visibility_every: int = 50  # steps between tests of which template points the views see

@@ -3,10 +3,17 @@
 Attribute names (`affine`, `weight`, `bias`, `noise_const`, `noise_strength`, `resample_filter`,
 `const`, `conv0`, `conv1`, `torgb`) are EG3D's, so its state dicts load key for key.
 
-Two formulations of the modulated convolution are kept: `modulated_conv2d_reference` is StyleGAN2's
-fused form (per-sample weights, grouped convolution); `modulated_conv2d` scales activations instead
-(style before, demodulation after a plain convolution), which oneDNN runs much faster on the CPU.
-They are equal up to float rounding; tests hold them so.
+Three formulations of the modulated convolution are kept, equal up to float rounding (tests hold them so):
+- `modulated_conv2d_reference`: StyleGAN2's fused form (per-sample weights, one grouped convolution);
+- `modulated_conv2d` with `modulate="weights"`: each sample's modulated, demodulated weights in a plain
+  convolution of its own;
+- `modulated_conv2d` with `modulate="activations"`: the activations scaled by the styles, one convolution
+  of the whole batch with the shared weight, the output scaled by the demodulation coefficients. Its
+  backward needs no gradient of the convolution's weight unless the weight itself is trained, so an edit's
+  or an inversion's latent optimisation saves a weight-gradient convolution at every layer.
+`SynthesisLayer.modulate` / `ToRGBLayer.modulate` (or `set_modulation` on a whole network) picks the form;
+their default "auto" takes the activation form where a gradient is recorded and the weight form elsewhere
+(a render: there the activation form's two passes over the activations cost more than they save).
 """
 
 from __future__ import annotations
@@ -86,6 +93,9 @@ def modulated_conv2d_reference(
     return x.reshape(n, -1, *x.shape[2:])
 
 
+MODULATIONS = ("activations", "weights")
+
+
 def modulated_conv2d(
     x: torch.Tensor,
     weight: torch.Tensor,
@@ -95,12 +105,19 @@ def modulated_conv2d(
     resample_filter: torch.Tensor | None = None,
     bias: torch.Tensor | None = None,
     gain: float = 1.0,
+    modulate: str = "weights",
 ) -> torch.Tensor:
-    """Same result as `modulated_conv2d_reference` (times `gain`, plus `bias` (O,) when given).
+    """Same result as `modulated_conv2d_reference` (times `gain`, plus `bias` (O,) when given); runs in x's dtype.
 
-    Each sample's modulated, demodulated and gain-scaled weights feed one plain convolution, so no
-    pass over the activations is spent on styles, demodulation, gain or bias; runs in x's dtype.
+    `modulate="weights"`: each sample's modulated, demodulated and gain-scaled weights feed one plain
+    convolution, so no pass over the activations is spent on styles, demodulation, gain or bias.
+    `modulate="activations"`: conv(x * styles, weight) * demodulation * gain + bias, one convolution for the
+    batch; two passes over the activations more, but a backward without the weight's gradient.
     """
+    if modulate == "activations":
+        return _modulated_conv2d_activations(x, weight, styles, up, demodulate, resample_filter, bias, gain)
+    if modulate != "weights":
+        raise ValueError(f"modulate must be one of {MODULATIONS}, got {modulate!r}")
     n = x.shape[0]
     w = weight.unsqueeze(0) * styles.reshape(n, 1, -1, 1, 1)
     if demodulate:
@@ -117,6 +134,48 @@ def modulated_conv2d(
             y = F.conv2d(x[i : i + 1], w[i], bias=b, padding=pad)
         outs.append(y)
     return outs[0] if n == 1 else torch.cat(outs)
+
+
+def _modulated_conv2d_activations(x, weight, styles, up, demodulate, resample_filter, bias, gain) -> torch.Tensor:
+    """`modulated_conv2d(..., modulate="activations")`: the styles scale the input channels, the demodulation
+    coefficients (and the gain) the output channels, around one convolution with the shared weight. Per-channel
+    scales commute with the up-sampling's FIR blur (one filter per channel), so they are applied before it."""
+    n = x.shape[0]
+    scale = None  # per sample and output channel: demodulation times gain (None: nothing to scale)
+    if demodulate:  # rsqrt(sum_{i,k} (W_oik s_i)^2 + 1e-8), as the weight form's per-output norm
+        scale = (styles.square() @ weight.square().sum(dim=[2, 3]).t() + 1e-8).rsqrt() * gain
+    elif gain != 1.0:
+        scale = torch.full((n, weight.shape[0]), float(gain), dtype=styles.dtype, device=styles.device)
+    xs = x * styles.to(x.dtype).reshape(n, -1, 1, 1)
+    w = weight.to(x.dtype)
+    scale = None if scale is None else scale.to(x.dtype).reshape(n, -1, 1, 1)
+    b = None if bias is None else bias.to(x.dtype)
+    if up == 2:
+        y = F.conv_transpose2d(xs, w.transpose(0, 1), stride=2)
+        y = y if scale is None else y * scale
+        return upfirdn2d(y, resample_filter, padding=(1, 1, 1, 1), gain=4, bias=b)
+    y = F.conv2d(xs, w, bias=b if scale is None else None, padding=weight.shape[-1] // 2)
+    if scale is None:
+        return y
+    return y * scale if b is None else torch.addcmul(b.reshape(1, -1, 1, 1), y, scale)
+
+
+def set_modulation(module: nn.Module, modulate: str) -> None:
+    """Every synthesis and to-RGB layer under `module` (a generator, a backbone) takes the given form of
+    the modulated convolution (`MODULATIONS`, or "auto", the default: the activation form where a gradient is
+    recorded); the reference path (`reference=True`) is StyleGAN2's either way."""
+    if modulate not in (*MODULATIONS, "auto"):
+        raise ValueError(f"modulate must be one of {(*MODULATIONS, 'auto')}, got {modulate!r}")
+    for m in module.modules():
+        if isinstance(m, SynthesisLayer | ToRGBLayer):
+            m.modulate = modulate
+
+
+def _modulation(modulate: str, x: torch.Tensor, styles: torch.Tensor) -> str:
+    """The form a layer set to `modulate` takes for this call ("auto": activations where a gradient is recorded)."""
+    if modulate != "auto":
+        return modulate
+    return "activations" if torch.is_grad_enabled() and (x.requires_grad or styles.requires_grad) else "weights"
 
 
 def _lrelu_clamp(x: torch.Tensor, clamp: float | None) -> torch.Tensor:
@@ -150,6 +209,7 @@ class SynthesisLayer(nn.Module):
         self.register_buffer("noise_const", torch.randn(resolution, resolution))
         self.noise_strength = nn.Parameter(torch.zeros([]))
         self.bias = nn.Parameter(torch.zeros(out_channels))
+        self.modulate = "auto"  # the fast path's form of the modulated convolution (`set_modulation`)
 
     def forward(
         self, x: torch.Tensor, w: torch.Tensor, noise_mode: str = "const", reference: bool = False
@@ -164,7 +224,17 @@ class SynthesisLayer(nn.Module):
             return _bias_lrelu_reference(x, self.bias, self.conv_clamp)
         # lrelu(y) * g == lrelu(g * y) for g > 0: the gain goes into weights, bias and noise.
         g = LRELU_GAIN
-        x = modulated_conv2d(x, self.weight, styles, self.up, True, self.resample_filter, self.bias * g, g)
+        x = modulated_conv2d(
+            x,
+            self.weight,
+            styles,
+            self.up,
+            True,
+            self.resample_filter,
+            self.bias * g,
+            g,
+            _modulation(self.modulate, x, styles),
+        )
         noise = self._noise(x, noise_mode, g)
         if noise is not None:
             x = x + noise if torch.is_grad_enabled() and x.requires_grad else x.add_(noise)
@@ -190,6 +260,7 @@ class ToRGBLayer(nn.Module):
         self.weight = nn.Parameter(torch.randn(out_channels, in_channels, 1, 1))
         self.bias = nn.Parameter(torch.zeros(out_channels))
         self.weight_gain = 1 / math.sqrt(in_channels)
+        self.modulate = "auto"  # the fast path's form of the modulated convolution (`set_modulation`)
 
     def forward(self, x: torch.Tensor, w: torch.Tensor, reference: bool = False) -> torch.Tensor:
         """x: (N, I, H, W); w: (N, w_dim) -> (N, O, H, W)."""
@@ -197,7 +268,9 @@ class ToRGBLayer(nn.Module):
         if reference:
             x = modulated_conv2d_reference(x, self.weight, styles, demodulate=False) + self.bias.reshape(1, -1, 1, 1)
         else:
-            x = modulated_conv2d(x, self.weight, styles, demodulate=False, bias=self.bias)
+            x = modulated_conv2d(
+                x, self.weight, styles, demodulate=False, bias=self.bias, modulate=_modulation(self.modulate, x, styles)
+            )
         return x.clamp(-self.conv_clamp, self.conv_clamp) if self.conv_clamp is not None else x
 
 
