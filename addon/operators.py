@@ -283,8 +283,12 @@ class NFE_OT_apply_edit(engine.JobOperator, bpy.types.Operator):
         item.history = json.dumps([*history, result["edit"]])
         _refresh_images(self, scene, item)
         if item.mesh_object is not None:
-            with context.temp_override(scene=scene):
-                bpy.ops.nfe.import_mesh(face_index=list(scene.nfe_faces).index(item))
+            with context.temp_override(scene=scene):  # the topology it has: a template is re-fitted in place
+                bpy.ops.nfe.import_mesh(
+                    face_index=list(scene.nfe_faces).index(item),
+                    topology=item.mesh_topology or "sculpt",
+                    parts=1 if item.mesh_parts else 0,
+                )
 
 
 class NFE_OT_style_transfer(engine.JobOperator, bpy.types.Operator):
@@ -339,19 +343,29 @@ class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
 
 
 class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
-    """Import the face as a textured mesh with part vertex groups where the model has labels (re-import replaces
-    it in place)"""
+    """Import the face as a textured mesh with part vertex groups where the model has labels: its sculpt, or Anny's
+    template head fitted to it with shape keys, eyes and parts (re-import replaces it in place; a template head is
+    updated in place, its shape keys kept)"""
 
     bl_idname = "nfe.import_mesh"
     bl_label = "Import Mesh"
     face_index: IntProperty(default=-1)
     resolution: IntProperty(default=0, description="0: the panel's resolution")
     texture_size: IntProperty(default=0, description="0: the panel's texture size")
+    topology: StringProperty(default="", description="sculpt | template; empty: the panel's Topology")
+    parts: IntProperty(
+        default=-1, min=-1, max=1, description="template: 1 with hair, cloth, accessories, 0 without; -1: the panel's"
+    )
 
     def request(self, context):
         item = _face(context, self.face_index)
         self._face_file = item.path
         s = context.scene.nfe
+        topology = self.topology or s.mesh_topology.lower()
+        if topology not in ("sculpt", "template"):
+            raise EngineError(f"topology must be sculpt or template, got {topology!r}")
+        self._topology = topology
+        self._parts = s.mesh_parts if self.parts < 0 else bool(self.parts)
         self._glb = os.path.join(_job_dir("mesh", item), "head.glb")
         params = {
             "face": item.path,
@@ -359,14 +373,21 @@ class NFE_OT_import_mesh(engine.JobOperator, bpy.types.Operator):
             "resolution": self.resolution or s.mesh_resolution,
             "texture_size": self.texture_size or s.texture_size,
         }
+        if topology == "template":
+            params.update(topology="template", parts=self._parts)
         if not s.mesh_auto_level:
             params["level"] = s.mesh_level
         return "mesh", params
 
     def finish(self, context, result):
         _, item = _face_of(self, context)
-        labels = result["outputs"].get("vertex_labels")  # none from a model without labels (EG3D weights)
-        item.mesh_object = scene_build.import_head(self._glb, labels, item.name, replace=item.mesh_object)
+        outputs = result["outputs"]
+        if self._topology == "template":
+            item.mesh_object = scene_build.import_template(outputs["bundle"], item.name, replace=item.mesh_object)
+        else:
+            labels = outputs.get("vertex_labels")  # none from a model without labels (EG3D weights)
+            item.mesh_object = scene_build.import_head(self._glb, labels, item.name, replace=item.mesh_object)
+        item.mesh_topology, item.mesh_parts = self._topology, self._parts
 
 
 ORBIT_CAMERA = "NFE Camera"

@@ -81,6 +81,10 @@ class NFE_PT_face(bpy.types.Panel):
 
         col = layout.column(align=True)
         col.label(text="Mesh")
+        col.row(align=True).prop(s, "mesh_topology", expand=True)
+        parts = col.row(align=True)
+        parts.active = s.mesh_topology == "TEMPLATE"
+        parts.prop(s, "mesh_parts")
         row = col.row(align=True)
         row.prop(s, "mesh_resolution")
         row.prop(s, "texture_size")

@@ -3,7 +3,15 @@
 from __future__ import annotations
 
 import bpy
-from bpy.props import BoolProperty, CollectionProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 
 class NFE_FaceItem(bpy.types.PropertyGroup):
@@ -16,6 +24,12 @@ class NFE_FaceItem(bpy.types.PropertyGroup):
     mask_image: PointerProperty(name="Mask", type=bpy.types.Image)
     mask_camera: StringProperty(name="Mask camera", description="The engine camera the mask was rendered from (JSON)")
     mesh_object: PointerProperty(name="Mesh", type=bpy.types.Object)
+    mesh_topology: StringProperty(
+        name="Mesh topology",
+        default="sculpt",
+        description="The topology of its imported mesh (sculpt | template): what Apply Edit re-imports",
+    )
+    mesh_parts: BoolProperty(name="Mesh parts", default=True, description="Its template mesh has the covering parts")
 
 
 class NFE_Settings(bpy.types.PropertyGroup):
@@ -25,6 +39,25 @@ class NFE_Settings(bpy.types.PropertyGroup):
     edit_steps: IntProperty(name="Edit steps", default=100, min=1, max=2000)
     donor_index: IntProperty(name="Appearance donor", default=0, min=0)
     mix: FloatProperty(name="Mix", default=1.0, min=0.0, max=1.0)
+    mesh_topology: EnumProperty(
+        name="Topology",
+        items=(
+            (
+                "TEMPLATE",
+                "Template",
+                "Anny's head fitted to the face: quads, UVs, 52 ARKit shape keys, vertex groups per part, eyes as "
+                "objects of their own",
+            ),
+            ("SCULPT", "Sculpt", "The face's own surface (marching cubes): triangles, no shape keys"),
+        ),
+        default="SCULPT",
+    )
+    mesh_parts: BoolProperty(
+        name="Include hair, cloth, accessories",
+        default=True,
+        description="Template: the parts Anny's head does not model (hair, hat, glasses, cloth, jewellery) as objects "
+        "of their own, pieces of the sculpt",
+    )
     mesh_resolution: IntProperty(name="Resolution", default=256, min=32, max=1024)
     texture_size: IntProperty(name="Texture", default=2048, min=64, max=8192)
     mesh_auto_level: BoolProperty(
