@@ -248,23 +248,34 @@ def build_parser() -> argparse.ArgumentParser:
             "invert",
             "invert-paths",
             "train",
+            "large",
         ),
-        help="mesh-memory: the mesh at the defaults on --model and init:nfe_ffhq64, the reference bake beside the "
-        "chunked one, each in its own process (seconds, peak memory, texture difference); edit-paths, "
+        help="large: issue 24's figures for a large configuration in one run, each fast path beside its reference "
+        "(--parts of render: --preset's frame, default ffhq512; edit, invert: --steps steps a path, default 2, "
+        "extrapolated; mesh: --resolution / --texture-size; on --model, default init:nfe_ffhq64 where --model is "
+        "left at default); mesh-memory: the mesh at the defaults on --model and init:nfe_ffhq64, the reference "
+        "bake beside the chunked one, each in its own process (seconds, peak memory, texture difference); edit-paths, "
         "invert-paths: seconds per step of each fast path beside the reference path, in one run (the large "
         "configuration: --model init:nfe_ffhq64); template: the template head of --seed's face at the defaults "
         "(fit, sculpt, 2048² bake) in its own process (seconds, peak memory)",
     )
-    p.add_argument("--steps", type=int, default=None, help="edit: optimisation steps (100); *-paths: steps timed")
+    p.add_argument(
+        "--steps", type=int, default=None, help="edit: optimisation steps (100); *-paths, large: steps timed"
+    )
     p.add_argument("--photo", default="astronaut", help="invert: astronaut, grace_hopper or an image path")
     p.add_argument("--batch", type=int, default=8, help="synth: heads per batch")
     p.add_argument("--size", type=int, default=128, help="synth: image size")
     p.add_argument(
         "--preset",
         default=None,
-        help="render: preset timed (default tiny); mesh: preset whose density grid is timed (default ffhq512)",
+        help="the preset timed (render: default tiny; large: ffhq512; mesh, its density grid: ffhq512)",
     )
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=None, help="repeats (rounds for edit-paths); default 3, large 1")
+    p.add_argument(
+        "--parts", default="render,edit,invert,mesh", help="large: the parts run, comma-separated (default all)"
+    )
+    p.add_argument("--resolution", type=int, default=256, help="large: the mesh's density grid per side")
+    p.add_argument("--texture-size", type=int, default=2048, help="large: the mesh's texture size in pixels")
     p.add_argument("--no-reference", action="store_true", help="skip timing the reference implementations")
     return parser
 
@@ -690,6 +701,21 @@ def _cmd_weights(args) -> dict:
 
 
 def _cmd_bench(args) -> dict:
+    if args.what == "large":
+        from .evaluation.bench import bench_large
+
+        return bench_large(
+            "init:nfe_ffhq64" if args.model == "default" else args.model,
+            render_preset=args.preset or "ffhq512",
+            parts=tuple(p.strip() for p in args.parts.split(",") if p.strip()),
+            steps=args.steps or 2,
+            repeats=args.repeats or 1,
+            precision=args.precision,
+            device=args.device,
+            resolution=args.resolution,
+            texture_size=args.texture_size,
+        )
+    args.repeats = args.repeats or 3
     if args.what == "template":
         from .evaluation.bench import bench_template
 

@@ -39,10 +39,12 @@ def psnr(a: torch.Tensor, b: torch.Tensor, value_range: float = 2.0) -> float:
     return float("inf") if mse == 0 else 10 * math.log10(value_range**2 / mse)
 
 
-def bench_render(preset_name: str, repeats: int = 3, device: str = "cpu", reference: bool = True) -> dict:
+def bench_render(
+    preset_name: str, repeats: int = 3, device: str = "cpu", reference: bool = True, bf16: bool = True
+) -> dict:
     """Full frame (synthesis + neural rendering + super-resolution) and cached-plane frame at the preset's
     output size, with the stage breakdown, for: the fast path in fp32, the fast path with bf16
-    convolutions (and its PSNR against fp32), and the reference implementations."""
+    convolutions (and its PSNR against fp32; `bf16=False` leaves it out), and the reference implementations."""
     engine = Engine.load(f"init:{preset_name}", device=device, precision="fp32")
     g = engine.generator
     face = engine.generate(seed=0)
@@ -83,13 +85,16 @@ def bench_render(preset_name: str, repeats: int = 3, device: str = "cpu", refere
     }
     stages(False, "fp32")  # warm-up: allocator, oneDNN kernels
     report["fast_fp32"], image32 = stages(False, "fp32")
-    stages(False, "bf16")
-    report["fast_bf16"], image16 = stages(False, "bf16")
-    report["bf16_psnr_vs_fp32_db"] = psnr(image16, image32)
+    variants = ["fast_fp32"]
+    if bf16:
+        stages(False, "bf16")
+        report["fast_bf16"], image16 = stages(False, "bf16")
+        report["bf16_psnr_vs_fp32_db"] = psnr(image16, image32)
+        variants.append("fast_bf16")
     if reference:
         report["reference"], image_ref = stages(True, "fp32")
         report["fast_fp32_psnr_vs_reference_db"] = psnr(image32, image_ref)
-        for variant in ("fast_fp32", "fast_bf16"):
+        for variant in variants:
             for frame in ("full", "cached"):
                 report[f"speedup_{frame}_{variant}"] = (
                     report["reference"][f"{frame}_frame_s"] / report[variant][f"{frame}_frame_s"]
@@ -743,4 +748,111 @@ def bench_mesh_large(
                 "label_texels_equal": float((a["label_texture"] == b["label_texture"]).mean()) if same else None,
                 "speedup": round(runs["reference"]["seconds"] / runs["chunked"]["seconds"], 2),
             }
+    return report
+
+
+# `bench_large`'s parts and the issue-24 targets each checks (2 cores, quiet machine): the render's fast frame
+# against the reference's in the same run (fast / reference), the edit's 100 steps and the inversion at the
+# defaults in minutes, the mesh at the defaults in seconds and GB of peak memory.
+LARGE_PARTS = ("render", "edit", "invert", "mesh")
+LARGE_TARGETS = {
+    "render_full_x_reference": 0.2,
+    "render_cached_x_reference": 0.15,
+    "edit_100_steps_min": 3.0,
+    "invert_default_steps_min": 10.0,
+    "mesh_seconds": 60.0,
+    "mesh_peak_gb": 3.0,
+}
+
+
+def machine_info(device: str = "cpu") -> dict:
+    """The machine a benchmark ran on: CPU model and count, torch's threads, native bf16, load averages."""
+    import os
+    import platform
+
+    from ..model.precision import resolve_precision
+
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "native_bf16": resolve_precision("auto", device) == "bf16",
+        "torch": torch.__version__,
+        "device": device,
+        "load_average": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
+    }
+
+
+def bench_large(
+    model: str = "init:nfe_ffhq64",
+    render_preset: str = "ffhq512",
+    parts: tuple[str, ...] = LARGE_PARTS,
+    steps: int = 2,
+    repeats: int = 1,
+    precision: str = "auto",
+    device: str = "cpu",
+    resolution: int = 256,
+    texture_size: int = 2048,
+) -> dict:
+    """Issue 24's figures for a large configuration in one run, each fast path beside its reference: `render`
+    (`bench_render` of `render_preset`'s random weights, the fast frame in fp32 and, where the CPU has native
+    bf16, in bf16, as a share of the reference's), `edit` (`bench_edit_paths` of `model`, `steps` steps a
+    path, extrapolated to 100 steps), `invert` (`bench_invert_paths`, extrapolated to each path's most
+    steps), `mesh` (`bench_mesh_large` of `model` at `resolution` / `texture_size`: seconds and peak memory of
+    the reference and the chunked bake, each in its own process). Each target of `LARGE_TARGETS` is given with
+    the measured figure and whether it is met (the targets are for a quiet machine: see `machine`)."""
+    unknown = [p for p in parts if p not in LARGE_PARTS]
+    if unknown or not parts:
+        raise NFEError(f"unknown parts {unknown or list(parts)}; known: {', '.join(LARGE_PARTS)}")
+    machine = machine_info(device)
+    report: dict = {"benchmark": "large", "model": model, "render_preset": render_preset, "steps": steps}
+    report["machine"] = machine
+    targets: dict[str, dict] = {}
+
+    def target(name: str, value: float, **extra) -> None:
+        targets[name] = {"measured": value, "target": LARGE_TARGETS[name], "met": value <= LARGE_TARGETS[name], **extra}
+
+    t_all = time.perf_counter()
+    if "render" in parts:
+        t0 = time.perf_counter()
+        render = bench_render(render_preset, repeats=repeats, device=device, bf16=machine["native_bf16"])
+        fast = "fast_bf16" if machine["native_bf16"] else "fast_fp32"
+        render["x_reference"] = {
+            variant: {frame: round(1.0 / render[f"speedup_{frame}_{variant}"], 3) for frame in ("full", "cached")}
+            for variant in ("fast_fp32", "fast_bf16")
+            if f"speedup_full_{variant}" in render
+        }
+        render["seconds"] = round(time.perf_counter() - t0, 1)
+        report["render"] = render
+        for frame in ("full", "cached"):
+            target(f"render_{frame}_x_reference", render["x_reference"][fast][frame], path=fast)
+    if "edit" in parts:
+        t0 = time.perf_counter()
+        edit = bench_edit_paths(model, steps=steps, precision=precision, paths=("reference", "default"))
+        edit["seconds"] = round(time.perf_counter() - t0, 1)
+        report["edit"] = edit
+        target("edit_100_steps_min", edit["paths"]["default"]["100_steps_min"], path="default")
+    if "invert" in parts:
+        t0 = time.perf_counter()
+        invert = bench_invert_paths(model, steps=steps, precision=precision)
+        invert["seconds"] = round(time.perf_counter() - t0, 1)
+        report["invert"] = invert
+        target("invert_default_steps_min", invert["paths"]["default"]["all_steps_min"], path="default")
+    if "mesh" in parts:
+        t0 = time.perf_counter()
+        mesh = bench_mesh_large((model,), resolution=resolution, texture_size=texture_size)[model]
+        mesh["resolution"], mesh["texture_size"] = resolution, texture_size
+        mesh["seconds"] = round(time.perf_counter() - t0, 1)
+        report["mesh"] = mesh
+        target("mesh_seconds", mesh["chunked"]["seconds"], path="chunked")
+        target("mesh_peak_gb", round(mesh["chunked"]["peak_rss_mb"] / 1024, 2), path="chunked")
+    report["targets"] = targets
+    report["seconds"] = round(time.perf_counter() - t_all, 1)
+    machine["load_average_end"] = machine_info(device)["load_average"]
     return report
