@@ -24,7 +24,7 @@ import numpy as np
 
 from nfe_engine.engine import Engine
 from nfe_engine.labels import label_index
-from nfe_engine.mesh.template_fit import FACE_LABELS, LabelledSurface, Template, head_height, surface_figures
+from nfe_engine.mesh.template_fit import FACE_LABELS, LabelledSurface, default_template, head_height, surface_figures
 from nfe_engine.synthetic.world import SyntheticWorld
 
 FIRST_SEED = 900_000
@@ -63,7 +63,7 @@ def main() -> None:
     args = ap.parse_args()
     engine = Engine.load(args.model)
     world = SyntheticWorld()
-    template = Template()
+    template = default_template()
     rows = []
     for i in range(args.heads):
         seed = FIRST_SEED + i

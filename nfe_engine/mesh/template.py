@@ -23,7 +23,7 @@ import trimesh
 from ..errors import NFEError
 from ..labels import label_index
 from .extract import MeshConfig, bake_surface, build_mesh, face_field
-from .template_fit import COVERING_LABELS, FitConfig, Template, fit_template, surface_labels
+from .template_fit import COVERING_LABELS, FitConfig, Template, default_template, fit_template, surface_labels
 
 MIN_PART_FACES = 50  # a covering label with fewer sculpt faces than this is noise, not a part
 
@@ -133,7 +133,7 @@ def build_template_mesh(
     report = progress or (lambda stage: None)
     if not 64 <= cfg.texture_size <= 8192:
         raise NFEError(f"texture size must be between 64 and 8192, got {cfg.texture_size}")
-    template = template or Template()
+    template = template or default_template()
     t0 = time.perf_counter()
     report("fit")
     fit = fit_template(engine, face, fit_cfg, template)

@@ -19,6 +19,7 @@ no bone is posed: checked in tests), which makes a step ~10x cheaper than Anny's
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -122,6 +123,13 @@ class Template:
         """Surface samples (S, 3) of `vertices` (V, 3): fixed barycentric points on the outer triangles."""
         corners = vertices[self.faces[self.sample_faces]]  # (S, 3, 3)
         return (self.sample_bary[:, :, None] * corners).sum(1)
+
+
+@functools.lru_cache(maxsize=1)
+def default_template() -> Template:
+    """The process-wide template: building one evaluates Anny once per local change (to find those that move
+    the head), a few seconds that every fit and mesh would otherwise pay again."""
+    return Template()
 
 
 def _rotation(rotvec: torch.Tensor) -> torch.Tensor:
@@ -244,7 +252,7 @@ def fit_surface(surface: LabelledSurface, cfg: FitConfig | None = None, template
     cfg = cfg or FitConfig()
     t0 = time.perf_counter()
     target, target_normals, target_labels = surface.points, surface.normals, surface.labels
-    template = template or Template()
+    template = template or default_template()
 
     covering = np.isin(target_labels, [label_index(n) for n in COVERING_LABELS])
     face_region = np.isin(target_labels, [label_index(n) for n in TEMPLATE_LABELS])
@@ -304,7 +312,7 @@ def fit_surface(surface: LabelledSurface, cfg: FitConfig | None = None, template
     shape_params = [raw_pheno, raw_local] + ([raw_actions] if cfg.expression else [])
     pose_opt = torch.optim.Adam([log_scale, rotvec, translation], lr=cfg.lr * 0.3)
     shape_opt = torch.optim.Adam(shape_params, lr=cfg.lr)
-    face_targets = np.flatnonzero(np.isin(target_labels, [label_index(n) for n in TEMPLATE_LABELS]))
+    face_targets = np.flatnonzero(face_region)
     sample_groups = {k: g for k, g in groups_s.items() if len(g) >= MIN_LANDMARK_POINTS}
     mark_groups = [k for k, g in groups_t.items() if len(g) >= MIN_LANDMARK_POINTS and k in sample_groups]
 
