@@ -30,32 +30,49 @@ scene.cycles.samples = 24
 scene.render.resolution_x = scene.render.resolution_y = size
 light = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", "SUN"))
 light.rotation_euler = (0.9, 0.0, 0.5)
-light.data.energy = 3.0
+light.data.energy = 3.5
 scene.collection.objects.link(light)
 world = bpy.data.worlds.new("World")
-world.color = (0.9, 0.9, 0.9)
+world.color = (0.6, 0.6, 0.6)
 scene.world = world
 
 
-def material(name, wire=False):
+def material(name, colour, roughness=0.6):
     m = bpy.data.materials.new(name)
     m.use_nodes = True
-    nodes, links = m.node_tree.nodes, m.node_tree.links
-    bsdf = nodes["Principled BSDF"]
-    bsdf.inputs["Base Color"].default_value = (0.7, 0.7, 0.7, 1)
-    if wire:  # dark edges on white
-        w = nodes.new("ShaderNodeWireframe")
-        w.use_pixel_size = True
-        w.inputs["Size"].default_value = 1.0
-        mix = nodes.new("ShaderNodeMixRGB")
-        mix.inputs[1].default_value = (0.95, 0.95, 0.95, 1)
-        mix.inputs[2].default_value = (0.05, 0.05, 0.1, 1)
-        links.new(w.outputs["Fac"], mix.inputs["Fac"])
-        links.new(mix.outputs["Color"], bsdf.inputs["Base Color"])
+    bsdf = m.node_tree.nodes["Principled BSDF"]
+    bsdf.inputs["Base Color"].default_value = colour
+    bsdf.inputs["Roughness"].default_value = roughness
     return m
 
 
-clay, wire = material("clay"), material("wire", wire=True)
+clay = material("clay", (0.36, 0.36, 0.36, 1))
+paper, ink = material("paper", (0.8, 0.8, 0.8, 1)), material("ink", (0.02, 0.02, 0.05, 1), 1.0)
+
+
+def wireframe(objects):
+    """The objects' own edges (quads as quads, as Blender's viewport shows them) drawn as thin dark strips on a
+    light surface: a Wireframe modifier over the mesh, its strips in a second material. Returns an undo."""
+    saved = []
+    for o in objects:
+        saved.append((o, list(o.data.materials)))
+        o.data.materials.clear()
+        o.data.materials.append(paper)
+        o.data.materials.append(ink)
+        mod = o.modifiers.new("figure_wire", "WIREFRAME")
+        mod.thickness = 0.0025 * max(objects[0].dimensions)
+        mod.use_replace = False
+        mod.use_even_offset = False
+        mod.material_offset = 1
+
+    def undo():
+        for o, materials in saved:
+            o.modifiers.remove(o.modifiers["figure_wire"])
+            o.data.materials.clear()
+            for m in materials:
+                o.data.materials.append(m)
+
+    return undo
 
 
 def render(name, override=None):
@@ -88,7 +105,9 @@ for seed in seeds:
     covering = [o for o in head.children_recursive if "eye" not in o.name]
     for o in covering:
         o.hide_render = True
-    written[f"{seed}_wireframe"] = render(f"{seed}_wireframe", wire)
+    undo = wireframe([head] + [o for o in head.children_recursive if "eye" in o.name])
+    written[f"{seed}_wireframe"] = render(f"{seed}_wireframe")
+    undo()
     for o in covering:
         o.hide_render = False
     written[f"{seed}_textured"] = render(f"{seed}_textured")

@@ -162,6 +162,23 @@ def _colours(
     return colours.astype(np.float32), labels
 
 
+def _closest_on(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, moves: np.ndarray, max_distance):
+    """points (K, 3) with normals (K, 3): those `moves` (K,) within max_distance of `mesh` replaced by their
+    closest point on it, with its face's normal (libigl's AABB tree)."""
+    import igl
+
+    faces = np.asarray(mesh.faces, np.int64)
+    squared, tri, closest = igl.point_mesh_squared_distance(
+        np.ascontiguousarray(points[moves], np.float64), np.asarray(mesh.vertices, np.float64), faces
+    )
+    near = squared <= max_distance**2
+    idx = np.flatnonzero(moves)[near]
+    points, normals = points.copy(), normals.copy()
+    points[idx] = closest[near]
+    normals[idx] = np.asarray(mesh.face_normals)[tri[near]]
+    return points, normals
+
+
 def face_field(engine, face):
     """The face's radiance field (its planes, de-normalised with its own appearance) for point queries."""
     g = engine.generator_for(face)
@@ -169,15 +186,23 @@ def face_field(engine, face):
     return g.field(normalised, face.appearance.to(engine.device))
 
 
-def bake_surface(engine, face, field_, v, f, uvs, normals, cfg: MeshConfig, occluder: trimesh.Trimesh):
+def bake_surface(engine, face, field_, v, f, uvs, normals, cfg: MeshConfig, occluder: trimesh.Trimesh, onto=None):
     """The texture of a mesh with UVs: vertices v (V, 3), triangles f (F, 3), uvs (V, 2), normals (V, 3), baked at
     cfg.texture_size from the field (and the renders that see each point past `occluder`, cfg.bake == "views");
-    seams dilated. -> texture (T, T, 3), label texture (T, T) or None, vertex colours (V, 3), vertex labels (V,)
-    or None (a field without labels), the share of texels covered."""
+    seams dilated. `onto` = (max_distance, moves (F,) bool): the texels of the faces `moves` take the colour of
+    the closest point of `occluder` within max_distance (a low-poly bake from the high-poly surface: a mesh that
+    lies under the field's surface would see the field's inside). -> texture (T, T, 3), label texture (T, T) or
+    None, vertex colours (V, 3), vertex labels (V,) or None (a field without labels), the share of texels covered."""
     rows, cols, fids, bary = bake.rasterize_uv(uvs, f, cfg.texture_size)
     points = np.einsum("kj,kjd->kd", bary, v[f[fids]])
     texel_normals = np.einsum("kj,kjd->kd", bary, normals[f[fids]])
     texel_normals /= np.linalg.norm(texel_normals, axis=1, keepdims=True).clip(1e-9)
+    if onto is not None:
+        max_distance, moves = onto
+        vertex_moves = np.zeros(len(v), bool)
+        vertex_moves[f[moves]] = True
+        points, texel_normals = _closest_on(occluder, points, texel_normals, moves[fids], max_distance)
+        v, normals = _closest_on(occluder, v, normals, vertex_moves, max_distance)
     # texels and vertices in one pass: the bake views are rendered and rasterised once
     colours, labels = _colours(
         engine, face, field_, np.concatenate([points, v]), np.concatenate([texel_normals, normals]), cfg, occluder

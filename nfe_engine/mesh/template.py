@@ -23,9 +23,18 @@ import trimesh
 from ..errors import NFEError
 from ..labels import label_index
 from .extract import MeshConfig, bake_surface, build_mesh, face_field
-from .template_fit import COVERING_LABELS, FitConfig, Template, default_template, fit_template, surface_labels
+from .template_fit import (
+    COVERING_LABELS,
+    FACE_LABELS,
+    FitConfig,
+    Template,
+    default_template,
+    fit_template,
+    surface_labels,
+)
 
 MIN_PART_FACES = 50  # a covering label with fewer sculpt faces than this is noise, not a part
+TRANSFER_DISTANCE = 0.05  # the bake takes the colour of the field's surface within this share of the head's height
 
 
 @dataclass
@@ -165,7 +174,11 @@ def build_template_mesh(
     v_split = vertices[origin].astype(np.float64)
     head = trimesh.Trimesh(vertices, np.concatenate([quads[:, [0, 1, 2]], quads[:, [2, 3, 0]]]), process=False)
     normals = np.asarray(head.vertex_normals, np.float32)[origin]
-    texture, _, _, _, coverage = bake_surface(engine, face, field_, v_split, tris, split_uvs, normals, cfg, occluder)
+    # the texels take the colour of the field's surface nearest them (the mouth's inside keeps its own)
+    onto = (TRANSFER_DISTANCE * fit.stats["head_height"], np.tile(quad_labels != label_index("mouth"), 2))
+    texture, _, _, _, coverage = bake_surface(
+        engine, face, field_, v_split, tris, split_uvs, normals, cfg, occluder, onto
+    )
     t_bake = time.perf_counter()
 
     eye = quad_labels == label_index("eye")
@@ -186,7 +199,9 @@ def build_template_mesh(
         labels = sculpt.vertex_labels
         if labels is None:  # a model without a geometry decoder: the parser's reading of its renders
             labels = surface_labels(engine, face, sculpt)
-        covering = _covering_parts(sculpt, labels)
+        head_part = out[0]
+        head_mesh = (head_part.vertices, head_part.triangles()[0])
+        covering = _covering_parts(sculpt, labels, fit.stats["head_height"] * cfg.scale, head_mesh)
         out += covering
         if covering:
             textures["sculpt"] = sculpt.texture
@@ -222,19 +237,104 @@ def _vertex_labels(template: Template, vertices, quads, quad_labels, field_) -> 
     return labels
 
 
-def _covering_parts(sculpt, vertex_labels: np.ndarray) -> list[MeshPart]:
+def _covering_parts(sculpt, vertex_labels: np.ndarray, height: float, head=None) -> list[MeshPart]:
     """The sculpt's faces of each covering label (the label two or three of a face's vertices share) as parts,
-    with the sculpt's UVs."""
+    with the sculpt's UVs, made whole (`_pieces`), then `tidy_part` at the head's `height` over `head`."""
     if sculpt.uvs is None:
         return []
     lab = vertex_labels[sculpt.faces]
     face_labels = np.where(lab[:, 1] == lab[:, 2], lab[:, 1], lab[:, 0])
+    first, weld = _weld(sculpt.vertices, 1e-6 * height)
+    whole = trimesh.Trimesh(sculpt.vertices[first], weld[sculpt.faces], process=False)  # adjacent across seams
+    face_part = np.isin(face_labels, [label_index(n) for n in FACE_LABELS if n != "skin"])
     out = []
     for name in COVERING_LABELS:
         keep = face_labels == label_index(name)
         if keep.sum() < MIN_PART_FACES:
             continue
+        keep = _pieces(keep, whole.face_adjacency, face_part)
+        if not keep.any():
+            continue
         f, used, _ = _subset(sculpt.vertices, sculpt.faces, keep)
         labels = np.full(len(used), label_index(name), np.uint8)
-        out.append(MeshPart(name, sculpt.vertices[used], f, sculpt.uvs[sculpt.faces[keep]], "sculpt", labels))
+        vertices = tidy_part(sculpt.vertices[used], f, height, head)
+        out.append(MeshPart(name, vertices, f, sculpt.uvs[sculpt.faces[keep]], "sculpt", labels))
     return out
+
+
+def _pieces(keep: np.ndarray, adjacency: np.ndarray, face_part: np.ndarray) -> np.ndarray:
+    """A covering label's faces (F,) bool made whole: the holes in it (the other faces' pieces it surrounds,
+    under HOLE_SHARE of its size, with no face part such as an ear in them: the label flickers along the
+    sculpt's surface) filled, then its pieces under MIN_PART_FACES dropped. face_part (F,) bool."""
+
+    def components(mask):
+        labels = trimesh.graph.connected_component_labels(adjacency[mask[adjacency].all(axis=1)], node_count=len(mask))
+        return labels, np.bincount(labels[mask], minlength=labels.max() + 1)
+
+    holes, size = components(~keep)
+    parts = np.bincount(holes[~keep & face_part], minlength=len(size)) > 0
+    fill = (size < HOLE_SHARE * keep.sum()) & ~parts
+    fill[np.argmax(size)] = False  # the rest of the head
+    keep = keep | (~keep & fill[holes])
+    pieces, size = components(keep)
+    return keep & (size[pieces] >= MIN_PART_FACES)
+
+
+HOLE_SHARE = 0.05
+PART_OFFSET = 0.004  # covering parts stand this share of the head's height off the sculpt's surface
+EDGE_SMOOTHING = 5  # passes of smoothing along a covering part's open edge
+MAX_LIFT = 0.05  # a covering part is lifted over the head by at most this share of its height
+LIFT_SMOOTHING = 4  # passes spreading a covering part's lift over the head to its neighbours
+
+
+def _weld(vertices: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """The sculpt's vertices (V, 3) are split along its UV seams: one index per position, within `tolerance`.
+    -> first (W,), a vertex of each position; weld (V,), each vertex's position."""
+    _, first, weld = np.unique(np.round(vertices / tolerance), axis=0, return_index=True, return_inverse=True)
+    return first, weld.reshape(-1)
+
+
+def tidy_part(vertices: np.ndarray, faces: np.ndarray, height: float, head=None) -> np.ndarray:
+    """A covering part's vertices (V, 3) of faces (F, 3) made fit to keep: its open edge, which cuts the sculpt
+    along a label boundary in marching-cubes steps, smoothed along itself; then the whole piece moved out along
+    its normals by PART_OFFSET of the head's `height`, and (with `head` = (vertices, triangles) of the template
+    head) every vertex less than that above the head's surface set that far above it: the template's skin,
+    fitted to the face and not to the hair, does not show through a hairline, a cap of hair or a collar."""
+    first, weld = _weld(vertices, 1e-6 * height)  # the seams must neither count as open edges nor open
+    v, faces = vertices[first].astype(np.float64), weld[faces]
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+
+    def neighbour_mean(x, pairs):
+        total = np.zeros_like(x)
+        np.add.at(total, pairs[:, 0], x[pairs[:, 1]])
+        degree = np.bincount(pairs[:, 0], minlength=len(x))
+        return total / np.maximum(degree, 1).reshape((-1,) + (1,) * (x.ndim - 1)), degree > 0
+
+    rim = unique[counts == 1]
+    if len(rim):
+        rim = np.concatenate([rim, rim[:, ::-1]])
+        for _ in range(EDGE_SMOOTHING):
+            mean, on = neighbour_mean(v, rim)
+            v[on] = 0.5 * v[on] + 0.5 * mean[on]
+    gap = PART_OFFSET * height
+    normals = trimesh.Trimesh(v, faces, process=False).vertex_normals
+    v = v + gap * normals
+    if head is not None:  # lift what lies in or on the head out over it, smoothly: under hair, Anny's skull
+        import igl
+
+        from .template_fit import _boundary_edges, beyond_edge
+
+        head_v, head_f = (np.ascontiguousarray(x, t) for x, t in zip(head, (np.float64, np.int64)))
+        open_edges = _boundary_edges(torch.from_numpy(head_f)).numpy()
+        pairs = np.concatenate([unique, unique[:, ::-1]])
+        for _ in range(2):
+            signed, _, closest, head_normals = igl.signed_distance(
+                v, head_v, head_f, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL
+            )
+            lift = np.clip(gap - signed, 0, MAX_LIFT * height)
+            lift[beyond_edge(closest, head_v, open_edges)] = 0  # past the neck's cut: nothing to clear
+            for _ in range(LIFT_SMOOTHING):
+                lift = np.maximum(lift, 0.5 * (lift + neighbour_mean(lift, pairs)[0]))
+            v = v + lift[:, None] * head_normals
+    return v[weld].astype(vertices.dtype)

@@ -110,6 +110,10 @@ class Template:
             self.sample_bary[keep],
             samples[keep],
         )
+        self.boundary_edges = _boundary_edges(self.faces)  # (B, 2): the neck's cut and the eye's gap
+        on_edge = torch.zeros(self.vertex_count, dtype=torch.bool)
+        on_edge[self.boundary_edges.reshape(-1)] = True
+        self.boundary_samples = on_edge[self.faces[self.sample_faces]].any(-1)  # (S,) on a face at the open edge
 
     def rest(self, phenotype: torch.Tensor, local_changes: torch.Tensor, facial_actions: torch.Tensor) -> torch.Tensor:
         """phenotype (6,) in 0..1, local_changes (256,), facial_actions (52,) -> vertices (V, 3), engine axes,
@@ -123,6 +127,26 @@ class Template:
         """Surface samples (S, 3) of `vertices` (V, 3): fixed barycentric points on the outer triangles."""
         corners = vertices[self.faces[self.sample_faces]]  # (S, 3, 3)
         return (self.sample_bary[:, :, None] * corners).sum(1)
+
+
+def _boundary_edges(faces: torch.Tensor) -> torch.Tensor:
+    """The edges (B, 2) of `faces` (F, 3) that only one face has: where the template's surface stops."""
+    edges = torch.cat([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).sort(dim=1).values
+    unique, counts = torch.unique(edges, dim=0, return_counts=True)
+    return unique[counts == 1]
+
+
+def beyond_edge(closest: np.ndarray, vertices: np.ndarray, edges: np.ndarray, tolerance: float = 1e-6) -> np.ndarray:
+    """Which points (P,) have their closest point on the template (`closest` (P, 3)) on one of its open
+    `edges` (B, 2): target points past where the template stops (the body below the neck's cut), which no
+    template shape can reach, so fit and figures leave them out (boundary rejection, as in range-scan ICP)."""
+    if not len(edges):  # a closed surface stops nowhere
+        return np.zeros(len(closest), bool)
+    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]  # (B, 3)
+    ab = b - a
+    t = np.clip(((closest[:, None] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-18), 0, 1)
+    gap = np.linalg.norm(closest[:, None] - (a + t[..., None] * ab), axis=-1).min(axis=1)
+    return gap < tolerance * max(float(np.ptp(vertices, axis=0).max()), 1e-9)
 
 
 @functools.lru_cache(maxsize=1)
@@ -264,6 +288,7 @@ def fit_surface(surface: LabelledSurface, cfg: FitConfig | None = None, template
     tree = cKDTree(target)
     groups_t = _landmark_groups(target, target_labels)
     sample_labels = template.sample_labels.numpy()
+    boundary = template.boundary_samples.numpy()
 
     n_local = len(template.head.local_change_labels)
     shape_idx = torch.tensor(template.shape_changes)
@@ -323,6 +348,7 @@ def fit_surface(surface: LabelledSurface, cfg: FitConfig | None = None, template
         dist, idx = tree.query(s_np, workers=-1)
         ok = torch.from_numpy((dist < trim) & ~covering[idx]) & seen
         dist_b, idx_b = cKDTree(s_np).query(target[face_targets], workers=-1)
+        dist_b[boundary[idx_b]] = np.inf  # target points past the template's open edge: nothing there to fit
         marks = []
         for k in mark_groups:
             si, ti = sample_groups[k], groups_t[k]
@@ -395,7 +421,8 @@ def fit_surface(surface: LabelledSurface, cfg: FitConfig | None = None, template
 def surface_figures(template: Template, vertices: np.ndarray, surface: LabelledSurface) -> dict:
     """Chamfer between the template's face region and the target's, both as the views see them (symmetric mean
     of point-to-surface distances), as a fraction of the height of the template's face region as the views see
-    it; template points under a covering part are left out, as in the fit."""
+    it; template points under a covering part, and target points past the template's open edge, are left
+    out, as in the fit."""
     import igl
 
     v = torch.from_numpy(vertices)
@@ -407,7 +434,9 @@ def surface_figures(template: Template, vertices: np.ndarray, surface: LabelledS
     there, under = surface.nearest(s)
     there = there[~np.isin(under, [label_index(n) for n in COVERING_LABELS])]
     t = surface.points[np.isin(surface.labels, face)]
-    back = np.sqrt(igl.point_mesh_squared_distance(t, vertices.astype(np.float64), template.faces.numpy())[0])
+    v64, faces = vertices.astype(np.float64), template.faces.numpy()
+    squared, _, closest = igl.point_mesh_squared_distance(t, v64, faces)
+    back = np.sqrt(squared[~beyond_edge(closest, v64, template.boundary_edges.numpy())])
     return {
         "head_height": height,
         "chamfer_face": float((there.mean() + back.mean()) / 2 / height),

@@ -89,6 +89,77 @@ def test_fit_finds_the_world_head_it_is(template, world_head):
     assert fit.facial_actions == {}  # neutral unless asked
 
 
+def test_points_past_the_neck_cut_are_left_out(template):
+    """Skin below the template's open neck edge (the body) is past where any template shape reaches: the
+    figure leaves it out, and a point beside the face still counts."""
+    from nfe_engine.mesh.template_fit import beyond_edge
+
+    v = template.rest(torch.full((6,), 0.5), torch.zeros(len(template.head.local_change_labels)), torch.zeros(52))
+    v = v.numpy().astype(np.float64)
+    edges = template.boundary_edges.numpy()
+    assert len(edges) >= 40  # the neck's loop
+    neck = v[np.unique(edges)]
+    below = neck[neck[:, 1] < np.median(neck[:, 1])] - np.array([0, 0.05, 0])  # 5 cm under the cut
+    nose = v[template.faces.numpy()[template.face_labels.numpy() == label_index("nose")].reshape(-1)]
+    beside = nose + np.array([0, 0, 0.02])  # 2 cm in front of the nose
+    import igl
+
+    points = np.concatenate([below, beside])
+    _, _, closest = igl.point_mesh_squared_distance(points, v, template.faces.numpy())
+    past = beyond_edge(closest, v, edges)
+    assert past[: len(below)].all() and not past[len(below) :].any()
+
+
+def test_covering_parts_are_tidied():
+    """A covering part's stepped open edge is smoothed (shorter), and the piece stands PART_OFFSET of the head's
+    height out along its normals, over the template's skin."""
+    import trimesh
+
+    from nfe_engine.mesh.template import PART_OFFSET, tidy_part
+
+    sphere = trimesh.creation.icosphere(4)
+    keep = sphere.triangles_center[:, 2] > 0.3  # a cap cut along triangle edges: a stepped rim
+    used = np.unique(sphere.faces[keep])
+    remap = np.full(len(sphere.vertices), -1)
+    remap[used] = np.arange(len(used))
+    faces, v = remap[sphere.faces[keep]], sphere.vertices[used].astype(np.float32)
+    tidy = tidy_part(v, faces, height=2.0)
+    cap = trimesh.Trimesh(v, faces, process=False)
+    rim = np.unique(
+        np.sort(cap.edges_sorted[trimesh.grouping.group_rows(cap.edges_sorted, require_count=1)], 1), axis=0
+    )
+    length = lambda x: np.linalg.norm(x[rim[:, 0]] - x[rim[:, 1]], axis=1).sum()
+    assert length(tidy) < 0.95 * length(v)
+    inner = np.setdiff1d(np.arange(len(v)), rim.reshape(-1))
+    np.testing.assert_allclose(np.linalg.norm(tidy[inner] - v[inner], axis=1), PART_OFFSET * 2.0, rtol=1e-3)
+    assert tidy.dtype == v.dtype
+    # over a head that bulges through it (a sphere 2 % larger), the piece is lifted clear of the head
+    head = trimesh.creation.icosphere(4, radius=1.02)
+    over = tidy_part(v, faces, height=2.0, head=(head.vertices, head.faces))
+    assert np.linalg.norm(over, axis=1).min() > 1.02 + 0.5 * PART_OFFSET * 2.0
+
+
+def test_texels_take_the_nearest_surface_colour_point():
+    """The template's bake looks up each texel at the field surface's closest point (within the distance,
+    faces asked to move only), with that surface's normal."""
+    import trimesh
+
+    from nfe_engine.mesh.extract import _closest_on
+
+    sphere = trimesh.creation.icosphere(5)
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(30, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    points = np.concatenate([0.97 * d[:10], 0.5 * d[10:20], 0.97 * d[20:]])  # near, far, near but kept
+    normals = np.tile([0.0, 0.0, 1.0], (30, 1))
+    moves = np.arange(30) < 20
+    moved, n = _closest_on(sphere, points, normals, moves, max_distance=0.1)
+    np.testing.assert_allclose(np.linalg.norm(moved[:10], axis=1), 1.0, atol=2e-3)
+    assert (np.einsum("kd,kd->k", n[:10], d[:10]) > 0.99).all()
+    np.testing.assert_array_equal(moved[10:], points[10:])
+    np.testing.assert_array_equal(n[10:], normals[10:])
+
+
 def test_expressions_deform_only_the_face(template):
     """Every ARKit key moves nothing behind the ears (the back of the head stays put when a rig drives them)."""
     from nfe_engine.mesh.template import expression_keys
