@@ -7,7 +7,7 @@ import json
 import os
 
 import bpy
-from bpy.props import FloatProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
 from mathutils import Matrix
 
 from . import engine, installer, properties, scene_build, storage
@@ -321,6 +321,11 @@ class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
     bl_label = "Invert Photo"
     filepath: StringProperty(name="Photo", subtype="FILE_PATH")
     steps: IntProperty(name="Steps", default=0, description="optimisation steps per stage (0: the engine's defaults)")
+    every_step: BoolProperty(
+        name="Every Step",
+        default=False,
+        description="run every step of each stage; off, a stage stops once its loss stops falling (minutes sooner)",
+    )
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -335,6 +340,8 @@ class NFE_OT_invert_photo(engine.JobOperator, bpy.types.Operator):
         params = {"photo": photo, "out": out, "aligned": out[:-4] + "_thumb.png"}
         if self.steps:
             params.update(w_steps=self.steps, wplus_steps=max(1, self.steps // 2), tune_steps=max(1, self.steps // 2))
+        if self.every_step:
+            params["patience"] = 0
         return "invert", params
 
     def finish(self, context, result):

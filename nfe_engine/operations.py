@@ -290,6 +290,7 @@ def invert(
         pitch=info["pitch"],
         estimated_pose=info["estimated_pose"],
         losses=info["losses"],
+        steps=info["steps"],
         precision=engine.precision,
     )
 

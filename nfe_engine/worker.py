@@ -19,7 +19,7 @@ requests (`load` changes it; a model that fails to load leaves the one before in
 Ops: ping, load {model, device, precision?}, generate {seed, truncation, out, thumbnail?, thumbnail_size?},
 render {face, camera, size?, outputs?, appearance?, out_dir}, edit {face, mask, camera, steps?, roi?, out},
 style {face, appearance, mix?, out},
-invert {photo, out, yaw?, pitch?, w_steps?, wplus_steps?, tune_steps?, aligned?, framed?},
+invert {photo, out, yaw?, pitch?, w_steps?, wplus_steps?, tune_steps?, patience?, aligned?, framed?},
 mesh {face, out, resolution?, texture_size?, level?, topology? (sculpt | template), parts?}, shutdown.
 `precision` (fp32 | bf16 | auto, as `nfe --precision`) is the loaded model's: `nfe worker --precision`, or `load`
 (a load without it keeps the worker's).
@@ -215,6 +215,8 @@ class Worker:
         from . import operations
 
         steps = {k: STEPS_OR_NONE.read(p, k) for k in ("w_steps", "wplus_steps", "tune_steps") if p.get(k) is not None}
+        if p.get("patience") is not None:  # 0: every stage runs all its steps
+            steps["patience"] = STEPS_OR_NONE.read(p, "patience") or None
         return operations.invert(
             self._engine,
             p["photo"],

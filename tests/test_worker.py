@@ -226,6 +226,21 @@ def test_errors_keep_the_worker_serving(client, tmp_path):
     assert not any((tmp_path / name).exists() for name in ("m.nfe", "t.nfe", "lg"))
 
 
+def test_invert_takes_its_steps_and_patience(client, tmp_path):
+    """patience 0 runs every step of every stage (the reference path); the result says how many ran; a
+    negative patience is refused with what is accepted."""
+    photo = tmp_path / "photo.png"
+    write_png(photo, np.random.default_rng(0).uniform(size=(64, 64, 3)).astype(np.float32))
+    steps = {"w_steps": 3, "wplus_steps": 2, "tune_steps": 1}
+    client.send("i", "invert", photo=str(photo), out=str(tmp_path / "i.nfe"), framed=True, patience=0, **steps)
+    result = client.until_done("i")[-1]
+    assert result["event"] == "result", result
+    assert result["result"]["steps"] == {"w": 3, "w+": 2, "tuning": 1}
+    client.send("j", "invert", photo=str(photo), out=str(tmp_path / "j.nfe"), framed=True, patience=-1, **steps)
+    assert "0 or more" in client.until_done("j")[-1]["message"]
+    assert not (tmp_path / "j.nfe").exists()
+
+
 def test_malformed_requests_are_answered_and_end_of_input_ends_the_worker(tmp_path):
     lines = [
         {"id": "1", "op": "cancel", "params": [1]},

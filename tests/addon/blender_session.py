@@ -97,7 +97,7 @@ report["bad_mask_unchanged"] = face.path == path_before
 import matplotlib  # noqa: E402
 
 hopper = os.path.join(matplotlib.get_data_path(), "sample_data", "grace_hopper.jpg")
-bpy.ops.nfe.invert_photo(filepath=hopper, steps=1)
+bpy.ops.nfe.invert_photo(filepath=hopper, steps=1, every_step=True)
 report["inverted"] = scene.nfe_faces[-1].name
 
 # a failed job (a photo without a face): the engine's message, the scene and the face folder as they were
