@@ -4,7 +4,9 @@
 ones (`TriPlaneField` does both), so each term reaches the decoder the paper gives it:
   occupancy  binary cross-entropy of the opacity a ray sample of length δ would have there,
              α = 1 - exp(-softplus(σ - 1) δ) as the ray marcher computes it, against inside / outside,
-             at points near the surface and at fresh points away from it;
+             at points near the surface; at fresh points away from every surface, the opacity of a whole
+             ray through such density (length L = ray_end - ray_start) against 0: a ray meets all of its
+             samples' fog, so measured over one sample free space would be held ~100x too weakly;
   colour     L1 of Ψapp's RGB (colour features 0..2, in [0, 1]) to the world's shaded colour;
   labels     cross-entropy of Ψgeo's logits to the surface's label;
 colour and labels at visible surface points moved inside by up to `SHELL` along the normal (where a
@@ -27,7 +29,7 @@ def point_batch(
 ) -> dict[str, torch.Tensor]:
     """Points of `heads` (B,) of a point set (`build_point_set`); counts = (surface, near, free) per head.
     Returns surface (B, S, 3), rgb (B, S, 3) in [0, 1], label (B, S) long, occupancy_points (B, N + F, 3),
-    inside (B, N + F) float, valid (B, N + F) float."""
+    inside (B, N + F) float, valid (B, N + F) float, free (B, N + F) float: 1 at the points away from every surface."""
     n_surface, n_near, n_free = counts
     surf_idx = np.stack([_balanced(truth["surface_label"][h], n_surface, rng) for h in heads])
     rows = heads[:, None]
@@ -46,6 +48,7 @@ def point_batch(
         "occupancy_points": torch.from_numpy(occ_pts),
         "inside": torch.from_numpy(inside.astype(np.float32)),
         "valid": torch.from_numpy(valid.astype(np.float32)),
+        "free": torch.from_numpy(np.repeat([[0.0] * n_near + [1.0] * n_free], len(heads), axis=0).astype(np.float32)),
     }
 
 
@@ -56,16 +59,19 @@ def _balanced(labels: np.ndarray, count: int, rng: np.random.Generator) -> np.nd
     return rng.choice(len(labels), size=count, p=weight / weight.sum())
 
 
-def field_losses(field: TriPlaneField, batch: dict[str, torch.Tensor], delta: float) -> dict[str, torch.Tensor]:
+def field_losses(
+    field: TriPlaneField, batch: dict[str, torch.Tensor], delta: float, ray_length: float
+) -> dict[str, torch.Tensor]:
     """The three point terms for the heads of `field` (batch from `point_batch`, on the field's device);
-    `delta`: the ray-sample length the occupancy's opacity is measured over."""
+    `delta`: the ray-sample length the occupancy's opacity is measured over near the surface, `ray_length`
+    the length it is measured over in free space."""
     n_surface = batch["surface"].shape[1]
     points = torch.cat([batch["surface"], batch["occupancy_points"]], dim=1)
     sigma, features = field(points)
     density = F.softplus(sigma[:, n_surface:, 0].float() - 1) * delta  # -log(1 - alpha)
-    log_free = -density
     log_inside = torch.log(-torch.expm1(-density.clamp(min=1e-6)))
     inside, valid = batch["inside"], batch["valid"]
+    log_free = -density * (1 + batch["free"] * (ray_length / delta - 1))  # over one sample, or a whole ray
     bce = -(inside * log_inside + (1 - inside) * log_free)
     colour = features[:, :n_surface, :3].float()
     logits = features[:, :n_surface, -NUM_LABELS:].float()

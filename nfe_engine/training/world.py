@@ -64,6 +64,11 @@ def sample_delta(G: TriPlaneGenerator) -> float:
     return (r.ray_end - r.ray_start) / (r.depth_resolution + r.depth_resolution_importance)
 
 
+def ray_length(G: TriPlaneGenerator) -> float:
+    """The length of G's rays: the occupancy term asks free space for the opacity a whole ray would see."""
+    return G.cfg.rendering.ray_end - G.cfg.rendering.ray_start
+
+
 def patch_targets(
     t: dict[str, torch.Tensor], count: int, raw_size: int, white_back: bool, rng: np.random.Generator
 ) -> dict[str, torch.Tensor]:
@@ -115,7 +120,7 @@ def world_losses(
     weights = active_weights(cfg)
     ws = G.backbone.mapping(t["z"], cond)
     normalised, stats = G.normalised_planes(ws)
-    terms = field_losses(G.field(normalised, stats), points, sample_delta(G))
+    terms = field_losses(G.field(normalised, stats), points, sample_delta(G), ray_length(G))
     b = cfg.batch
     if any(k in weights for k in IMAGE_TERMS):
         own = AppearanceStats(stats.mean[:b], stats.std[:b])

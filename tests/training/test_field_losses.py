@@ -12,7 +12,7 @@ from nfe_engine.model.generator import TriPlaneGenerator
 from nfe_engine.synthetic.point_truth import SHELL, PointSet, head_truth
 from nfe_engine.synthetic.world import SyntheticWorld
 from nfe_engine.training.field_losses import field_losses, point_batch, point_metrics
-from nfe_engine.training.world import sample_delta
+from nfe_engine.training.world import ray_length, sample_delta
 
 SEEDS = (900_010, 900_011)
 
@@ -56,11 +56,12 @@ def test_terms_are_finite_for_any_density():
         "occupancy_points": pts,
         "inside": (torch.rand(1, 64) > 0.5).float(),
         "valid": torch.ones(1, 64),
+        "free": (torch.arange(64) >= 32).float()[None],
     }
     for shift in (-1e4, 0.0, 1e4):  # empty, ordinary, saturated
         with torch.no_grad():
             G.decoder.geo_net[-1].bias[0] += shift
-        terms = field_losses(G.field(normalised.detach(), stats), batch, sample_delta(G))
+        terms = field_losses(G.field(normalised.detach(), stats), batch, sample_delta(G), ray_length(G))
         assert all(torch.isfinite(v) for v in terms.values())
         terms["occupancy"].backward()
         assert all(torch.isfinite(p.grad).all() for p in G.decoder.parameters() if p.grad is not None)
@@ -77,19 +78,22 @@ def test_a_field_learns_the_truth_at_points(truth):
     opt = torch.optim.Adam(G.parameters(), lr=3e-3, betas=(0.0, 0.99))
     rng = np.random.default_rng(1)
     held = point_batch(truth, np.array([0, 1]), (1024, 1024, 1024), np.random.default_rng(99))
-    delta = sample_delta(G)
+    delta, length = sample_delta(G), ray_length(G)
 
     @torch.no_grad()
     def metrics():
         ws = G.backbone.mapping(z, torch.zeros(2, 25))
         field = G.field(*G.normalised_planes(ws))
-        return {**point_metrics(field, held, delta), "occupancy": float(field_losses(field, held, delta)["occupancy"])}
+        return {
+            **point_metrics(field, held, delta),
+            "occupancy": float(field_losses(field, held, delta, length)["occupancy"]),
+        }
 
     before = metrics()
     for _ in range(60):
         batch = point_batch(truth, np.array([0, 1]), (512, 512, 512), rng)
         ws = G.backbone.mapping(z, torch.zeros(2, 25))
-        terms = field_losses(G.field(*G.normalised_planes(ws)), batch, delta)
+        terms = field_losses(G.field(*G.normalised_planes(ws)), batch, delta, length)
         opt.zero_grad()
         (terms["occupancy"] + 5 * terms["colour"] + terms["labels"]).backward()
         opt.step()

@@ -1,0 +1,113 @@
+"""Where a model's geometry is wrong, quickly (about 2 minutes on one core): on the first --heads held-out
+heads of `nfe eval`'s view set (two views each, 128²), depth error per world label (of the depth range, on
+pixels both the world and the model cover), silhouette IoU, PSNR and the mean IoU of the rendered labels over
+the labels present, beside the depth error of another world head (the next seed) as a floor of no knowledge.
+
+A model is a model file, `default`, or a training run's folder (its checkpoint.pt, read while the run goes on).
+Run: .venv/bin/python scripts/geometry_probe.py MODEL [MODEL ...] [--heads 20] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nfe_engine.camera import Camera
+from nfe_engine.engine import Engine
+from nfe_engine.evaluation.model_eval import EVAL_SET
+from nfe_engine.labels import LABEL_NAMES, NUM_LABELS
+from nfe_engine.training.view_sets import render_view_set
+
+
+def model_file(model: str, folder: str) -> tuple[str, int | None]:
+    """A model file for `model`; a run folder's checkpoint is written as one (with the run's step)."""
+    run = Path(model)
+    if not (run.is_dir() and (run / "checkpoint.pt").exists()):
+        return model, None
+    from nfe_engine.formats.model_file import save_model
+    from nfe_engine.training.configs import WorldTrainConfig
+    from nfe_engine.training.world import world_generator
+
+    state = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)
+    config = json.loads(state["extra"])["config"]
+    known = {f.name for f in dataclasses.fields(WorldTrainConfig)}
+    G = world_generator(WorldTrainConfig(**{k: v for k, v in config.items() if k in known}))  # its shapes
+    G.load_state_dict(state["modules"]["G"])
+    path = str(Path(folder) / f"{run.name}.safetensors")
+    save_model(path, G.eval(), source=f"checkpoint of {run}", extra={"steps": int(state["step"])})
+    return path, int(state["step"])
+
+
+def probe(model: str, data: dict, heads: int) -> dict:
+    engine = Engine.load(model, precision="fp32")
+    depth_range = engine.cfg.rendering.ray_end - engine.cfg.rendering.ray_start
+    err, count, floor, floor_count = (np.zeros(NUM_LABELS) for _ in range(4))
+    confusion = np.zeros((NUM_LABELS, NUM_LABELS), np.int64)
+    silhouette, psnr = [], []
+    size = data["rgb"].shape[2]
+    for h in range(heads):
+        face = engine.generate(int(data["seeds"][h]), truncation=1.0)
+        other = (h + 1) % heads
+        for v in range(data["rgb"].shape[1]):
+            out = engine.render(
+                face,
+                Camera.from_label(data["cameras"][h, v]),
+                size,
+                ("rgb", "labels", "depth", "opacity"),
+                jitter=False,
+            )
+            truth_depth, labels = data["depth"][h, v].astype(np.float32), data["labels"][h, v].astype(np.int64)
+            opaque = data["opacity"][h, v] > 250
+            hit = opaque & (out["opacity"] > 0.5)
+            hit_other = opaque & (data["opacity"][other, v] > 250)
+            np.add.at(err, labels[hit], np.abs(out["depth"] - truth_depth)[hit])
+            np.add.at(count, labels[hit], 1)
+            np.add.at(floor, labels[hit_other], np.abs(data["depth"][other, v] - truth_depth)[hit_other])
+            np.add.at(floor_count, labels[hit_other], 1)
+            mine = out["opacity"] > 0.5
+            silhouette.append((opaque & mine).sum() / max((opaque | mine).sum(), 1))
+            psnr.append(-10 * np.log10(((out["rgb"] - data["rgb"][h, v] / 255.0) ** 2).mean()))
+            confusion += np.bincount(
+                labels.reshape(-1) * NUM_LABELS + out["labels"].reshape(-1), minlength=NUM_LABELS**2
+            ).reshape(NUM_LABELS, NUM_LABELS)
+    inter = np.diag(confusion)
+    union = confusion.sum(0) + confusion.sum(1) - inter
+    present = confusion.sum(1) > 0
+    return {
+        "depth_error": float(err.sum() / count.sum() / depth_range),
+        "depth_error_other_head": float(floor.sum() / floor_count.sum() / depth_range),
+        "silhouette_iou": float(np.mean(silhouette)),
+        "psnr": float(np.mean(psnr)),
+        "miou": float((inter / np.maximum(union, 1))[present].mean()),
+        "iou": {LABEL_NAMES[i]: round(float(inter[i] / union[i]), 3) for i in np.flatnonzero(present)},
+        "depth_error_by_label": {
+            LABEL_NAMES[i]: round(float(err[i] / count[i] / depth_range), 4) for i in np.flatnonzero(count)
+        },
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("models", nargs="+")
+    ap.add_argument("--heads", type=int, default=20)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    data = render_view_set(EVAL_SET, "out/eval_data")
+    results = {}
+    with tempfile.TemporaryDirectory() as folder:
+        for model in args.models:
+            path, step = model_file(model, folder)
+            results[model] = {"step": step, **probe(path, data, min(args.heads, len(data["seeds"])))}
+            print(json.dumps({model: results[model]}))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"heads": args.heads, "models": results}, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
