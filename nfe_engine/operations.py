@@ -262,7 +262,7 @@ def invert(
     **steps,
 ) -> Result:
     """A photo file as a face file `out` (with its pivotal tuning beside it); `aligned` also writes the
-    aligned crop. `steps`: w_steps, wplus_steps, tune_steps."""
+    aligned crop. `steps`: w_steps, wplus_steps, tune_steps, patience (None: every step)."""
     job = job or Job()
     check_face_output(out)
     if aligned:

@@ -1,7 +1,8 @@
 """Where a model's geometry is wrong, quickly (about 2 minutes on one core): on the first --heads held-out
 heads of `nfe eval`'s view set (two views each, 128²), depth error per world label (of the depth range, on
 pixels both the world and the model cover), silhouette IoU, PSNR and the mean IoU of the rendered labels over
-the labels present, beside the depth error of another world head (the next seed) as a floor of no knowledge.
+the labels present, beside the depth error of another world head (the next seed) from the same cameras: a
+floor of no knowledge.
 
 A model is a model file, `default`, or a training run's folder (its checkpoint.pt, read while the run goes on).
 Run: .venv/bin/python scripts/geometry_probe.py MODEL [MODEL ...] [--heads 20] [--json out.json]
@@ -25,11 +26,11 @@ from nfe_engine.labels import LABEL_NAMES, NUM_LABELS
 from nfe_engine.training.view_sets import render_view_set
 
 
-def model_file(model: str, folder: str) -> tuple[str, int | None]:
-    """A model file for `model`; a run folder's checkpoint is written as one (with the run's step)."""
+def model_file(model: str, folder: str) -> tuple[str, dict]:
+    """A model file for `model`; a run folder's checkpoint is written as one (-> its step and settings)."""
     run = Path(model)
     if not (run.is_dir() and (run / "checkpoint.pt").exists()):
-        return model, None
+        return model, {}
     from nfe_engine.formats.model_file import save_model
     from nfe_engine.training.configs import WorldTrainConfig
     from nfe_engine.training.world import world_generator
@@ -41,10 +42,26 @@ def model_file(model: str, folder: str) -> tuple[str, int | None]:
     G.load_state_dict(state["modules"]["G"])
     path = str(Path(folder) / f"{run.name}.safetensors")
     save_model(path, G.eval(), source=f"checkpoint of {run}", extra={"steps": int(state["step"])})
-    return path, int(state["step"])
+    settings = {k: config.get(k) for k in ("init", "heads", "steps", "lr", "weights", "without")}
+    return path, {"step": int(state["step"]), "config": settings}
 
 
-def probe(model: str, data: dict, heads: int) -> dict:
+def other_heads(data: dict, heads: int) -> dict:
+    """The world's next head (seed order, wrapping) rendered from each head's own cameras: the depth error of
+    a model that knows nothing of the head but the world's average build, pose and camera."""
+    from nfe_engine.synthetic.world import SyntheticWorld
+
+    world, size = SyntheticWorld(), data["rgb"].shape[2]
+    out = []
+    for h in range(heads):
+        cams = [Camera.from_label(c) for c in data["cameras"][h]]
+        seed = int(data["seeds"][(h + 1) % heads])
+        r = world.render([SyntheticWorld.params(seed=seed)] * len(cams), cams, size)
+        out.append({"depth": r["depth"], "opacity": r["opacity"]})
+    return out
+
+
+def probe(model: str, data: dict, heads: int, others: list[dict]) -> dict:
     engine = Engine.load(model, precision="fp32")
     depth_range = engine.cfg.rendering.ray_end - engine.cfg.rendering.ray_start
     err, count, floor, floor_count = (np.zeros(NUM_LABELS) for _ in range(4))
@@ -53,7 +70,6 @@ def probe(model: str, data: dict, heads: int) -> dict:
     size = data["rgb"].shape[2]
     for h in range(heads):
         face = engine.generate(int(data["seeds"][h]), truncation=1.0)
-        other = (h + 1) % heads
         for v in range(data["rgb"].shape[1]):
             out = engine.render(
                 face,
@@ -65,10 +81,11 @@ def probe(model: str, data: dict, heads: int) -> dict:
             truth_depth, labels = data["depth"][h, v].astype(np.float32), data["labels"][h, v].astype(np.int64)
             opaque = data["opacity"][h, v] > 250
             hit = opaque & (out["opacity"] > 0.5)
-            hit_other = opaque & (data["opacity"][other, v] > 250)
+            other_depth = others[h]["depth"][v]
+            hit_other = opaque & (others[h]["opacity"][v] > 0.98)
             np.add.at(err, labels[hit], np.abs(out["depth"] - truth_depth)[hit])
             np.add.at(count, labels[hit], 1)
-            np.add.at(floor, labels[hit_other], np.abs(data["depth"][other, v] - truth_depth)[hit_other])
+            np.add.at(floor, labels[hit_other], np.abs(other_depth - truth_depth)[hit_other])
             np.add.at(floor_count, labels[hit_other], 1)
             mine = out["opacity"] > 0.5
             silhouette.append((opaque & mine).sum() / max((opaque | mine).sum(), 1))
@@ -99,14 +116,17 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     data = render_view_set(EVAL_SET, "out/eval_data")
+    heads = min(args.heads, len(data["seeds"]))
+    others = other_heads(data, heads)
     results = {}
     with tempfile.TemporaryDirectory() as folder:
         for model in args.models:
-            path, step = model_file(model, folder)
-            results[model] = {"step": step, **probe(path, data, min(args.heads, len(data["seeds"])))}
+            path, run = model_file(model, folder)
+            results[model] = {**run, **probe(path, data, heads, others)}
             print(json.dumps({model: results[model]}))
     if args.json:
-        Path(args.json).write_text(json.dumps({"heads": args.heads, "models": results}, indent=1) + "\n")
+        command = "scripts/geometry_probe.py " + " ".join(args.models) + f" --heads {heads}"
+        Path(args.json).write_text(json.dumps({"command": command, "heads": heads, "models": results}, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ All in world units (y up, the face toward +z), times `scale`.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -198,7 +199,7 @@ def build_template_mesh(
     if parts:
         labels = sculpt.vertex_labels
         if labels is None:  # a model without a geometry decoder: the parser's reading of its renders
-            labels = surface_labels(engine, face, sculpt)
+            labels = surface_labels(engine, face, dataclasses.replace(sculpt, vertices=sculpt.vertices / cfg.scale))
         head_part = out[0]
         head_mesh = (head_part.vertices, head_part.triangles()[0])
         covering = _covering_parts(sculpt, labels, fit.stats["head_height"] * cfg.scale, head_mesh)
@@ -273,7 +274,10 @@ def _pieces(keep: np.ndarray, adjacency: np.ndarray, face_part: np.ndarray) -> n
 
     holes, size = components(~keep)
     parts = np.bincount(holes[~keep & face_part], minlength=len(size)) > 0
-    fill = (size < HOLE_SHARE * keep.sum()) & ~parts
+    across = adjacency[keep[adjacency].sum(axis=1) == 1]  # face pairs across the label's edge
+    outside = np.where(keep[across[:, 0]], across[:, 1], across[:, 0])
+    touches = np.bincount(holes[outside], minlength=len(size)) > 0  # not a detached piece such as an earring
+    fill = (size < HOLE_SHARE * keep.sum()) & ~parts & touches
     fill[np.argmax(size)] = False  # the rest of the head
     keep = keep | (~keep & fill[holes])
     pieces, size = components(keep)
@@ -283,7 +287,7 @@ def _pieces(keep: np.ndarray, adjacency: np.ndarray, face_part: np.ndarray) -> n
 HOLE_SHARE = 0.05
 PART_OFFSET = 0.004  # covering parts stand this share of the head's height off the sculpt's surface
 EDGE_SMOOTHING = 5  # passes of smoothing along a covering part's open edge
-MAX_LIFT = 0.05  # a covering part is lifted over the head by at most this share of its height
+MAX_LIFT = 0.05  # a covering part is lifted over the head by at most this share of the head's height
 LIFT_SMOOTHING = 4  # passes spreading a covering part's lift over the head to its neighbours
 
 
@@ -323,18 +327,21 @@ def tidy_part(vertices: np.ndarray, faces: np.ndarray, height: float, head=None)
     if head is not None:  # lift what lies in or on the head out over it, smoothly: under hair, Anny's skull
         import igl
 
-        from .template_fit import _boundary_edges, beyond_edge
+        from .template_fit import beyond_edge, neck_edges
 
         head_v, head_f = (np.ascontiguousarray(x, t) for x, t in zip(head, (np.float64, np.int64)))
-        open_edges = _boundary_edges(torch.from_numpy(head_f)).numpy()
+        open_edges = neck_edges(torch.from_numpy(head_f)).numpy()
         pairs = np.concatenate([unique, unique[:, ::-1]])
+        lifted = np.zeros(len(v))
         for _ in range(2):
             signed, _, closest, head_normals = igl.signed_distance(
                 v, head_v, head_f, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL
             )
-            lift = np.clip(gap - signed, 0, MAX_LIFT * height)
+            lift = np.clip(gap - signed, 0, None)
             lift[beyond_edge(closest, head_v, open_edges)] = 0  # past the neck's cut: nothing to clear
             for _ in range(LIFT_SMOOTHING):
                 lift = np.maximum(lift, 0.5 * (lift + neighbour_mean(lift, pairs)[0]))
+            lift = np.minimum(lift, MAX_LIFT * height - lifted)  # in all, at most MAX_LIFT
+            lifted += lift
             v = v + lift[:, None] * head_normals
     return v[weld].astype(vertices.dtype)

@@ -110,10 +110,7 @@ class Template:
             self.sample_bary[keep],
             samples[keep],
         )
-        self.boundary_edges = _boundary_edges(self.faces)  # (B, 2): the neck's cut and the eye's gap
-        on_edge = torch.zeros(self.vertex_count, dtype=torch.bool)
-        on_edge[self.boundary_edges.reshape(-1)] = True
-        self.boundary_samples = on_edge[self.faces[self.sample_faces]].any(-1)  # (S,) on a face at the open edge
+        self.boundary_edges = neck_edges(self.faces)  # (B, 2): where the head stops
 
     def rest(self, phenotype: torch.Tensor, local_changes: torch.Tensor, facial_actions: torch.Tensor) -> torch.Tensor:
         """phenotype (6,) in 0..1, local_changes (256,), facial_actions (52,) -> vertices (V, 3), engine axes,
@@ -134,6 +131,21 @@ def _boundary_edges(faces: torch.Tensor) -> torch.Tensor:
     edges = torch.cat([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).sort(dim=1).values
     unique, counts = torch.unique(edges, dim=0, return_counts=True)
     return unique[counts == 1]
+
+
+def neck_edges(faces: torch.Tensor) -> torch.Tensor:
+    """The longest loop (B, 2) of `faces`' open edges: the neck's cut (Anny's right eyeball has a small gap
+    of its own, which no target point lies past)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edges = _boundary_edges(faces).numpy()
+    if not len(edges):  # closed
+        return torch.from_numpy(edges)
+    n = int(faces.max()) + 1
+    _, loop = connected_components(coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)))
+    counts = np.bincount(loop[edges[:, 0]])
+    return torch.from_numpy(edges[loop[edges[:, 0]] == np.argmax(counts)])
 
 
 def beyond_edge(closest: np.ndarray, vertices: np.ndarray, edges: np.ndarray, tolerance: float = 1e-6) -> np.ndarray:
@@ -288,7 +300,7 @@ def fit_surface(surface: LabelledSurface, cfg: FitConfig | None = None, template
     tree = cKDTree(target)
     groups_t = _landmark_groups(target, target_labels)
     sample_labels = template.sample_labels.numpy()
-    boundary = template.boundary_samples.numpy()
+    template_faces, neck = template.faces.numpy(), template.boundary_edges.numpy()
 
     n_local = len(template.head.local_change_labels)
     shape_idx = torch.tensor(template.shape_changes)
@@ -341,14 +353,19 @@ def fit_surface(surface: LabelledSurface, cfg: FitConfig | None = None, template
     sample_groups = {k: g for k, g in groups_s.items() if len(g) >= MIN_LANDMARK_POINTS}
     mark_groups = [k for k, g in groups_t.items() if len(g) >= MIN_LANDMARK_POINTS and k in sample_groups]
 
-    def match(s_np, seen):
+    def match(v_np, s_np, seen):
         """Correspondences, kept for `match_every` steps: template point -> nearest target point (where it is
-        seen, near, and not under a covering part); target face point -> nearest template point; the same
-        two ways within each landmark group."""
+        seen, near, and not under a covering part); target face point -> nearest template point (unless the
+        template's closest point is on its neck's cut: past it, nothing to fit); the same two ways within each
+        landmark group."""
+        import igl
+
         dist, idx = tree.query(s_np, workers=-1)
         ok = torch.from_numpy((dist < trim) & ~covering[idx]) & seen
         dist_b, idx_b = cKDTree(s_np).query(target[face_targets], workers=-1)
-        dist_b[boundary[idx_b]] = np.inf  # target points past the template's open edge: nothing there to fit
+        v64 = v_np.astype(np.float64)
+        closest = igl.point_mesh_squared_distance(target[face_targets].astype(np.float64), v64, template_faces)[2]
+        dist_b[beyond_edge(closest, v64, neck)] = np.inf
         marks = []
         for k in mark_groups:
             si, ti = sample_groups[k], groups_t[k]
@@ -365,7 +382,7 @@ def fit_surface(surface: LabelledSurface, cfg: FitConfig | None = None, template
         if step % cfg.visibility_every == 0:
             seen = visible(v.detach(), template.faces, s.detach())
         if step % cfg.match_every == 0:
-            idx, ok, idx_b, ok_b, marks = match(s.detach().numpy(), seen)
+            idx, ok, idx_b, ok_b, marks = match(v.detach().numpy(), s.detach().numpy(), seen)
         # template -> target, along the target's normal; target face region -> template
         diff = s - target_t[idx]
         along = (diff * normals_t[idx]).sum(-1)

@@ -4,9 +4,9 @@
 ones (`TriPlaneField` does both), so each term reaches the decoder the paper gives it:
   occupancy  binary cross-entropy of the opacity a ray sample of length δ would have there,
              α = 1 - exp(-softplus(σ - 1) δ) as the ray marcher computes it, against inside / outside,
-             at points near the surface; at fresh points away from every surface, the opacity of a whole
-             ray through such density (length L = ray_end - ray_start) against 0: a ray meets all of its
-             samples' fog, so measured over one sample free space would be held ~100x too weakly;
+             at points near the surface; at fresh points away from every surface outside a head, the opacity
+             of a whole ray through such density (length L = ray_end - ray_start) against 0: a ray meets all
+             of its samples' fog, so measured over one sample free space would be held ~100x too weakly;
   colour     L1 of Ψapp's RGB (colour features 0..2, in [0, 1]) to the world's shaded colour;
   labels     cross-entropy of Ψgeo's logits to the surface's label;
 colour and labels at visible surface points moved inside by up to `SHELL` along the normal (where a

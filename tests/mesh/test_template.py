@@ -97,7 +97,7 @@ def test_points_past_the_neck_cut_are_left_out(template):
     v = template.rest(torch.full((6,), 0.5), torch.zeros(len(template.head.local_change_labels)), torch.zeros(52))
     v = v.numpy().astype(np.float64)
     edges = template.boundary_edges.numpy()
-    assert len(edges) >= 40  # the neck's loop
+    assert len(edges) == 42  # the neck's loop, not the right eyeball's gap
     neck = v[np.unique(edges)]
     below = neck[neck[:, 1] < np.median(neck[:, 1])] - np.array([0, 0.05, 0])  # 5 cm under the cut
     nose = v[template.faces.numpy()[template.face_labels.numpy() == label_index("nose")].reshape(-1)]
@@ -137,6 +137,32 @@ def test_covering_parts_are_tidied():
     head = trimesh.creation.icosphere(4, radius=1.02)
     over = tidy_part(v, faces, height=2.0, head=(head.vertices, head.faces))
     assert np.linalg.norm(over, axis=1).min() > 1.02 + 0.5 * PART_OFFSET * 2.0
+
+
+def test_a_covering_part_is_made_whole():
+    """A hole in a covering label (the label flickering on the sculpt) is filled, not one holding an ear, nor a
+    detached piece such as an earring; the label's own specks are dropped."""
+    import trimesh
+
+    from nfe_engine.mesh.template import MIN_PART_FACES, _pieces
+
+    head = trimesh.creation.icosphere(4)
+    earring = trimesh.creation.icosphere(1, radius=0.1)  # 80 faces: under the fill share of the cap
+    earring.apply_translation([2.0, 0, 0])
+    both = trimesh.util.concatenate([head, earring])
+    centres = both.triangles_center
+    n_head = len(head.faces)
+    cap = (centres[:, 2] > 0.2) & (np.arange(len(centres)) < n_head)
+    hole = cap & (np.linalg.norm(centres - [0, 0, 1], axis=1) < 0.15)
+    ear = cap & (np.linalg.norm(centres - [0.6, 0, 0.8], axis=1) < 0.15)
+    speck = np.zeros(len(centres), bool)
+    speck[np.flatnonzero((centres[:, 2] < -0.9) & (np.arange(len(centres)) < n_head))[:3]] = True
+    keep = (cap & ~hole & ~ear) | speck
+    face_part = ear.copy()
+    whole = _pieces(keep, both.face_adjacency, face_part)
+    assert whole[hole].all() and not whole[ear].any()  # filled; the ear left as it is
+    assert not whole[n_head:].any()  # the detached piece is not taken in
+    assert not whole[speck].any() and speck.sum() < MIN_PART_FACES
 
 
 def test_texels_take_the_nearest_surface_colour_point():
