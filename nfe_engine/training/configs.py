@@ -93,6 +93,7 @@ class WorldTrainConfig:
     views: int = WORLD_VIEWS  # cameras of each training head (rendered when drawn), for the image terms
     batch: int = 3  # heads rendered per step (the paper's B = 3 for L_Sim)
     point_heads: int = 8  # heads taught at points per step (the first --batch of them are also rendered)
+    image_every: int = 1  # steps between the image terms' renders (the points are taught every step, ~7x cheaper)
     surface_points: int = 2048  # surface points per head and step (colour and label; rare labels drawn more)
     near_points: int = 2048  # points near the surface per head and step (occupancy)
     free_points: int = 2048  # fresh points away from every surface per head and step (occupancy)
@@ -102,8 +103,8 @@ class WorldTrainConfig:
     betas: tuple[float, float] = (0.9, 0.99)
     mapping_lr_scale: float = 100.0  # factor on the mapping's learning rate (undoes EG3D's lr_multiplier 0.01)
     swap_prob: float = 0.5  # probability of conditioning the mapping on a random pose instead of the rendering camera
-    # loss weights; a weight of 0 turns its term off (the points: occupancy, off by default as it fogs free space
-    # and slows every image term, see the model card's ablation; colour, labels; the images:
+    # loss weights; a weight of 0 turns its term off (the points: occupancy, off by default as it slows every
+    # image term, see the model card's ablation; colour, labels; the images:
     # l1_raw neural image, l1 and lpips super-resolved image at full size, depth, opacity, ce the world's
     # labels on the rendered logits, sim the paper's L_Sim, patch the field at full resolution: colour, opacity
     # and labels of a rendered patch)

@@ -122,7 +122,7 @@ def world_losses(
     normalised, stats = G.normalised_planes(ws)
     terms = field_losses(G.field(normalised, stats), points, sample_delta(G), ray_length(G))
     b = cfg.batch
-    if any(k in weights for k in IMAGE_TERMS):
+    if any(k in weights for k in IMAGE_TERMS) and "rgb" in t:  # a step with renders (see --image-every)
         own = AppearanceStats(stats.mean[:b], stats.std[:b])
         cams = t["camera"][:b]
         out = render_batch(G, normalised[:b], own, ws[:b], cams)
@@ -192,6 +192,8 @@ def train_world(
     """Train (or resume) the world stage; writes checkpoint.pt, log.jsonl, loss_curve.png and
     world.safetensors in out_dir. The 3-D truth is cached in `point_cache`; the views are rendered as drawn."""
     started = time.time()  # a STOP file touched from now on stops the run, during the setup too
+    if cfg.image_every < 1:
+        raise NFEError(f"--image-every must be 1 or more (steps between renders), got {cfg.image_every}")
     if cfg.batch > cfg.point_heads:
         raise NFEError(
             f"--batch {cfg.batch} is over --point-heads {cfg.point_heads}: the rendered heads are point heads"
@@ -229,11 +231,12 @@ def train_world(
     t0 = time.time()
     raw_size = G.cfg.rendering.neural_rendering_resolution
     counts = (cfg.surface_points, cfg.near_points, cfg.free_points)
-    rendered = cfg.batch if any(k in active_weights(cfg) for k in IMAGE_TERMS) else 0
+    images = cfg.batch if any(k in active_weights(cfg) for k in IMAGE_TERMS) else 0
     while step < min(cfg.steps, cfg.until or cfg.steps) and not stop_together(deadline):
         set_cosine_lr(opt, cfg.lr, step, cfg.steps)
         heads = rng.choice(cfg.heads, size=cfg.point_heads, replace=False)
         views = rng.integers(0, cfg.views, cfg.point_heads)
+        rendered = images if step % cfg.image_every == 0 else 0
         t = world_targets(live, heads, views, rendered, raw_size, G.cfg.rendering.white_back, rng)
         t = {k: v.to(dev) for k, v in t.items()}
         points = {k: v.to(dev) for k, v in point_batch(truth, heads, counts, rng).items()}

@@ -403,7 +403,38 @@ def test_world_training_teaches_points_and_images_and_resumes(tmp_path):
     assert "occupancy" in row and "l1" not in row  # no image rendered
     with pytest.raises(NFEError, match="--batch 3 is over --point-heads 2"):
         train_world(dataclasses.replace(cfg, batch=3), tmp_path / "bad", points)
+    with pytest.raises(NFEError, match="--image-every must be 1 or more"):
+        train_world(dataclasses.replace(cfg, image_every=0), tmp_path / "bad", points)
     assert not (tmp_path / "bad").exists()
+
+
+def test_world_training_renders_every_image_every_steps(tmp_path, monkeypatch):
+    """--image-every 2: the points are taught every step, the views rendered every second step only."""
+    from nfe_engine.training import world
+
+    torch.manual_seed(0)
+    save_model(tmp_path / "init.safetensors", TriPlaneGenerator(dataclasses.replace(preset("tiny"), disentangled=True)))
+    cfg = WorldTrainConfig(
+        heads=2, views=2, batch=2, point_heads=2, surface_points=64, near_points=64, free_points=64, steps=3,
+        checkpoint_every=10, init=str(tmp_path / "init.safetensors"), image_every=2, without=("lpips", "sim"),
+    )  # fmt: skip
+    rendered, losses = [], []
+    targets, terms = world.world_targets, world.world_losses
+
+    def counting_targets(live, heads, views, count, *args):
+        rendered.append(count)
+        return targets(live, heads, views, count, *args)
+
+    def recording_losses(*args):
+        total, parts = terms(*args)
+        losses.append(set(parts))
+        return total, parts
+
+    monkeypatch.setattr(world, "world_targets", counting_targets)
+    monkeypatch.setattr(world, "world_losses", recording_losses)
+    assert train_world(cfg, tmp_path / "run", tmp_path / "points")["steps"] == 3
+    assert rendered == [2, 0, 2]
+    assert "l1" in losses[0] and "l1" not in losses[1] and "occupancy" in losses[1]
 
 
 def test_grown_planes_start_as_the_upsampled_planes():
