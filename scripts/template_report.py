@@ -9,7 +9,8 @@ For held-out heads (seeds 900000 ..; truncation 1, so the world's head of the sa
   changes, beside the same error of Anny's mean shape (phenotypes 0.5, no local change) for scale;
 - the time of the fit (target surface + fit) and, for the first --bake heads, of the full template mesh at the
   defaults (2048² bake), with the process's peak memory.
-Run: .venv/bin/python scripts/template_report.py [--heads 20] [--bake 3] [--json results/template_report.json]
+Run: .venv/bin/python scripts/template_report.py [--heads 20] [--bake 3] [--prior P]
+    [--json results/template_report.json]
 """
 
 from __future__ import annotations
@@ -60,7 +61,9 @@ def main() -> None:
     ap.add_argument("--heads", type=int, default=20)
     ap.add_argument("--bake", type=int, default=3, help="heads also meshed in full at the defaults (timed)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--prior", type=float, default=None, help="the fit's shape prior (default: FitConfig's)")
     args = ap.parse_args()
+    options = {} if args.prior is None else {"shape_prior": args.prior}
     engine = Engine.load(args.model)
     world = SyntheticWorld()
     template = default_template()
@@ -69,7 +72,7 @@ def main() -> None:
         seed = FIRST_SEED + i
         face = engine.generate(seed=seed, truncation=1.0)
         start = time.perf_counter()
-        fit = engine.fit_template(face)
+        fit = engine.fit_template(face, **options)
         seconds = time.perf_counter() - start
         params = world.params(seed=seed)
         scene = world.scenes([params])[0]
@@ -96,6 +99,7 @@ def main() -> None:
 
     report = {
         "model": args.model,
+        "fit_options": options,
         "heads": len(rows),
         "chamfer_field": summary("chamfer_field"),
         "chamfer_world": summary("chamfer_world"),
