@@ -308,16 +308,18 @@ class Progress:
         self.stream = stream or sys.stderr
         self.t0, self.s0 = time.time(), start_step
         self.sums: dict[str, float] = {}
-        self.count = 0
+        self.counts: dict[
+            str, int
+        ] = {}  # per term: a term some steps leave out (--image-every) is averaged over the rest
 
     def update(self, step: int, losses: dict[str, float]) -> None:
         for k, v in losses.items():
             self.sums[k] = self.sums.get(k, 0.0) + v
-        self.count += 1
+            self.counts[k] = self.counts.get(k, 0) + 1
         if not self.enabled or (step % self.every and step != self.total):
             return
-        mean = {k: v / self.count for k, v in self.sums.items()}
-        self.sums, self.count = {}, 0
+        mean = {k: v / self.counts[k] for k, v in self.sums.items()}
+        self.sums, self.counts = {}, {}
         elapsed = time.time() - self.t0
         rate = elapsed / max(step - self.s0, 1)
         eta = rate * (self.total - step)

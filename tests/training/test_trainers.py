@@ -81,10 +81,11 @@ def test_progress_log_and_curve(tmp_path):
     stream = io.StringIO()
     p = Progress(4, tmp_path / "log.jsonl", every=2, stream=stream)
     for step in range(1, 5):
-        p.update(step, {"l1": 1.0 / step, "lpips": 0.5})
+        p.update(step, {"l1": 1.0 / step, **({"lpips": 0.5} if step % 2 else {})})  # lpips on odd steps only
     lines = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in lines] == [2, 4]
     assert lines[0]["l1"] == pytest.approx(0.75)
+    assert lines[0]["lpips"] == pytest.approx(0.5)  # the mean over the steps that had it
     assert "ETA" in stream.getvalue()
     loss_curve_png(tmp_path / "log.jsonl", tmp_path / "curve.png")
     assert (tmp_path / "curve.png").stat().st_size > 1000
