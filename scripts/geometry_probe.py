@@ -21,7 +21,7 @@ import torch
 
 from nfe_engine.camera import Camera
 from nfe_engine.engine import Engine
-from nfe_engine.evaluation.model_eval import EVAL_SET
+from nfe_engine.evaluation.model_eval import EVAL_SET, image_psnr, label_confusion, label_ious
 from nfe_engine.labels import LABEL_NAMES, NUM_LABELS
 from nfe_engine.training.view_sets import render_view_set
 
@@ -89,20 +89,16 @@ def probe(model: str, data: dict, heads: int, others: list[dict]) -> dict:
             np.add.at(floor_count, labels[hit_other], 1)
             mine = out["opacity"] > 0.5
             silhouette.append((opaque & mine).sum() / max((opaque | mine).sum(), 1))
-            psnr.append(-10 * np.log10(((out["rgb"] - data["rgb"][h, v] / 255.0) ** 2).mean()))
-            confusion += np.bincount(
-                labels.reshape(-1) * NUM_LABELS + out["labels"].reshape(-1), minlength=NUM_LABELS**2
-            ).reshape(NUM_LABELS, NUM_LABELS)
-    inter = np.diag(confusion)
-    union = confusion.sum(0) + confusion.sum(1) - inter
-    present = confusion.sum(1) > 0
+            psnr.append(image_psnr(out["rgb"], data["rgb"][h, v] / 255.0))
+            confusion += label_confusion(labels, out["labels"])
+    iou = label_ious(confusion)
     return {
         "depth_error": float(err.sum() / count.sum() / depth_range),
         "depth_error_other_head": float(floor.sum() / floor_count.sum() / depth_range),
         "silhouette_iou": float(np.mean(silhouette)),
         "psnr": float(np.mean(psnr)),
-        "miou": float((inter / np.maximum(union, 1))[present].mean()),
-        "iou": {LABEL_NAMES[i]: round(float(inter[i] / union[i]), 3) for i in np.flatnonzero(present)},
+        "miou": float(np.mean(list(iou.values()))),
+        "iou": {k: round(x, 3) for k, x in iou.items()},
         "depth_error_by_label": {
             LABEL_NAMES[i]: round(float(err[i] / count[i] / depth_range), 4) for i in np.flatnonzero(count)
         },

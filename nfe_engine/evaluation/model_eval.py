@@ -71,13 +71,13 @@ def _at_size(image: torch.Tensor, size: int) -> torch.Tensor:
     return image if image.shape[-1] == size else F.interpolate(image, size=(size, size), mode="area")
 
 
-def _confusion(truth: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+def label_confusion(truth: np.ndarray, predicted: np.ndarray) -> np.ndarray:
     """(15, 15) counts of (true label, predicted label) over two label maps of one shape."""
     pairs = truth.reshape(-1).astype(np.int64) * NUM_LABELS + predicted.reshape(-1)
     return np.bincount(pairs, minlength=NUM_LABELS**2).reshape(NUM_LABELS, NUM_LABELS)
 
 
-def _iou(confusion: np.ndarray) -> dict[str, float]:
+def label_ious(confusion: np.ndarray) -> dict[str, float]:
     inter = np.diag(confusion)
     union = confusion.sum(0) + confusion.sum(1) - inter
     return {LABEL_NAMES[i]: float(inter[i] / union[i]) for i in range(NUM_LABELS) if confusion[i].sum() > 0}
@@ -180,9 +180,9 @@ def evaluate(
             truth = data["rgb"][h, v] / 255.0
             own_psnr.append(image_psnr(out["rgb"], truth))
             model_images.append(_uint8(out["rgb"]))
-            conf += _confusion(data["labels"][h, v], out["labels"])
+            conf += label_confusion(data["labels"][h, v], out["labels"])
             native = engine.render(faces[h], cam, size, ("labels",), jitter=False, neural_resolution=size)
-            conf_native += _confusion(data["labels"][h, v], native["labels"])
+            conf_native += label_confusion(data["labels"][h, v], native["labels"])
             hit = (data["opacity"][h, v] > 250) & (out["opacity"] > 0.5)  # both opaque: the world's depth is exact
             depth_err += float(np.abs(out["depth"] - data["depth"][h, v].astype(np.float32))[hit].sum())
             depth_px += int(hit.sum())
@@ -191,8 +191,8 @@ def evaluate(
                     ref = G(faces[h].ws, torch.from_numpy(cam.label())[None].float(), jitter=False)["image"]
                 ref = _at_size(ref, size).clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5
                 taught = parser.labels(_chw(ref))[0].numpy()
-                conf_parser += _confusion(data["labels"][h, v], taught)
-                conf_teacher += _confusion(taught, out["labels"])
+                conf_parser += label_confusion(data["labels"][h, v], taught)
+                conf_teacher += label_confusion(taught, out["labels"])
                 rec_psnr.append(image_psnr(out["rgb"], ref))
                 rec_lpips.append(float(lpips(_chw(out["rgb"]) * 2 - 1, _chw(ref) * 2 - 1)))
             if v:
@@ -223,7 +223,7 @@ def evaluate(
                         _at_size(img, size).clamp(-1, 1)[0].permute(1, 2, 0).numpy() * 0.5 + 0.5, oracle["rgb"][0]
                     )
                 )
-    iou, native_iou = _iou(conf), _iou(conf_native)
+    iou, native_iou = label_ious(conf), label_ious(conf_native)
     result = {
         "set": {
             "first_seed": view_set.first_seed,
@@ -259,10 +259,10 @@ def evaluate(
     if G is not None:
         result["reconstruction"] = {"psnr": float(np.mean(rec_psnr)), "lpips": float(np.mean(rec_lpips))}
         result["base"] = evaluate_base(G, data)
-        parser_iou = _iou(conf_parser)
+        parser_iou = label_ious(conf_parser)
         result["base"]["parser_miou"] = float(np.mean(list(parser_iou.values())))
         result["base"]["parser_iou"] = parser_iou
-        teacher_iou = _iou(conf_teacher)
+        teacher_iou = label_ious(conf_teacher)
         result["masks"]["teacher"] = teacher.name
         result["masks"]["miou_vs_teacher"] = float(np.mean(list(teacher_iou.values())))
         result["masks"]["iou_vs_teacher"] = teacher_iou

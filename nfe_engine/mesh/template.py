@@ -330,7 +330,7 @@ def tidy_part(vertices: np.ndarray, faces: np.ndarray, height: float, head=None)
         from .template_fit import beyond_edge, neck_edges
 
         head_v, head_f = (np.ascontiguousarray(x, t) for x, t in zip(head, (np.float64, np.int64)))
-        open_edges = neck_edges(torch.from_numpy(head_f)).numpy()
+        open_edges = neck_edges(head_f)
         pairs = np.concatenate([unique, unique[:, ::-1]])
         lifted = np.zeros(len(v))
         for _ in range(2):

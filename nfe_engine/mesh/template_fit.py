@@ -110,7 +110,7 @@ class Template:
             self.sample_bary[keep],
             samples[keep],
         )
-        self.boundary_edges = neck_edges(self.faces)  # (B, 2): where the head stops
+        self.boundary_edges = neck_edges(self.faces.numpy())  # (B, 2): where the head stops
 
     def rest(self, phenotype: torch.Tensor, local_changes: torch.Tensor, facial_actions: torch.Tensor) -> torch.Tensor:
         """phenotype (6,) in 0..1, local_changes (256,), facial_actions (52,) -> vertices (V, 3), engine axes,
@@ -126,26 +126,17 @@ class Template:
         return (self.sample_bary[:, :, None] * corners).sum(1)
 
 
-def _boundary_edges(faces: torch.Tensor) -> torch.Tensor:
-    """The edges (B, 2) of `faces` (F, 3) that only one face has: where the template's surface stops."""
-    edges = torch.cat([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).sort(dim=1).values
-    unique, counts = torch.unique(edges, dim=0, return_counts=True)
-    return unique[counts == 1]
+def neck_edges(faces: np.ndarray) -> np.ndarray:
+    """The longest loop (B, 2) of the open edges (those only one face has) of `faces` (F, 3): the neck's cut
+    (Anny's right eyeball has a small gap of its own, which no target point lies past)."""
+    import trimesh
 
-
-def neck_edges(faces: torch.Tensor) -> torch.Tensor:
-    """The longest loop (B, 2) of `faces`' open edges: the neck's cut (Anny's right eyeball has a small gap
-    of its own, which no target point lies past)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    edges = _boundary_edges(faces).numpy()
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    edges = edges[trimesh.grouping.group_rows(edges, require_count=1)]
     if not len(edges):  # closed
-        return torch.from_numpy(edges)
-    n = int(faces.max()) + 1
-    _, loop = connected_components(coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)))
-    counts = np.bincount(loop[edges[:, 0]])
-    return torch.from_numpy(edges[loop[edges[:, 0]] == np.argmax(counts)])
+        return edges.reshape(0, 2)
+    loop = trimesh.graph.connected_component_labels(edges, node_count=int(faces.max()) + 1)[edges[:, 0]]
+    return edges[loop == np.argmax(np.bincount(loop))]
 
 
 def beyond_edge(closest: np.ndarray, vertices: np.ndarray, edges: np.ndarray, tolerance: float = 1e-6) -> np.ndarray:
@@ -300,7 +291,7 @@ def fit_surface(surface: LabelledSurface, cfg: FitConfig | None = None, template
     tree = cKDTree(target)
     groups_t = _landmark_groups(target, target_labels)
     sample_labels = template.sample_labels.numpy()
-    template_faces, neck = template.faces.numpy(), template.boundary_edges.numpy()
+    template_faces, neck = template.faces.numpy(), template.boundary_edges
 
     n_local = len(template.head.local_change_labels)
     shape_idx = torch.tensor(template.shape_changes)
@@ -453,7 +444,7 @@ def surface_figures(template: Template, vertices: np.ndarray, surface: LabelledS
     t = surface.points[np.isin(surface.labels, face)]
     v64, faces = vertices.astype(np.float64), template.faces.numpy()
     squared, _, closest = igl.point_mesh_squared_distance(t, v64, faces)
-    back = np.sqrt(squared[~beyond_edge(closest, v64, template.boundary_edges.numpy())])
+    back = np.sqrt(squared[~beyond_edge(closest, v64, template.boundary_edges)])
     return {
         "head_height": height,
         "chamfer_face": float((there.mean() + back.mean()) / 2 / height),

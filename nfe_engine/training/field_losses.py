@@ -48,7 +48,7 @@ def point_batch(
         "occupancy_points": torch.from_numpy(occ_pts),
         "inside": torch.from_numpy(inside.astype(np.float32)),
         "valid": torch.from_numpy(valid.astype(np.float32)),
-        "free": torch.from_numpy(np.repeat([[0.0] * n_near + [1.0] * n_free], len(heads), axis=0).astype(np.float32)),
+        "free": (torch.arange(n_near + n_free) >= n_near).float().expand(len(heads), -1),
     }
 
 

@@ -308,9 +308,8 @@ class Progress:
         self.stream = stream or sys.stderr
         self.t0, self.s0 = time.time(), start_step
         self.sums: dict[str, float] = {}
-        self.counts: dict[
-            str, int
-        ] = {}  # per term: a term some steps leave out (--image-every) is averaged over the rest
+        # per term: a term some steps leave out (--image-every) is averaged over the steps that have it
+        self.counts: dict[str, int] = {}
 
     def update(self, step: int, losses: dict[str, float]) -> None:
         for k, v in losses.items():

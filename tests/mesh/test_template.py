@@ -96,7 +96,7 @@ def test_points_past_the_neck_cut_are_left_out(template):
 
     v = template.rest(torch.full((6,), 0.5), torch.zeros(len(template.head.local_change_labels)), torch.zeros(52))
     v = v.numpy().astype(np.float64)
-    edges = template.boundary_edges.numpy()
+    edges = template.boundary_edges
     assert len(edges) == 42  # the neck's loop, not the right eyeball's gap
     neck = v[np.unique(edges)]
     below = neck[neck[:, 1] < np.median(neck[:, 1])] - np.array([0, 0.05, 0])  # 5 cm under the cut
