@@ -26,6 +26,7 @@ from .model.config import PLANE_CHANNELS, preset
 from .model.disentangle import AppearanceStats, denormalise
 from .model.generator import TriPlaneGenerator
 from .model.precision import resolve_precision
+from .rendering.occupancy import GRID_RESOLUTION, OccupancyGrid, SparseField
 
 EMBEDDED_MODEL = weights.DEFAULT_MODEL
 RENDER_OUTPUTS = ("rgb", "rgb_raw", "labels", "logits", "depth", "opacity")
@@ -69,6 +70,8 @@ class Engine:
         self.device = device
         self.source = source
         self._planes: collections.OrderedDict[bytes, tuple[torch.Tensor, AppearanceStats]] = collections.OrderedDict()
+        # per face and appearance: the samples rendered so far, and the occupancy grid once it pays
+        self._grids: collections.OrderedDict[bytes, int | OccupancyGrid] = collections.OrderedDict()
         self.synthesis_runs = 0  # how often the synthesis network ran (the cache keeps this low)
         self._lpips = None
         self._tuned: dict[str, TriPlaneGenerator] = {}
@@ -249,6 +252,7 @@ class Engine:
         jitter: bool = True,
         seed: int = 0,
         neural_resolution: int | None = None,
+        skip_empty: bool = True,
     ) -> dict[str, np.ndarray]:
         """Render `face` from `camera`. Returns numpy arrays for the requested outputs:
 
@@ -257,7 +261,10 @@ class Engine:
         units along the ray; opacity (size, size) in [0, 1]. `size` defaults to the model's output
         resolution; buffers made at another resolution are resized (bilinear, antialiased; labels are
         the argmax of resized logits). `appearance` renders this geometry with another face's F_app.
-        Ray jitter is drawn from `seed`; `jitter=False` renders without it.
+        Ray jitter is drawn from `seed`; `jitter=False` renders without it. `skip_empty` decodes only the
+        samples in the face's occupancy grid (rendering/occupancy.py; within 1e-3 of the full render), built
+        once the face's rendered samples outnumber its cells: at once for a large model, after a few
+        views for a small one; False decodes every sample.
         """
         outputs = tuple(outputs)
         unknown = [o for o in outputs if o not in RENDER_OUTPUTS]
@@ -273,7 +280,10 @@ class Engine:
             raise NFEError(f"size must be a whole number of pixels between 8 and 4096, got {size!r}")
         g = self.generator_for(face)
         normalised, _ = self._synthesise(face.ws, g)
-        field = g.field(normalised, self._stats(face, appearance))
+        stats = self._stats(face, appearance)
+        field = g.field(normalised, stats)
+        if skip_empty:
+            field = self._sparse(field, g, face.ws, stats, neural_resolution)
         cam2world = torch.from_numpy(camera.cam2world).to(self.device)[None]
         intrinsics = torch.from_numpy(camera.intrinsics).to(self.device)[None]
         gen = torch.Generator(device=self.device).manual_seed(seed)
@@ -293,6 +303,26 @@ class Engine:
                 if name in outputs:
                     result[name] = _resize(out[name], size)[0, 0].cpu().numpy()
         return result
+
+    def _sparse(self, field, g: TriPlaneGenerator, ws: torch.Tensor, stats: AppearanceStats, resolution: int | None):
+        """`field` through the face's occupancy grid once the samples rendered of it outnumber the grid's cells."""
+        rc = g.cfg.rendering
+        r = resolution or rc.neural_rendering_resolution
+        samples = r * r * (rc.depth_resolution + rc.depth_resolution_importance)
+        key = hashlib.sha1(
+            ws.detach().cpu().numpy().tobytes()
+            + stats.mean.cpu().numpy().tobytes()
+            + stats.std.cpu().numpy().tobytes()
+            + str(id(g)).encode()
+        ).digest()
+        seen = self._grids.pop(key, 0)
+        if isinstance(seen, int) and seen + samples >= GRID_RESOLUTION**3:
+            with torch.no_grad():
+                seen = g.occupancy_grid(field)
+        self._grids[key] = seen + samples if isinstance(seen, int) else seen
+        while len(self._grids) > _PLANE_CACHE_SIZE:
+            self._grids.popitem(last=False)
+        return SparseField(field, seen) if isinstance(seen, OccupancyGrid) else field
 
     # ----------------------------------------------------------------------------------------------
     def lpips(self):

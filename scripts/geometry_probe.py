@@ -4,7 +4,10 @@ pixels both the world and the model cover), silhouette IoU, PSNR and the mean Io
 the labels present, beside the depth error of another world head (the next seed) from the same cameras: a
 floor of no knowledge.
 
-A model is a model file, `default`, or a training run's folder (its checkpoint.pt, read while the run goes on).
+A model is a model file, `default`, or a training run's folder (its checkpoint.pt, read while the run goes on);
+or `truth:step` / `truth:taught`, the world's own geometry as a density rendered by the `tiny` preset's sampler
+(24 + 24 samples a ray) — as a step at the surface, or as the density the occupancy term teaches
+(`field_losses.surface_density`): what that sampler can make of perfect geometry (no colour or labels).
 Run: .venv/bin/python scripts/geometry_probe.py MODEL [MODEL ...] [--heads 20] [--json out.json]
 """
 
@@ -61,23 +64,56 @@ def other_heads(data: dict, heads: int) -> dict:
     return out
 
 
+def truth_renderer(kind: str):
+    """A stand-in for a model: renders head `seed` from `camera` at `size` with the world's signed distance
+    as a density (`kind`: step or taught) through the tiny preset's renderer -> depth, opacity (size, size)."""
+    from nfe_engine.model.config import preset
+    from nfe_engine.rendering.rays import pixel_rays
+    from nfe_engine.rendering.renderer import render_rays
+    from nfe_engine.synthetic.point_truth import Inside
+    from nfe_engine.synthetic.world import SyntheticWorld
+    from nfe_engine.training.field_losses import surface_density
+
+    if kind not in ("step", "taught"):
+        raise SystemExit(f"truth:{kind}: the world's geometry is rendered as truth:step or truth:taught")
+    density = surface_density if kind == "taught" else (lambda sdf: torch.where(sdf < 0, 200.0, 0.0))
+    world, cfg = SyntheticWorld(), preset("tiny").rendering
+
+    def render(seed: int, camera: Camera, size: int) -> dict:
+        scene = world.scenes([SyntheticWorld.params(seed=seed)])[0]
+        inside = Inside(scene.vertices.numpy(), scene.faces.numpy(), scene.part_faces)
+
+        def field(p):
+            sdf = torch.from_numpy(inside.signed_distance(p.reshape(-1, 3).numpy())).float().reshape(p.shape[:-1])
+            d = density(sdf)[..., None]  # as the raw density the marcher's softplus(x - 1) turns into d
+            return torch.where(d > 20, d + 1, torch.log(torch.expm1(d.clamp(min=1e-6))) + 1), d
+
+        cam = [torch.from_numpy(m)[None] for m in (camera.cam2world, camera.intrinsics)]
+        _, depth, opacity = render_rays(field, *pixel_rays(*cam, size), cfg, jitter=False, ray_chunk=4096)
+        return {"depth": depth.reshape(size, size).numpy(), "opacity": opacity.reshape(size, size).numpy()}
+
+    return render, cfg
+
+
 def probe(model: str, data: dict, heads: int, others: list[dict]) -> dict:
-    engine = Engine.load(model, precision="fp32")
-    depth_range = engine.cfg.rendering.ray_end - engine.cfg.rendering.ray_start
+    if model.startswith("truth:"):
+        render, rcfg = truth_renderer(model.split(":", 1)[1])
+    else:
+        engine = Engine.load(model, precision="fp32")
+        rcfg = engine.cfg.rendering
+    depth_range = rcfg.ray_end - rcfg.ray_start
     err, count, floor, floor_count = (np.zeros(NUM_LABELS) for _ in range(4))
     confusion = np.zeros((NUM_LABELS, NUM_LABELS), np.int64)
     silhouette, psnr = [], []
     size = data["rgb"].shape[2]
     for h in range(heads):
-        face = engine.generate(int(data["seeds"][h]), truncation=1.0)
+        face = None if model.startswith("truth:") else engine.generate(int(data["seeds"][h]), truncation=1.0)
         for v in range(data["rgb"].shape[1]):
-            out = engine.render(
-                face,
-                Camera.from_label(data["cameras"][h, v]),
-                size,
-                ("rgb", "labels", "depth", "opacity"),
-                jitter=False,
-            )
+            camera = Camera.from_label(data["cameras"][h, v])
+            if face is None:
+                out = render(int(data["seeds"][h]), camera, size)
+            else:
+                out = engine.render(face, camera, size, ("rgb", "labels", "depth", "opacity"), jitter=False)
             truth_depth, labels = data["depth"][h, v].astype(np.float32), data["labels"][h, v].astype(np.int64)
             opaque = data["opacity"][h, v] > 250
             hit = opaque & (out["opacity"] > 0.5)
@@ -89,15 +125,16 @@ def probe(model: str, data: dict, heads: int, others: list[dict]) -> dict:
             np.add.at(floor_count, labels[hit_other], 1)
             mine = out["opacity"] > 0.5
             silhouette.append((opaque & mine).sum() / max((opaque | mine).sum(), 1))
-            psnr.append(image_psnr(out["rgb"], data["rgb"][h, v] / 255.0))
-            confusion += label_confusion(labels, out["labels"])
-    iou = label_ious(confusion)
+            if face is not None:
+                psnr.append(image_psnr(out["rgb"], data["rgb"][h, v] / 255.0))
+                confusion += label_confusion(labels, out["labels"])
+    iou = label_ious(confusion) if psnr else {}
     return {
         "depth_error": float(err.sum() / count.sum() / depth_range),
         "depth_error_other_head": float(floor.sum() / floor_count.sum() / depth_range),
         "silhouette_iou": float(np.mean(silhouette)),
-        "psnr": float(np.mean(psnr)),
-        "miou": float(np.mean(list(iou.values()))),
+        "psnr": float(np.mean(psnr)) if psnr else None,
+        "miou": float(np.mean(list(iou.values()))) if iou else None,
         "iou": {k: round(x, 3) for k, x in iou.items()},
         "depth_error_by_label": {
             LABEL_NAMES[i]: round(float(err[i] / count[i] / depth_range), 4) for i in np.flatnonzero(count)

@@ -34,10 +34,14 @@ def test_bench_large_reports_every_part_with_fast_and_reference_paths(capsys):
         assert t["target"] == LARGE_TARGETS[name] and isinstance(t["met"], bool) and t["measured"] > 0
 
     render = out["render"]
-    fast = "fast_bf16" if machine["native_bf16"] else "fast_fp32"
-    for variant in ("reference", "fast_fp32", fast):
+    fast = "fast_bf16_sparse" if machine["native_bf16"] else "fast_fp32_sparse"
+    for variant in ("reference", "fast_fp32", "fast_fp32_sparse", fast):
         assert render[variant]["full_frame_s"] > 0 and render[variant]["cached_frame_s"] > 0
-    assert set(render["x_reference"]) == {"fast_fp32", fast}
+    bf16 = {"fast_bf16", "fast_bf16_sparse"} if machine["native_bf16"] else set()
+    assert set(render["x_reference"]) == {"fast_fp32", "fast_fp32_sparse"} | bf16
+    assert out["targets"]["render_full_x_reference"]["path"] == fast
+    assert 0 < render["fast_fp32_sparse"]["grid_share"] < 0.6  # the level set leaves most of the box empty
+    assert render["sparse_psnr_vs_dense_db"] > 40
     assert ("fast_bf16" in render) == machine["native_bf16"]
 
     for part, key in (("edit", "per_step_s"), ("invert", "w_step_s")):

@@ -18,6 +18,7 @@ from ..camera import Camera
 from ..engine import EMBEDDED_MODEL, Engine
 from ..errors import NFEError
 from ..networks.layers import set_modulation
+from ..rendering.occupancy import SparseField
 
 
 def _peak_rss_mb() -> float:
@@ -39,12 +40,44 @@ def psnr(a: torch.Tensor, b: torch.Tensor, value_range: float = 2.0) -> float:
     return float("inf") if mse == 0 else 10 * math.log10(value_range**2 / mse)
 
 
+class _LevelSet:
+    """A random-weights field made to have a surface: its raw density's level `level` (a quantile of it over
+    the box) made a sharp boundary, (sigma - level) * gain. Random weights render a half-transparent fog
+    that fills the box, which no occupancy grid can skip; a head leaves most of the box empty."""
+
+    def __init__(self, field, level: float, gain: float):
+        self.field, self.level, self.gain = field, level, gain
+
+    def __getattr__(self, name):
+        return getattr(self.field, name)
+
+    def __call__(self, points):
+        sigma, features = self.field(points)
+        return (sigma - self.level) * self.gain, features
+
+    def density(self, points):
+        return (self.field.density(points) - self.level) * self.gain
+
+    @classmethod
+    def of(cls, field, box: float, empty_share: float = 0.8) -> _LevelSet:
+        """Its level at the `empty_share` quantile of the density at a 32³ lattice of the box."""
+        c = (torch.arange(32, dtype=torch.float32) + 0.5) / 32 * box - box / 2
+        pts = torch.stack(torch.meshgrid(c, c, c, indexing="ij"), -1).reshape(1, -1, 3).to(field.planes.device)
+        with torch.no_grad():
+            sigma = field.density(pts.expand(field.planes.shape[0], -1, -1)).float().flatten()
+        level = float(torch.quantile(sigma, empty_share))
+        return cls(field, level, 40.0 / max(float(sigma.max()) - level, 1e-6))  # ~40 at the densest point
+
+
 def bench_render(
     preset_name: str, repeats: int = 3, device: str = "cpu", reference: bool = True, bf16: bool = True
 ) -> dict:
     """Full frame (synthesis + neural rendering + super-resolution) and cached-plane frame at the preset's
-    output size, with the stage breakdown, for: the fast path in fp32, the fast path with bf16
-    convolutions (and its PSNR against fp32; `bf16=False` leaves it out), and the reference implementations."""
+    output size, with the stage breakdown, for: the fast path in fp32 with every sample decoded (`dense`) and
+    with the occupancy grid (`sparse`: the grid built in the full frame, cached with the planes in the
+    cached one), the fast path with bf16 convolutions (and its PSNR against fp32; `bf16=False` leaves it
+    out), and the reference implementations. The random weights' density is made a surface first
+    (`_LevelSet`: 20 % of the box inside), the same for every path."""
     engine = Engine.load(f"init:{preset_name}", device=device, precision="fp32")
     g = engine.generator
     face = engine.generate(seed=0)
@@ -52,14 +85,21 @@ def bench_render(
     c2w = torch.from_numpy(cam.cam2world).to(engine.device)[None]
     K = torch.from_numpy(cam.intrinsics).to(engine.device)[None]
     ws = face.ws.to(engine.device)
+    box = g.cfg.rendering.box_warp
+    with torch.no_grad():
+        surface = _LevelSet.of(g.field(*g.normalised_planes(ws)), box)
 
-    def stages(ref: bool, precision: str) -> tuple[dict, torch.Tensor]:
+    def stages(ref: bool, precision: str, sparse: bool = False) -> tuple[dict, torch.Tensor]:
         g.set_precision(precision)
         with torch.no_grad():
             t_syn, (normalised, stats) = _timed(lambda: g.normalised_planes(ws, reference=ref), repeats)
-            t_field, field = _timed(lambda: g.field(normalised, stats, reference=ref), repeats)
+            t_field, field = _timed(
+                lambda: _LevelSet(g.field(normalised, stats, reference=ref), surface.level, surface.gain), repeats
+            )
+            t_grid, grid = _timed(lambda: g.occupancy_grid(field), repeats) if sparse else (0.0, None)
+            query = SparseField(field, grid) if sparse else field
             t_ren, out = _timed(
-                lambda: g.render_field(field, c2w, K, generator=torch.Generator().manual_seed(0)), repeats
+                lambda: g.render_field(query, c2w, K, generator=torch.Generator().manual_seed(0)), repeats
             )
             t_sr, image = _timed(lambda: g.superresolve(out["feature_image"], ws, reference=ref), repeats)
         cached = t_field + t_ren + t_sr
@@ -68,9 +108,12 @@ def bench_render(
             "render_s": t_ren,
             "superresolution_s": t_sr,
             "cached_frame_s": cached,
-            "full_frame_s": t_syn + cached,
+            "full_frame_s": t_syn + t_grid + cached,
             "frames_per_s_cached": 1.0 / cached,
+            "opacity_mean": float(out["opacity"].mean()),
         }
+        if sparse:
+            times.update(grid_s=t_grid, grid_share=grid.share())
         return times, image
 
     report = {
@@ -85,12 +128,15 @@ def bench_render(
     }
     stages(False, "fp32")  # warm-up: allocator, oneDNN kernels
     report["fast_fp32"], image32 = stages(False, "fp32")
-    variants = ["fast_fp32"]
+    report["fast_fp32_sparse"], image_sparse = stages(False, "fp32", sparse=True)
+    report["sparse_psnr_vs_dense_db"] = psnr(image_sparse, image32)
+    variants = ["fast_fp32", "fast_fp32_sparse"]
     if bf16:
         stages(False, "bf16")
         report["fast_bf16"], image16 = stages(False, "bf16")
         report["bf16_psnr_vs_fp32_db"] = psnr(image16, image32)
-        variants.append("fast_bf16")
+        report["fast_bf16_sparse"], _ = stages(False, "bf16", sparse=True)
+        variants += ["fast_bf16", "fast_bf16_sparse"]
     if reference:
         report["reference"], image_ref = stages(True, "fp32")
         report["fast_fp32_psnr_vs_reference_db"] = psnr(image32, image_ref)
@@ -822,10 +868,10 @@ def bench_large(
     if "render" in parts:
         t0 = time.perf_counter()
         render = bench_render(render_preset, repeats=repeats, device=device, bf16=machine["native_bf16"])
-        fast = "fast_bf16" if machine["native_bf16"] else "fast_fp32"
+        fast = "fast_bf16_sparse" if machine["native_bf16"] else "fast_fp32_sparse"
         render["x_reference"] = {
             variant: {frame: round(1.0 / render[f"speedup_{frame}_{variant}"], 3) for frame in ("full", "cached")}
-            for variant in ("fast_fp32", "fast_bf16")
+            for variant in ("fast_fp32", "fast_fp32_sparse", "fast_bf16", "fast_bf16_sparse")
             if f"speedup_full_{variant}" in render
         }
         render["seconds"] = round(time.perf_counter() - t0, 1)

@@ -14,6 +14,7 @@ from torch import nn
 from ..labels import NUM_LABELS
 from ..networks.backbone import Backbone
 from ..networks.superresolution import Superresolution
+from ..rendering.occupancy import OccupancyGrid
 from ..rendering.rays import pixel_rays
 from ..rendering.renderer import render_rays
 from .config import PLANE_CHANNELS, GeneratorConfig
@@ -151,6 +152,11 @@ class TriPlaneGenerator(nn.Module):
 
     def field(self, normalised: torch.Tensor, stats: AppearanceStats, reference: bool = False) -> TriPlaneField:
         return TriPlaneField(self.decoder, normalised, stats, self.cfg.rendering.box_warp, reference)
+
+    def occupancy_grid(self, field: TriPlaneField) -> OccupancyGrid:
+        """Where `field` (N faces) has density a coarse ray sample would see (`rendering/occupancy.py`)."""
+        r = self.cfg.rendering
+        return OccupancyGrid.of_field(field, r.box_warp, (r.ray_end - r.ray_start) / r.depth_resolution)
 
     def render_field(
         self,

@@ -26,7 +26,7 @@ import numpy as np
 
 from ..formats.image_io import atomic_path
 
-VERSION = 1  # of the sampling below; a cache of another version is rebuilt
+VERSION = 2  # of the sampling below; a cache of another version is rebuilt
 SHELL = 0.004  # half thickness, in engine units, of the inside given to open parts
 VISIBLE_OFFSET = 0.006  # a surface point is visible if a step this long to one side of it is free
 BOX = 0.5  # the field's box is [-BOX, BOX]^3 (box_warp 1)
@@ -47,7 +47,7 @@ class PointSet:
 
     def bytes_per_head(self) -> int:
         """What one head takes in the cache and in memory."""
-        return self.surface * (6 + 3 + 1 + 3) + self.near * (6 + 1) + self.grid**3
+        return self.surface * (6 + 3 + 1 + 3) + self.near * (6 + 1 + 2) + self.grid**3
 
     def key(self) -> str:
         s = asdict(self)
@@ -74,8 +74,10 @@ class Inside:
             # Anny's head is open only at the neck cut: its winding number still holds
             (solid if i == 0 or _closed(f) else shell).append(f)
         self.v = v
-        self.solid = np.concatenate(solid) if solid else np.zeros((0, 3), np.int64)
+        self.solid = np.ascontiguousarray(np.concatenate(solid)) if solid else np.zeros((0, 3), np.int64)
         self.shell = np.ascontiguousarray(np.concatenate(shell)) if shell else None
+        self.solid_tree = igl.AABB()
+        self.solid_tree.init(v, self.solid)
         if self.shell is not None:  # one tree over every open part: a point is in a shell if near any
             self.tree = igl.AABB()
             self.tree.init(v, self.shell)
@@ -92,6 +94,17 @@ class Inside:
                 d2 = self.tree.squared_distance(self.v, self.shell, q[ask])[0]
                 inside[ask[d2 < SHELL**2]] = True
         return inside
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """points (N, 3) -> (N,) distance to the inside's boundary, negative inside: the closed parts' surface
+        (signed by the winding number) united with the shells around the open parts."""
+        q = np.ascontiguousarray(points, dtype=np.float64)
+        inside = self._igl.fast_winding_number(self.v, self.solid, q) > 0.5
+        distance = np.sqrt(self.solid_tree.squared_distance(self.v, self.solid, q)[0])
+        sdf = np.where(inside, -distance, distance)
+        if self.shell is not None:
+            sdf = np.minimum(sdf, np.sqrt(self.tree.squared_distance(self.v, self.shell, q)[0]) - SHELL)
+        return sdf
 
 
 def _closed(faces: np.ndarray) -> bool:
@@ -112,7 +125,8 @@ def _surface_samples(scene, count: int, rng: np.random.Generator):
 
 def head_truth(scene, ps: PointSet, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """One head's truth: surface_pos (S, 3), surface_rgb (S, 3) in [0, 1], surface_label (S,),
-    surface_normal (S, 3), near_pos (N, 3), near_inside (N,), grid (G, G, G) of FREE / INSIDE / BAND."""
+    surface_normal (S, 3), near_pos (N, 3), near_inside (N,), near_sdf (N,) (`Inside.signed_distance`),
+    grid (G, G, G) of FREE / INSIDE / BAND."""
     import torch
 
     from .world import shade
@@ -142,7 +156,8 @@ def head_truth(scene, ps: PointSet, rng: np.random.Generator) -> dict[str, np.nd
     sig = np.repeat(np.asarray(ps.near_sigma), -(-ps.near // len(ps.near_sigma)))[: ps.near]
     base = pos[rng.integers(0, len(pos), ps.near)]
     near = base + rng.normal(size=(ps.near, 3)) * sig[:, None]
-    near_inside = inside(near)
+    near_sdf = inside.signed_distance(near)
+    near_inside = near_sdf < 0
 
     # grid: cell centres' occupancy; cells whose neighbourhood mixes both, or holds a surface, are a band
     g = ps.grid
@@ -164,6 +179,7 @@ def head_truth(scene, ps: PointSet, rng: np.random.Generator) -> dict[str, np.nd
         "surface_normal": np.round(normal * 127).astype(np.int8),
         "near_pos": near.astype(np.float16),
         "near_inside": near_inside,
+        "near_sdf": near_sdf.astype(np.float16),
         "grid": grid,
     }
 

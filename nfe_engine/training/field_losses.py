@@ -2,11 +2,12 @@
 
 Ψgeo's density and 15 labels come from the normalised planes, Ψapp's colour from the de-normalised
 ones (`TriPlaneField` does both), so each term reaches the decoder the paper gives it:
-  occupancy  binary cross-entropy of the opacity a ray sample of length δ would have there,
-             α = 1 - exp(-softplus(σ - 1) δ) as the ray marcher computes it, against inside / outside,
-             at points near the surface; at fresh points away from every surface outside a head, the opacity
-             of a whole ray through such density (length L = ray_end - ray_start) against 0: a ray meets all
-             of its samples' fog, so measured over one sample free space would be held ~100x too weakly;
+  occupancy  cross-entropy (less the target's entropy: 0 when matched) of the opacity a ray sample of
+             length δ would have there, α = 1 - exp(-softplus(σ - 1) δ) as the ray marcher computes it,
+             against the opacity of `surface_density` at points near the surface; at fresh points away from
+             every surface outside a head, the opacity of a whole ray through such density (length
+             L = ray_end - ray_start) against 0: a ray meets all of its samples' fog, so measured over one
+             sample free space would be held ~100x too weakly;
   colour     L1 of Ψapp's RGB (colour features 0..2, in [0, 1]) to the world's shaded colour;
   labels     cross-entropy of Ψgeo's logits to the surface's label;
 colour and labels at visible surface points moved inside by up to `SHELL` along the normal (where a
@@ -22,6 +23,13 @@ import torch.nn.functional as F
 from ..labels import NUM_LABELS
 from ..model.generator import TriPlaneField
 from ..synthetic.point_truth import SHELL, free_points
+
+# The density the occupancy term teaches near a surface: sigmoid(-(sdf + SURFACE_DEPTH) / SURFACE_WIDTH) / SURFACE_WIDTH
+# of the signed distance. A step at the surface cannot be found by a coarse pass of 24 samples 0.044 apart: the
+# world's own occupancy rendered so (`tiny`, 2 held-out heads, 128²) is 1.8 % of the range off in depth, this
+# profile 1.2 % with the silhouette kept (IoU 0.93; a profile twice as wide and not set in: 1.7 %, IoU 0.86).
+SURFACE_WIDTH = 0.003
+SURFACE_DEPTH = 0.004
 
 
 def point_batch(
@@ -40,6 +48,7 @@ def point_batch(
     free, free_inside, free_valid = free_points(truth["grid"][heads], n_free, rng)
     occ_pts = np.concatenate([truth["near_pos"][rows, near_idx].astype(np.float32), free], axis=1)
     inside = np.concatenate([truth["near_inside"][rows, near_idx], free_inside], axis=1)
+    sdf = np.concatenate([truth["near_sdf"][rows, near_idx].astype(np.float32), 1 - 2 * free_inside], axis=1)
     valid = np.concatenate([np.ones((len(heads), n_near), bool), free_valid], axis=1)
     return {
         "surface": torch.from_numpy(pos),
@@ -47,6 +56,7 @@ def point_batch(
         "label": torch.from_numpy(truth["surface_label"][rows, surf_idx].astype(np.int64)),
         "occupancy_points": torch.from_numpy(occ_pts),
         "inside": torch.from_numpy(inside.astype(np.float32)),
+        "sdf": torch.from_numpy(sdf.astype(np.float32)),
         "valid": torch.from_numpy(valid.astype(np.float32)),
         "free": (torch.arange(n_near + n_free) >= n_near).float().expand(len(heads), -1),
     }
@@ -59,6 +69,11 @@ def _balanced(labels: np.ndarray, count: int, rng: np.random.Generator) -> np.nd
     return rng.choice(len(labels), size=count, p=weight / weight.sum())
 
 
+def surface_density(sdf: torch.Tensor) -> torch.Tensor:
+    """The density (per unit length) the occupancy term asks for at signed distance `sdf` (any shape)."""
+    return torch.sigmoid(-(sdf + SURFACE_DEPTH) / SURFACE_WIDTH) / SURFACE_WIDTH
+
+
 def field_losses(
     field: TriPlaneField, batch: dict[str, torch.Tensor], delta: float, ray_length: float
 ) -> dict[str, torch.Tensor]:
@@ -69,10 +84,10 @@ def field_losses(
     points = torch.cat([batch["surface"], batch["occupancy_points"]], dim=1)
     sigma, features = field(points)
     density = F.softplus(sigma[:, n_surface:, 0].float() - 1) * delta  # -log(1 - alpha)
-    log_inside = torch.log(-torch.expm1(-density.clamp(min=1e-6)))
-    inside, valid = batch["inside"], batch["valid"]
-    log_free = -density * (1 + batch["free"] * (ray_length / delta - 1))  # over one sample, or a whole ray
-    bce = -(inside * log_inside + (1 - inside) * log_free)
+    target = surface_density(batch["sdf"]) * delta
+    valid = batch["valid"]
+    length = 1 + batch["free"] * (batch["sdf"] > 0) * (ray_length / delta - 1)  # one sample, or a whole ray
+    bce = _opacity_kl(density * length, target * length)
     colour = features[:, :n_surface, :3].float()
     logits = features[:, :n_surface, -NUM_LABELS:].float()
     return {
@@ -80,6 +95,16 @@ def field_losses(
         "colour": (colour - batch["rgb"]).abs().mean(),
         "labels": F.cross_entropy(logits.reshape(-1, NUM_LABELS), batch["label"].reshape(-1)),
     }
+
+
+def _opacity_kl(optical: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of opacity 1 - exp(-optical) against 1 - exp(-target), less the target's entropy."""
+
+    def log_opacity(x):
+        return torch.log(-torch.expm1(-x.clamp(min=1e-6)))
+
+    t = -torch.expm1(-target)
+    return t * (log_opacity(target) - log_opacity(optical)) + (1 - t) * (optical - target)
 
 
 @torch.no_grad()

@@ -88,6 +88,12 @@ def test_near_points_and_grid_agree_with_the_occupancy(scene, truth):
     near = truth["near_pos"].astype(np.float64)
     assert 0.2 < truth["near_inside"].mean() < 0.8  # both sides of the surface
     assert (inside(near) == truth["near_inside"]).mean() > 0.99  # float16 storage moves a few across
+    sdf = truth["near_sdf"].astype(np.float64)
+    assert ((sdf < 0) == truth["near_inside"]).mean() > 0.99  # the signed distance's sign is the occupancy
+    on = truth["surface_pos"].astype(np.float64)
+    assert np.abs(inside.signed_distance(on)).max() < point_truth.SHELL + 1e-3  # zero on the closed parts
+    out = on + 0.02 * truth["surface_normal"].astype(np.float64) / 127  # a step out into free space
+    assert np.median(inside.signed_distance(out)) > 0.015
     grid = truth["grid"]
     assert set(np.unique(grid).tolist()) == {FREE, INSIDE, BAND}
     pts, ins, valid = free_points(grid[None], 4000, np.random.default_rng(1))

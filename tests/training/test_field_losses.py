@@ -1,4 +1,5 @@
-"""The field taught at points: batches drawn from the truth, stable terms, and a field that learns them."""
+"""The field taught at points: batches drawn from the truth, stable terms, the density it asks for near a
+surface (rendered by the model's own sampler, it finds the world's depth), and a field that learns them."""
 
 import dataclasses
 
@@ -6,12 +7,22 @@ import numpy as np
 import pytest
 import torch
 
+from nfe_engine.camera import Camera
 from nfe_engine.labels import NUM_LABELS
 from nfe_engine.model.config import preset
 from nfe_engine.model.generator import TriPlaneGenerator
-from nfe_engine.synthetic.point_truth import SHELL, PointSet, head_truth
+from nfe_engine.rendering.rays import pixel_rays
+from nfe_engine.rendering.renderer import render_rays
+from nfe_engine.synthetic.point_truth import SHELL, Inside, PointSet, head_truth
 from nfe_engine.synthetic.world import SyntheticWorld
-from nfe_engine.training.field_losses import field_losses, point_batch, point_metrics
+from nfe_engine.training.field_losses import (
+    SURFACE_DEPTH,
+    _opacity_kl,
+    field_losses,
+    point_batch,
+    point_metrics,
+    surface_density,
+)
 from nfe_engine.training.world import ray_length, sample_delta
 
 SEEDS = (900_010, 900_011)
@@ -55,6 +66,7 @@ def test_terms_are_finite_for_any_density():
         "label": torch.randint(0, NUM_LABELS, (1, 8)),
         "occupancy_points": pts,
         "inside": (torch.rand(1, 64) > 0.5).float(),
+        "sdf": torch.randn(1, 64) * 0.01,
         "valid": torch.ones(1, 64),
         "free": (torch.arange(64) >= 32).float()[None],
     }
@@ -69,6 +81,42 @@ def test_terms_are_finite_for_any_density():
         with torch.no_grad():
             G.decoder.geo_net[-1].bias[0] -= shift
     del field
+
+
+def test_the_occupancy_term_is_zero_where_matched_and_asks_density_just_inside():
+    target = torch.tensor([0.0, 1e-3, 0.5, 3.0, 40.0])
+    assert torch.allclose(_opacity_kl(target, target), torch.zeros(5), atol=1e-6)
+    assert (_opacity_kl(target * 2 + 0.1, target)[:4] > 0).all()  # (both opacities are 1 at the last)
+    assert (_opacity_kl(target / 2, target)[1:4] > 0).all()
+    d = surface_density(torch.tensor([0.05, 0.0, -SURFACE_DEPTH, -0.05]))
+    assert d[0] < 1e-3 * d[3] and torch.isclose(d[2], d[3] / 2) and d[1] < d[2]  # half of full, SURFACE_DEPTH in
+
+
+def test_the_taught_density_renders_the_world_depth_better_than_a_step():
+    """Through the tiny renderer's 24 + 24 samples, the world's signed distance as `surface_density` lands
+    nearer the world's depth than its occupancy as a step, and keeps the silhouette."""
+    world, camera, size = SyntheticWorld(), Camera.orbit(25.0, 0.0), 48
+    scene = world.scenes([SyntheticWorld.params(seed=SEEDS[0])])[0]
+    inside = Inside(scene.vertices.numpy(), scene.faces.numpy(), scene.part_faces)
+    ref = world.render([SyntheticWorld.params(seed=SEEDS[0])], [camera], size)
+    covered = ref["opacity"][0].reshape(-1) > 0.98
+    o, d = pixel_rays(torch.from_numpy(camera.cam2world)[None], torch.from_numpy(camera.intrinsics)[None], size)
+
+    def rendered(density):
+        def field(p):
+            sdf = torch.from_numpy(inside.signed_distance(p.reshape(-1, 3).numpy())).float().reshape(p.shape[:-1])
+            dens = density(sdf)[..., None]  # as a raw density through the marcher's softplus(x - 1)
+            return torch.where(dens > 20, dens + 1, torch.log(torch.expm1(dens.clamp(min=1e-6))) + 1), dens
+
+        _, depth, opacity = render_rays(field, o, d, preset("tiny").rendering, jitter=False)
+        mine = opacity[0, :, 0].numpy() > 0.5
+        both = mine & covered
+        error = np.abs(depth[0, :, 0].numpy() - ref["depth"][0].reshape(-1))[both].mean()
+        return error, (mine & covered).sum() / (mine | covered).sum()
+
+    step_error, step_iou = rendered(lambda sdf: torch.where(sdf < 0, 200.0, 0.0))
+    soft_error, soft_iou = rendered(surface_density)
+    assert soft_error < 0.8 * step_error and soft_iou > 0.9
 
 
 def test_a_field_learns_the_truth_at_points(truth):
