@@ -26,6 +26,7 @@ from nfe_engine.camera import Camera
 from nfe_engine.engine import Engine
 from nfe_engine.evaluation.model_eval import EVAL_SET, image_psnr, label_confusion, label_ious
 from nfe_engine.labels import LABEL_NAMES, NUM_LABELS
+from nfe_engine.training.base import TRAIN_SET
 from nfe_engine.training.view_sets import render_view_set
 
 
@@ -102,7 +103,8 @@ def probe(model: str, data: dict, heads: int, others: list[dict]) -> dict:
         engine = Engine.load(model, precision="fp32")
         rcfg = engine.cfg.rendering
     depth_range = rcfg.ray_end - rcfg.ray_start
-    err, count, floor, floor_count = (np.zeros(NUM_LABELS) for _ in range(4))
+    err, count, floor, floor_count, pixels = (np.zeros(NUM_LABELS) for _ in range(5))
+    extra = 0
     confusion = np.zeros((NUM_LABELS, NUM_LABELS), np.int64)
     silhouette, psnr = [], []
     size = data["rgb"].shape[2]
@@ -124,6 +126,8 @@ def probe(model: str, data: dict, heads: int, others: list[dict]) -> dict:
             np.add.at(floor, labels[hit_other], np.abs(other_depth - truth_depth)[hit_other])
             np.add.at(floor_count, labels[hit_other], 1)
             mine = out["opacity"] > 0.5
+            np.add.at(pixels, labels[opaque], 1)
+            extra += int((mine & (data["opacity"][h, v] < 5)).sum())
             silhouette.append((opaque & mine).sum() / max((opaque | mine).sum(), 1))
             if face is not None:
                 psnr.append(image_psnr(out["rgb"], data["rgb"][h, v] / 255.0))
@@ -136,6 +140,9 @@ def probe(model: str, data: dict, heads: int, others: list[dict]) -> dict:
         "psnr": float(np.mean(psnr)) if psnr else None,
         "miou": float(np.mean(list(iou.values()))) if iou else None,
         "iou": {k: round(x, 3) for k, x in iou.items()},
+        # of the world's opaque pixels of each label, the share the model covers (opacity over 0.5)
+        "covered_by_label": {LABEL_NAMES[i]: round(float(count[i] / pixels[i]), 3) for i in np.flatnonzero(pixels)},
+        "covered_outside_world": round(extra / max(pixels.sum(), 1), 4),  # over the world's opaque pixels
         "depth_error_by_label": {
             LABEL_NAMES[i]: round(float(err[i] / count[i] / depth_range), 4) for i in np.flatnonzero(count)
         },
@@ -147,8 +154,17 @@ def main() -> None:
     ap.add_argument("models", nargs="+")
     ap.add_argument("--heads", type=int, default=20)
     ap.add_argument("--json", default=None)
+    ap.add_argument(
+        "--training-heads",
+        action="store_true",
+        help="probe the first training heads (seeds 1,000,000 ..) instead: what it learnt against what it generalises",
+    )
     args = ap.parse_args()
-    data = render_view_set(EVAL_SET, "out/eval_data")
+    if args.training_heads:
+        view_set = dataclasses.replace(EVAL_SET, first_seed=TRAIN_SET.first_seed, heads=args.heads)
+        data = render_view_set(view_set, "out/probe_train_data")
+    else:
+        data = render_view_set(EVAL_SET, "out/eval_data")
     heads = min(args.heads, len(data["seeds"]))
     others = other_heads(data, heads)
     results = {}
@@ -159,6 +175,7 @@ def main() -> None:
             print(json.dumps({model: results[model]}))
     if args.json:
         command = "scripts/geometry_probe.py " + " ".join(args.models) + f" --heads {heads}"
+        command += " --training-heads" * args.training_heads
         Path(args.json).write_text(json.dumps({"command": command, "heads": heads, "models": results}, indent=1) + "\n")
 
 

@@ -4,8 +4,8 @@
 ones (`TriPlaneField` does both), so each term reaches the decoder the paper gives it:
   occupancy  cross-entropy (less the target's entropy: 0 when matched) of the opacity a ray sample of
              length δ would have there, α = 1 - exp(-softplus(σ - 1) δ) as the ray marcher computes it,
-             against the opacity of `surface_density` at points near the surface; at fresh points away from
-             every surface outside a head, the opacity of a whole ray through such density (length
+             against the opacity of `surface_density` at points near the surface; at points more than
+             FREE_BEYOND outside every surface, the opacity of a whole ray through such density (length
              L = ray_end - ray_start) against 0: a ray meets all of its samples' fog, so measured over one
              sample free space would be held ~100x too weakly;
   colour     L1 of Ψapp's RGB (colour features 0..2, in [0, 1]) to the world's shaded colour;
@@ -30,6 +30,9 @@ from ..synthetic.point_truth import SHELL, free_points
 # profile 1.2 % with the silhouette kept (IoU 0.93; a profile twice as wide and not set in: 1.7 %, IoU 0.86).
 SURFACE_WIDTH = 0.003
 SURFACE_DEPTH = 0.004
+# A point this far outside is free space, held to a whole ray's opacity as the free points are: held to one
+# sample's, the space just off the surface fogs (a run's median density 0.01-0.02 outside: 6.4, the target's 0.1).
+FREE_BEYOND = 0.01
 
 
 def point_batch(
@@ -58,7 +61,6 @@ def point_batch(
         "inside": torch.from_numpy(inside.astype(np.float32)),
         "sdf": torch.from_numpy(sdf.astype(np.float32)),
         "valid": torch.from_numpy(valid.astype(np.float32)),
-        "free": (torch.arange(n_near + n_free) >= n_near).float().expand(len(heads), -1),
     }
 
 
@@ -84,9 +86,10 @@ def field_losses(
     points = torch.cat([batch["surface"], batch["occupancy_points"]], dim=1)
     sigma, features = field(points)
     density = F.softplus(sigma[:, n_surface:, 0].float() - 1) * delta  # -log(1 - alpha)
-    target = surface_density(batch["sdf"]) * delta
+    free = batch["sdf"] > FREE_BEYOND
+    target = torch.where(free, 0.0, surface_density(batch["sdf"]) * delta)
     valid = batch["valid"]
-    length = 1 + batch["free"] * (batch["sdf"] > 0) * (ray_length / delta - 1)  # one sample, or a whole ray
+    length = 1 + free * (ray_length / delta - 1)  # one sample, or a whole ray
     bce = _opacity_kl(density * length, target * length)
     colour = features[:, :n_surface, :3].float()
     logits = features[:, :n_surface, -NUM_LABELS:].float()

@@ -68,7 +68,6 @@ def test_terms_are_finite_for_any_density():
         "inside": (torch.rand(1, 64) > 0.5).float(),
         "sdf": torch.randn(1, 64) * 0.01,
         "valid": torch.ones(1, 64),
-        "free": (torch.arange(64) >= 32).float()[None],
     }
     for shift in (-1e4, 0.0, 1e4):  # empty, ordinary, saturated
         with torch.no_grad():
