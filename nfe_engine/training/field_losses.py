@@ -26,8 +26,8 @@ from ..synthetic.point_truth import SHELL, free_points
 
 # The density the occupancy term teaches near a surface: sigmoid(-(sdf + SURFACE_DEPTH) / SURFACE_WIDTH) / SURFACE_WIDTH
 # of the signed distance. A step at the surface cannot be found by a coarse pass of 24 samples 0.044 apart: the
-# world's own occupancy rendered so (`tiny`, 2 held-out heads, 128²) is 1.8 % of the range off in depth, this
-# profile 1.2 % with the silhouette kept (IoU 0.93; a profile twice as wide and not set in: 1.7 %, IoU 0.86).
+# world's own geometry rendered so (`tiny`, 20 held-out heads, 128², scripts/geometry_probe.py truth:step
+# truth:taught) is 2.7 % of the depth range off, this profile 1.3 %, silhouette IoU 0.94 and 0.93.
 SURFACE_WIDTH = 0.003
 SURFACE_DEPTH = 0.004
 # A point this far outside is free space, held to a whole ray's opacity as the free points are: held to one

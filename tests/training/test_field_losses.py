@@ -16,6 +16,7 @@ from nfe_engine.rendering.renderer import render_rays
 from nfe_engine.synthetic.point_truth import SHELL, Inside, PointSet, head_truth
 from nfe_engine.synthetic.world import SyntheticWorld
 from nfe_engine.training.field_losses import (
+    FREE_BEYOND,
     SURFACE_DEPTH,
     _opacity_kl,
     field_losses,
@@ -89,6 +90,30 @@ def test_the_occupancy_term_is_zero_where_matched_and_asks_density_just_inside()
     assert (_opacity_kl(target / 2, target)[1:4] > 0).all()
     d = surface_density(torch.tensor([0.05, 0.0, -SURFACE_DEPTH, -0.05]))
     assert d[0] < 1e-3 * d[3] and torch.isclose(d[2], d[3] / 2) and d[1] < d[2]  # half of full, SURFACE_DEPTH in
+
+
+def test_points_well_outside_are_held_as_free_space_and_points_near_to_the_profile():
+    def batch(sdf):
+        return {
+            "surface": torch.zeros(1, 1, 3),
+            "rgb": torch.zeros(1, 1, 3),
+            "label": torch.zeros(1, 1, dtype=torch.long),
+            "occupancy_points": torch.zeros(1, 1, 3),
+            "inside": torch.zeros(1, 1),
+            "sdf": torch.tensor([[sdf]]),
+            "valid": torch.ones(1, 1),
+        }
+
+    def field_of(density):  # a field of one density everywhere (raw sigma through softplus(x - 1))
+        raw = float(torch.log(torch.expm1(torch.tensor(density)))) + 1
+        return lambda p: (torch.full(p.shape[:-1] + (1,), raw), torch.zeros(p.shape[:-1] + (3 + NUM_LABELS,)))
+
+    delta, length = 0.02, 1.0
+    far = field_losses(field_of(2.0), batch(2 * FREE_BEYOND), delta, length)["occupancy"]
+    assert torch.isclose(far, torch.tensor(2.0 * length), rtol=1e-4)  # a whole ray's optical depth against 0
+    near = 0.5 * FREE_BEYOND
+    matched = field_losses(field_of(float(surface_density(torch.tensor(near)))), batch(near), delta, length)
+    assert matched["occupancy"].abs() < 1e-5
 
 
 def test_the_taught_density_renders_the_world_depth_better_than_a_step():
