@@ -9,7 +9,8 @@ only test of what it adds.
 A variant is a `+`-joined list of groups (images, points, patch, lpips, sim) and `-term` exclusions, or
 `term=weight` overrides; the figures (lower is better but for the accuracies):
   l1_raw, opacity, depth, ce  the neural render against the world's at the neural size, the terms' own measures
-  fog                         share of points far from any surface whose one-sample opacity is over 0.05
+  fog                         share of box points more than 0.01 outside every surface whose one-sample
+                              opacity is over 0.05
   near_inside_4               share of inside points near the surface opaque over four samples (the
                               light a surface stops within four ray samples)
 """
@@ -27,10 +28,10 @@ import torch.nn.functional as F
 
 from nfe_engine.formats.atomic import write_file
 from nfe_engine.formats.model_file import load_model
-from nfe_engine.synthetic.point_truth import FREE, PointSet, build_point_set, free_points
+from nfe_engine.synthetic.point_truth import PointSet, box_points, build_point_set
 from nfe_engine.training.base import pose_conditioning, view_targets
 from nfe_engine.training.configs import WorldTrainConfig
-from nfe_engine.training.field_losses import point_batch
+from nfe_engine.training.field_losses import FREE_BEYOND, point_batch
 from nfe_engine.training.view_sets import ViewSet, render_view_set
 from nfe_engine.training.world import patch_targets, sample_delta, world_losses
 
@@ -82,9 +83,9 @@ def measure(G, data, truth, heads: np.ndarray, views: int, cfg: WorldTrainConfig
         sigma, _ = field(torch.from_numpy(p.astype(np.float32)))
         return 1 - torch.exp(-samples * F.softplus(sigma[..., 0] - 1) * delta)
 
-    p, inside, valid = free_points(truth["grid"][heads], 20000, np.random.default_rng(7))
-    out["fog"] = float((opacity(p, 1) > 0.05)[torch.from_numpy(valid & ~inside)].float().mean())
-    near_in = torch.from_numpy(truth["near_inside"][heads])
+    box, box_sdf = box_points(truth, heads, 20000, np.random.default_rng(7))
+    out["fog"] = float((opacity(box, 1) > 0.05)[torch.from_numpy(box_sdf > FREE_BEYOND)].float().mean())
+    near_in = torch.from_numpy(truth["near_sdf"][heads] < 0)
     out["near_inside_4"] = float((opacity(truth["near_pos"][heads], 4) > 0.5)[near_in].float().mean())
     G.train()
     return {k: round(v, 4) for k, v in out.items()}
@@ -94,7 +95,6 @@ def run(spec: str, steps: int, heads: int, views: int, lr: float, model: str, ca
     torch.manual_seed(0)
     truth = build_point_set(PointSet(1_000_000, heads), f"{cache}/points", 1.0, workers=1)
     data = render_view_set(ViewSet(1_000_000, heads, views, 128, 40.0), f"{cache}/views", workers=1)
-    assert (truth["grid"] != FREE).any()
     G, _ = load_model(model)
     G.train().requires_grad_(True)
     G.set_precision("fp32")

@@ -1,8 +1,12 @@
 """The synthetic world's 3-D truth at points: what a tri-plane field is taught directly, with no rendering.
 
 Per head: points on its visible surfaces (position, colour as the world shades it, label, normal),
-points near them with their occupancy, and a coarse grid of cell states (free, inside, or a band
-near a surface) from which fresh free-space points are drawn at every training step.
+points near them and points anywhere in the box, each with its signed distance to the inside's boundary.
+Points anywhere in the box are drawn fresh at every step (`box_points`): a coarse grid of cell states
+(free, inside, or a band near a surface) answers those away from the surfaces, and those that fall in the
+band take a point of the head's band pool instead, whose signed distance was measured. Without the pool
+the band (up to ~0.06 from every surface) was never taught, and a field fogged it; a pool alone, reused
+at every step, is learnt point by point and fogs the space between (`scripts/field_capacity.py`).
 
 Inside is libigl's fast winding number > 0.5 over Anny's head and the parts that are closed, and a
 shell of `SHELL` units around the parts that are open (hair sheets, cloth, earrings, an eye piece),
@@ -26,7 +30,7 @@ import numpy as np
 
 from ..formats.image_io import atomic_path
 
-VERSION = 2  # of the sampling below; a cache of another version is rebuilt
+VERSION = 3  # of the sampling below; a cache of another version is rebuilt
 SHELL = 0.004  # half thickness, in engine units, of the inside given to open parts
 VISIBLE_OFFSET = 0.006  # a surface point is visible if a step this long to one side of it is free
 BOX = 0.5  # the field's box is [-BOX, BOX]^3 (box_warp 1)
@@ -41,19 +45,20 @@ class PointSet:
     first_seed: int
     heads: int
     surface: int = 8192  # visible surface points per head
-    near: int = 8192  # points near the surface, with occupancy
+    near: int = 8192  # points near the surface, with their signed distance
     grid: int = 32  # cells per side of the free / inside / band grid
+    band: int = 16384  # points uniform in the band cells, with their signed distance
     near_sigma: tuple[float, ...] = (0.003, 0.01, 0.03)  # spreads of the near points, in equal shares
 
     def bytes_per_head(self) -> int:
         """What one head takes in the cache and in memory."""
-        return self.surface * (6 + 3 + 1 + 3) + self.near * (6 + 1 + 2) + self.grid**3
+        return self.surface * (6 + 3 + 1 + 3) + (self.near + self.band) * (6 + 2) + self.grid**3
 
     def key(self) -> str:
         s = asdict(self)
         return (
             f"v{VERSION}_"
-            + "_".join(f"{k}{s[k]}" for k in ("surface", "near", "grid"))
+            + "_".join(f"{k}{s[k]}" for k in ("surface", "near", "grid", "band"))
             + "_"
             + "-".join(f"{x:g}" for x in self.near_sigma)
         )
@@ -125,8 +130,8 @@ def _surface_samples(scene, count: int, rng: np.random.Generator):
 
 def head_truth(scene, ps: PointSet, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """One head's truth: surface_pos (S, 3), surface_rgb (S, 3) in [0, 1], surface_label (S,),
-    surface_normal (S, 3), near_pos (N, 3), near_inside (N,), near_sdf (N,) (`Inside.signed_distance`),
-    grid (G, G, G) of FREE / INSIDE / BAND."""
+    surface_normal (S, 3), near_pos (N, 3) and near_sdf (N,), grid (G, G, G) of FREE / INSIDE / BAND,
+    band_pos (P, 3) and band_sdf (P,) (`Inside.signed_distance`: negative inside)."""
     import torch
 
     from .world import shade
@@ -157,7 +162,6 @@ def head_truth(scene, ps: PointSet, rng: np.random.Generator) -> dict[str, np.nd
     base = pos[rng.integers(0, len(pos), ps.near)]
     near = base + rng.normal(size=(ps.near, 3)) * sig[:, None]
     near_sdf = inside.signed_distance(near)
-    near_inside = near_sdf < 0
 
     # grid: cell centres' occupancy; cells whose neighbourhood mixes both, or holds a surface, are a band
     g = ps.grid
@@ -172,15 +176,20 @@ def head_truth(scene, ps: PointSet, rng: np.random.Generator) -> dict[str, np.nd
     any_in, all_in = _dilate(occ, np.maximum), ~_dilate(~occ, np.maximum)
     band = _dilate(touched, np.maximum) | (any_in & ~all_in)
     grid = np.where(band, BAND, np.where(occ, INSIDE, FREE)).astype(np.uint8)
+
+    # the band pool: uniform in the band's cells
+    band_cells = np.argwhere(band)[rng.integers(0, int(band.sum()), ps.band)]
+    band_pos = (band_cells + rng.random((ps.band, 3))) / g * 2 * BOX - BOX
     return {
         "surface_pos": pos.astype(np.float16),
         "surface_rgb": np.round(rgb * 255).astype(np.uint8),
         "surface_label": scene.labels.numpy()[tri].astype(np.uint8),
         "surface_normal": np.round(normal * 127).astype(np.int8),
         "near_pos": near.astype(np.float16),
-        "near_inside": near_inside,
         "near_sdf": near_sdf.astype(np.float16),
         "grid": grid,
+        "band_pos": band_pos.astype(np.float16),
+        "band_sdf": inside.signed_distance(band_pos).astype(np.float16),
     }
 
 
@@ -230,7 +239,7 @@ def _build_chunk(args) -> str:
 def _readable(path: Path, count: int) -> bool:
     try:
         with np.load(path) as z:
-            return len(z["seeds"]) == count and z["grid"].shape[0] == count
+            return len(z["seeds"]) == count and z["band_sdf"].shape[0] == count
     except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError):
         return False
 
@@ -287,19 +296,17 @@ def build_point_set(
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0].files}
 
 
-def free_points(grid: np.ndarray, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fresh points away from every surface of the heads whose grids are given: grid (B, G, G, G) ->
-    points (B, count, 3) float32, inside (B, count) bool, valid (B, count) bool. Drawn uniformly in the
-    box; those in band cells are redrawn a few rounds, and any still there are marked not valid."""
-    b, g = grid.shape[0], grid.shape[1]
-    pts = rng.uniform(-BOX, BOX, size=(b, count, 3)).astype(np.float32)
-    for _ in range(4):
-        cell = np.clip(((pts + BOX) / (2 * BOX) * g).astype(int), 0, g - 1)
-        state = grid[np.arange(b)[:, None], cell[..., 0], cell[..., 1], cell[..., 2]]
-        redo = state == BAND
-        if not redo.any():
-            break
-        pts[redo] = rng.uniform(-BOX, BOX, size=(int(redo.sum()), 3))
+def box_points(truth: dict[str, np.ndarray], heads: np.ndarray, count: int, rng: np.random.Generator):
+    """Fresh points uniform in the box for `heads` (B,) -> points (B, count, 3) float32 and their signed
+    distance (B, count): -1 or 1 in the grid's inside or free cells (far from every surface), measured for
+    those in the band (each replaced by a random point of its head's band pool, so the band keeps its share)."""
+    g = truth["grid"].shape[1]
+    pts = rng.uniform(-BOX, BOX, size=(len(heads), count, 3)).astype(np.float32)
     cell = np.clip(((pts + BOX) / (2 * BOX) * g).astype(int), 0, g - 1)
-    state = grid[np.arange(b)[:, None], cell[..., 0], cell[..., 1], cell[..., 2]]
-    return pts, state == INSIDE, state != BAND
+    state = truth["grid"][heads[:, None], cell[..., 0], cell[..., 1], cell[..., 2]]
+    sdf = np.where(state == INSIDE, -1.0, 1.0).astype(np.float32)
+    b, i = np.nonzero(state == BAND)
+    pick = rng.integers(0, truth["band_pos"].shape[1], len(b))
+    pts[b, i] = truth["band_pos"][heads[b], pick]
+    sdf[b, i] = truth["band_sdf"][heads[b], pick]
+    return pts, sdf

@@ -96,7 +96,7 @@ class WorldTrainConfig:
     image_every: int = 1  # steps between the image terms' renders (the points are taught every step, ~7x cheaper)
     surface_points: int = 2048  # surface points per head and step (colour and label; rare labels drawn more)
     near_points: int = 2048  # points near the surface per head and step (occupancy)
-    free_points: int = 2048  # fresh points away from every surface per head and step (occupancy)
+    free_points: int = 2048  # points anywhere in the box per head and step (occupancy)
     steps: int = 6000  # optimisation steps (the length of the learning-rate schedule)
     until: int | None = None  # stop at this step; the learning-rate schedule still spans --steps
     lr: float = 1e-3  # peak learning rate of the cosine schedule

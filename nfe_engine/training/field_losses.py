@@ -4,10 +4,10 @@
 ones (`TriPlaneField` does both), so each term reaches the decoder the paper gives it:
   occupancy  cross-entropy (less the target's entropy: 0 when matched) of the opacity a ray sample of
              length δ would have there, α = 1 - exp(-softplus(σ - 1) δ) as the ray marcher computes it,
-             against the opacity of `surface_density` at points near the surface; at points more than
-             FREE_BEYOND outside every surface, the opacity of a whole ray through such density (length
-             L = ray_end - ray_start) against 0: a ray meets all of its samples' fog, so measured over one
-             sample free space would be held ~100x too weakly;
+             against the opacity of `surface_density`, at points near the surface and anywhere in the box;
+             at points more than FREE_BEYOND outside every surface, the opacity of a whole ray through such
+             density (length L = ray_end - ray_start) against 0: a ray meets all of its samples' fog, so
+             measured over one sample free space would be held ~100x too weakly;
   colour     L1 of Ψapp's RGB (colour features 0..2, in [0, 1]) to the world's shaded colour;
   labels     cross-entropy of Ψgeo's logits to the surface's label;
 colour and labels at visible surface points moved inside by up to `SHELL` along the normal (where a
@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from ..labels import NUM_LABELS
 from ..model.generator import TriPlaneField
-from ..synthetic.point_truth import SHELL, free_points
+from ..synthetic.point_truth import SHELL, box_points
 
 # The density the occupancy term teaches near a surface: sigmoid(-(sdf + SURFACE_DEPTH) / SURFACE_WIDTH) / SURFACE_WIDTH
 # of the signed distance. A step at the surface cannot be found by a coarse pass of 24 samples 0.044 apart: the
@@ -30,17 +30,17 @@ from ..synthetic.point_truth import SHELL, free_points
 # truth:taught) is 2.7 % of the depth range off, this profile 1.3 %, silhouette IoU 0.94 and 0.93.
 SURFACE_WIDTH = 0.003
 SURFACE_DEPTH = 0.004
-# A point this far outside is free space, held to a whole ray's opacity as the free points are: held to one
-# sample's, the space just off the surface fogs (a run's median density 0.01-0.02 outside: 6.4, the target's 0.1).
+# A point this far outside is free space, held to a whole ray's opacity: held to one sample's, the space just
+# off the surface fogs (a run's median density 0.01-0.02 outside: 6.4, the target's 0.1).
 FREE_BEYOND = 0.01
 
 
 def point_batch(
     truth: dict[str, np.ndarray], heads: np.ndarray, counts: tuple[int, int, int], rng: np.random.Generator
 ) -> dict[str, torch.Tensor]:
-    """Points of `heads` (B,) of a point set (`build_point_set`); counts = (surface, near, free) per head.
-    Returns surface (B, S, 3), rgb (B, S, 3) in [0, 1], label (B, S) long, occupancy_points (B, N + F, 3),
-    inside (B, N + F) float, valid (B, N + F) float, free (B, N + F) float: 1 at the points away from every surface."""
+    """Points of `heads` (B,) of a point set (`build_point_set`); counts = (surface, near, free) per head,
+    the free points drawn anywhere in the box (`box_points`). Returns surface (B, S, 3), rgb (B, S, 3) in [0, 1],
+    label (B, S) long, occupancy_points (B, N + F, 3) and their signed distance sdf (B, N + F)."""
     n_surface, n_near, n_free = counts
     surf_idx = np.stack([_balanced(truth["surface_label"][h], n_surface, rng) for h in heads])
     rows = heads[:, None]
@@ -48,19 +48,15 @@ def point_batch(
     normal = truth["surface_normal"][rows, surf_idx].astype(np.float32) / 127
     pos = pos - normal * rng.uniform(0, SHELL, size=pos.shape[:2] + (1,)).astype(np.float32)
     near_idx = rng.integers(0, truth["near_pos"].shape[1], size=(len(heads), n_near))
-    free, free_inside, free_valid = free_points(truth["grid"][heads], n_free, rng)
-    occ_pts = np.concatenate([truth["near_pos"][rows, near_idx].astype(np.float32), free], axis=1)
-    inside = np.concatenate([truth["near_inside"][rows, near_idx], free_inside], axis=1)
-    sdf = np.concatenate([truth["near_sdf"][rows, near_idx].astype(np.float32), 1 - 2 * free_inside], axis=1)
-    valid = np.concatenate([np.ones((len(heads), n_near), bool), free_valid], axis=1)
+    box, box_sdf = box_points(truth, heads, n_free, rng)
+    occ_pts = np.concatenate([truth["near_pos"][rows, near_idx].astype(np.float32), box], axis=1)
+    sdf = np.concatenate([truth["near_sdf"][rows, near_idx].astype(np.float32), box_sdf], axis=1)
     return {
         "surface": torch.from_numpy(pos),
         "rgb": torch.from_numpy(truth["surface_rgb"][rows, surf_idx].astype(np.float32) / 255),
         "label": torch.from_numpy(truth["surface_label"][rows, surf_idx].astype(np.int64)),
-        "occupancy_points": torch.from_numpy(occ_pts),
-        "inside": torch.from_numpy(inside.astype(np.float32)),
+        "occupancy_points": torch.from_numpy(occ_pts.astype(np.float32)),
         "sdf": torch.from_numpy(sdf.astype(np.float32)),
-        "valid": torch.from_numpy(valid.astype(np.float32)),
     }
 
 
@@ -88,13 +84,12 @@ def field_losses(
     density = F.softplus(sigma[:, n_surface:, 0].float() - 1) * delta  # -log(1 - alpha)
     free = batch["sdf"] > FREE_BEYOND
     target = torch.where(free, 0.0, surface_density(batch["sdf"]) * delta)
-    valid = batch["valid"]
     length = 1 + free * (ray_length / delta - 1)  # one sample, or a whole ray
-    bce = _opacity_kl(density * length, target * length)
+    kl = _opacity_kl(density * length, target * length)
     colour = features[:, :n_surface, :3].float()
     logits = features[:, :n_surface, -NUM_LABELS:].float()
     return {
-        "occupancy": (bce * valid).sum() / valid.sum().clamp(min=1),
+        "occupancy": kl.mean(),
         "colour": (colour - batch["rgb"]).abs().mean(),
         "labels": F.cross_entropy(logits.reshape(-1, NUM_LABELS), batch["label"].reshape(-1)),
     }
@@ -117,8 +112,7 @@ def point_metrics(field: TriPlaneField, batch: dict[str, torch.Tensor], delta: f
     n_surface = batch["surface"].shape[1]
     sigma, features = field(torch.cat([batch["surface"], batch["occupancy_points"]], dim=1))
     alpha = 1 - torch.exp(-F.softplus(sigma[:, n_surface:, 0].float() - 1) * delta)
-    valid = batch["valid"] > 0
-    correct = ((alpha > 0.5) == (batch["inside"] > 0.5))[valid]
+    correct = (alpha > 0.5) == (batch["sdf"] < 0)
     labels = features[:, :n_surface, -NUM_LABELS:].argmax(-1)
     return {
         "occupancy_accuracy": float(correct.float().mean()),

@@ -1,5 +1,5 @@
 """The world's 3-D truth at points: inside of closed and open parts, agreement with the world's renders,
-the cache's budget, stale and corrupt chunks, and the free-space points drawn from the grid."""
+the cache's budget, stale and corrupt chunks, and the signed distance of points near the surface and in the box."""
 
 import dataclasses
 
@@ -21,14 +21,14 @@ from nfe_engine.synthetic.point_truth import (
     SHELL,
     Inside,
     PointSet,
+    box_points,
     build_point_set,
-    free_points,
     head_truth,
 )
 from nfe_engine.synthetic.world import SyntheticWorld
 
 SEED = 900_003  # a held-out head
-SMALL = PointSet(SEED, 1, surface=1024, near=1024, grid=32)
+SMALL = PointSet(SEED, 1, surface=1024, near=1024, grid=32, band=1024)
 
 
 @pytest.fixture(scope="module")
@@ -83,23 +83,23 @@ def test_surface_points_lie_on_the_world_visible_and_labelled(scene, truth):
     assert truth["surface_rgb"].dtype == np.uint8 and truth["surface_rgb"].std() > 10
 
 
-def test_near_points_and_grid_agree_with_the_occupancy(scene, truth):
+def test_near_and_box_points_carry_the_signed_distance_of_the_occupancy(scene, truth):
     inside = Inside(scene.vertices.numpy(), scene.faces.numpy(), scene.part_faces)
-    near = truth["near_pos"].astype(np.float64)
-    assert 0.2 < truth["near_inside"].mean() < 0.8  # both sides of the surface
-    assert (inside(near) == truth["near_inside"]).mean() > 0.99  # float16 storage moves a few across
-    sdf = truth["near_sdf"].astype(np.float64)
-    assert ((sdf < 0) == truth["near_inside"]).mean() > 0.99  # the signed distance's sign is the occupancy
+    near, sdf = truth["near_pos"].astype(np.float64), truth["near_sdf"].astype(np.float64)
+    assert 0.2 < (sdf < 0).mean() < 0.8  # both sides of the surface
+    assert (inside(near) == (sdf < 0)).mean() > 0.99  # float16 storage moves a few across
     on = truth["surface_pos"].astype(np.float64)
     assert np.abs(inside.signed_distance(on)).max() < point_truth.SHELL + 1e-3  # zero on the closed parts
     out = on + 0.02 * truth["surface_normal"].astype(np.float64) / 127  # a step out into free space
     assert np.median(inside.signed_distance(out)) > 0.015
-    grid = truth["grid"]
-    assert set(np.unique(grid).tolist()) == {FREE, INSIDE, BAND}
-    pts, ins, valid = free_points(grid[None], 4000, np.random.default_rng(1))
-    assert pts.shape == (1, 4000, 3) and valid.mean() > 0.9
-    got = inside(pts[0][valid[0]].astype(np.float64), shells=False)
-    assert (got == ins[0][valid[0]]).mean() > 0.995  # cells away from every surface are all one state
+    assert set(np.unique(truth["grid"]).tolist()) == {FREE, INSIDE, BAND}
+    band = truth["band_pos"].astype(np.float64)
+    assert (inside(band) == (truth["band_sdf"] < 0)).mean() > 0.99 and np.abs(truth["band_sdf"]).max() < 0.2
+    one = {k: v[None] for k, v in truth.items()}
+    pts, sdf = box_points(one, np.array([0]), 4000, np.random.default_rng(1))
+    assert pts.shape == (1, 4000, 3) and np.abs(pts).max() <= point_truth.BOX
+    assert (inside(pts[0].astype(np.float64)) == (sdf[0] < 0)).mean() > 0.99  # grid cells and band pool agree
+    assert 0.02 < (sdf < 0).mean() < 0.5 and 0.05 < (np.abs(sdf) < 1).mean() < 0.6  # a head, its band, the rest
 
 
 def test_the_occupancy_draws_the_world_silhouette_and_depth(world, scene):
@@ -132,7 +132,7 @@ def test_cache_budget_stale_and_corrupt_chunks(tmp_path, monkeypatch):
     monkeypatch.setattr(point_truth, "_build_chunk", lambda job: built.append(job[1]) or real(job))
     ps = dataclasses.replace(SMALL, heads=2)
     first = build_point_set(ps, tmp_path, 1.0, workers=1, log=logs.append)
-    assert first["grid"].shape == (2, 32, 32, 32) and first["seeds"].tolist() == [SEED, SEED + 1]
+    assert first["band_sdf"].shape == (2, SMALL.band) and first["seeds"].tolist() == [SEED, SEED + 1]
     again = build_point_set(ps, tmp_path, 1.0, workers=1, log=logs.append)
     assert len(built) == 1 and np.array_equal(again["near_pos"], first["near_pos"])  # read from the cache
     (chunk,) = tmp_path.glob("points_*.npz")

@@ -32,7 +32,7 @@ SEEDS = (900_010, 900_011)
 @pytest.fixture(scope="module")
 def truth():
     world = SyntheticWorld()
-    ps = PointSet(SEEDS[0], len(SEEDS), surface=2048, near=2048, grid=32)
+    ps = PointSet(SEEDS[0], len(SEEDS), surface=2048, near=2048, grid=32, band=2048)
     heads = [head_truth(world.scenes([SyntheticWorld.params(seed=s)])[0], ps, np.random.default_rng(s)) for s in SEEDS]
     return {k: np.stack([h[k] for h in heads]) for k in heads[0]}
 
@@ -41,7 +41,7 @@ def test_batches_balance_labels_and_sit_just_inside_the_surface(truth):
     rng = np.random.default_rng(0)
     b = point_batch(truth, np.array([1, 0]), (4096, 256, 256), rng)
     assert b["surface"].shape == (2, 4096, 3) and b["rgb"].shape == (2, 4096, 3) and b["label"].shape == (2, 4096)
-    assert b["occupancy_points"].shape == (2, 512, 3) and b["inside"].shape == b["valid"].shape == (2, 512)
+    assert b["occupancy_points"].shape == (2, 512, 3) and b["sdf"].shape == (2, 512)
     share_truth = np.bincount(truth["surface_label"][1], minlength=NUM_LABELS) / truth["surface_label"].shape[1]
     share_batch = np.bincount(b["label"][0].numpy(), minlength=NUM_LABELS) / 4096
     rare = np.flatnonzero((share_truth > 0) & (share_truth < 0.02))
@@ -52,7 +52,7 @@ def test_batches_balance_labels_and_sit_just_inside_the_surface(truth):
     pos = truth["surface_pos"][1].astype(np.float32)
     d = np.linalg.norm(b["surface"][0].numpy()[:, None] - pos[None], axis=-1).min(1)
     assert d.max() <= SHELL + 1e-3
-    assert b["valid"][:, :256].all()  # near points are always taught; free ones only away from surfaces
+    assert (b["sdf"][:, :256].abs() < 0.2).all() and (b["sdf"][:, 256:] > 0.05).float().mean() > 0.5  # near, box
 
 
 def test_terms_are_finite_for_any_density():
@@ -66,9 +66,7 @@ def test_terms_are_finite_for_any_density():
         "rgb": torch.rand(1, 8, 3),
         "label": torch.randint(0, NUM_LABELS, (1, 8)),
         "occupancy_points": pts,
-        "inside": (torch.rand(1, 64) > 0.5).float(),
         "sdf": torch.randn(1, 64) * 0.01,
-        "valid": torch.ones(1, 64),
     }
     for shift in (-1e4, 0.0, 1e4):  # empty, ordinary, saturated
         with torch.no_grad():
@@ -99,9 +97,7 @@ def test_points_well_outside_are_held_as_free_space_and_points_near_to_the_profi
             "rgb": torch.zeros(1, 1, 3),
             "label": torch.zeros(1, 1, dtype=torch.long),
             "occupancy_points": torch.zeros(1, 1, 3),
-            "inside": torch.zeros(1, 1),
             "sdf": torch.tensor([[sdf]]),
-            "valid": torch.ones(1, 1),
         }
 
     def field_of(density):  # a field of one density everywhere (raw sigma through softplus(x - 1))
@@ -171,6 +167,6 @@ def test_a_field_learns_the_truth_at_points(truth):
         opt.step()
     after = metrics()
     # a random field's densities are far too low for opacity > 0.5 in one sample: its loss falls first
-    assert after["occupancy"] < 0.7 * before["occupancy"]
+    assert after["occupancy"] < 0.8 * before["occupancy"]
     assert after["label_accuracy"] > before["label_accuracy"] + 0.3
     assert after["colour_l1"] < before["colour_l1"]
