@@ -70,8 +70,7 @@ class Engine:
         self.device = device
         self.source = source
         self._planes: collections.OrderedDict[bytes, tuple[torch.Tensor, AppearanceStats]] = collections.OrderedDict()
-        # per face and appearance: the samples rendered so far, and the occupancy grid once it pays
-        self._grids: collections.OrderedDict[bytes, int | OccupancyGrid] = collections.OrderedDict()
+        self._grids: collections.OrderedDict[bytes, OccupancyGrid] = collections.OrderedDict()  # per face
         self.synthesis_runs = 0  # how often the synthesis network ran (the cache keeps this low)
         self._lpips = None
         self._tuned: dict[str, TriPlaneGenerator] = {}
@@ -262,9 +261,9 @@ class Engine:
         resolution; buffers made at another resolution are resized (bilinear, antialiased; labels are
         the argmax of resized logits). `appearance` renders this geometry with another face's F_app.
         Ray jitter is drawn from `seed`; `jitter=False` renders without it. `skip_empty` decodes only the
-        samples in the face's occupancy grid (rendering/occupancy.py; within 1e-3 of the full render), built
-        once the face's rendered samples outnumber its cells: at once for a large model, after a few
-        views for a small one; False decodes every sample.
+        samples in the face's occupancy grid (rendering/occupancy.py; within 1e-3 of the full render) where
+        the render's samples outnumber the grid's cells (a 512² model's renders; the default model's at 128²
+        neural resolution, as a mesh's); False decodes every sample.
         """
         outputs = tuple(outputs)
         unknown = [o for o in outputs if o not in RENDER_OUTPUTS]
@@ -305,24 +304,26 @@ class Engine:
         return result
 
     def _sparse(self, field, g: TriPlaneGenerator, ws: torch.Tensor, stats: AppearanceStats, resolution: int | None):
-        """`field` through the face's occupancy grid once the samples rendered of it outnumber the grid's cells."""
+        """`field` through the face's occupancy grid where the render's samples outnumber the grid's cells (the
+        grid then costs less than it saves); the grid is built once per face and appearance and kept."""
         rc = g.cfg.rendering
         r = resolution or rc.neural_rendering_resolution
-        samples = r * r * (rc.depth_resolution + rc.depth_resolution_importance)
+        if r * r * (rc.depth_resolution + rc.depth_resolution_importance) < GRID_RESOLUTION**3:
+            return field
         key = hashlib.sha1(
             ws.detach().cpu().numpy().tobytes()
             + stats.mean.cpu().numpy().tobytes()
             + stats.std.cpu().numpy().tobytes()
             + str(id(g)).encode()
         ).digest()
-        seen = self._grids.pop(key, 0)
-        if isinstance(seen, int) and seen + samples >= GRID_RESOLUTION**3:
+        grid = self._grids.pop(key, None)
+        if grid is None:
             with torch.no_grad():
-                seen = g.occupancy_grid(field)
-        self._grids[key] = seen + samples if isinstance(seen, int) else seen
+                grid = g.occupancy_grid(field)
+        self._grids[key] = grid
         while len(self._grids) > _PLANE_CACHE_SIZE:
             self._grids.popitem(last=False)
-        return SparseField(field, seen) if isinstance(seen, OccupancyGrid) else field
+        return SparseField(field, grid)
 
     # ----------------------------------------------------------------------------------------------
     def lpips(self):

@@ -5,6 +5,7 @@ import torch
 
 from nfe_engine.camera import Camera
 from nfe_engine.editing.mask_edit import lpips_shrink
+from nfe_engine.engine import Engine
 from nfe_engine.labels import label_index
 
 CAM = Camera.orbit(20, 5)
@@ -71,13 +72,15 @@ def test_bench_edit_paths_times_each_path():
     assert all(len(p["rounds_s"]) == 2 for p in turns["paths"].values())
 
 
-def test_an_edit_with_modulated_activations_is_the_weight_forms_edit(tiny_engine):
+def test_an_edit_with_modulated_activations_is_the_weight_forms_edit():
     """The synthesis layers' activation form of the modulated convolution (the default) edits as the weight
     form (the reference for it): each step's losses agree to float rounding and the offsets point the same
     way (Adam's first steps are nearly sign steps, so a latent gradient entry within rounding of 0 may
-    differ: the offsets are compared by direction, not entry by entry)."""
+    differ: the offsets are compared by direction, not entry by entry). In fp32: on a CPU with native bf16
+    the default precision rounds each form's convolutions to bf16, further apart than float rounding."""
     from nfe_engine.networks.layers import set_modulation
 
+    tiny_engine = Engine.load("init:tiny", precision="fp32")
     face = tiny_engine.generate(seed=3)
     runs = {}
     try:

@@ -61,14 +61,18 @@ def test_points_out_of_the_box_are_decoded_and_an_empty_grid_decodes_nothing(eng
     assert sigma[0, 0, 0] == SparseField.EMPTY_SIGMA and not feats[0, 0].any()
 
 
-def test_the_engine_builds_the_grid_once_it_pays_and_renders_the_same(engine):
+def test_the_engine_skips_empty_space_where_it_pays_and_renders_the_same(engine):
     face = engine.generate(SEEDS[0])
     cam = Camera.orbit(20.0, 0.0)
-    full = engine.render(face, cam, 128, ("rgb", "depth", "opacity"), jitter=False, skip_empty=False)
-    grids = []
-    for _ in range(6):  # the tiny model's 32² x 48 samples: the grid's 64³ cells are passed at the 6th view
-        out = engine.render(face, cam, 128, ("rgb", "depth", "opacity"), jitter=False)
-        grids.append(any(isinstance(g, OccupancyGrid) for g in engine._grids.values()))
-    assert grids == [False] * 5 + [True]
-    assert np.abs(out["rgb"] - full["rgb"]).max() < 2 * TOLERANCE
-    assert np.abs(out["opacity"] - full["opacity"]).max() < TOLERANCE
+    engine._grids.clear()
+    engine.render(face, cam, 128, ("rgb",), jitter=False)  # 32² x 48 samples: fewer than the grid's 64³ cells
+    assert not engine._grids
+    outputs = ("rgb", "depth", "opacity")
+    full = engine.render(face, cam, 128, outputs, jitter=False, neural_resolution=128, skip_empty=False)
+    assert not engine._grids
+    sparse = engine.render(face, cam, 128, outputs, jitter=False, neural_resolution=128)  # 128² x 48: built
+    assert [type(g) for g in engine._grids.values()] == [OccupancyGrid]
+    again = engine.render(face, cam, 128, outputs, jitter=False, neural_resolution=128)  # the kept grid
+    assert len(engine._grids) == 1 and np.array_equal(again["rgb"], sparse["rgb"])
+    assert np.abs(sparse["rgb"] - full["rgb"]).max() < 2 * TOLERANCE
+    assert np.abs(sparse["opacity"] - full["opacity"]).max() < TOLERANCE

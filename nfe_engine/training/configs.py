@@ -125,7 +125,7 @@ class WorldTrainConfig:
     )
     without: tuple[str, ...] = ()  # a loss term turned off (repeatable; the ablations of the model card)
     histogram_size: int = 64  # L_Sim's histograms on the images resized to this
-    # disk budget of the 3-D truth cache (about 0.2 MB a head); refused before any work if over
+    # disk budget of the 3-D truth cache (about 0.34 MB a head); refused before any work if over
     point_cache_gb: float = 4.0
     seed: int = 0
     checkpoint_every: int = 100  # steps between checkpoints
