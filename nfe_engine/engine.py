@@ -33,6 +33,12 @@ RENDER_OUTPUTS = ("rgb", "rgb_raw", "labels", "logits", "depth", "opacity")
 _PLANE_CACHE_SIZE = 8
 
 
+def _cache_key(g: TriPlaneGenerator, *tensors: torch.Tensor) -> bytes:
+    """What a cache of a face's planes or grid is keyed on: the generator and the tensors' values."""
+    data = b"".join(t.detach().cpu().numpy().tobytes() for t in tensors)
+    return hashlib.sha1(data + str(id(g)).encode()).digest()
+
+
 def resolve_device(device: str) -> torch.device:
     if device == "cpu":
         return torch.device("cpu")
@@ -190,7 +196,7 @@ class Engine:
     ) -> tuple[torch.Tensor, AppearanceStats]:
         """Normalised planes and own F_app of a W+ latent, from the cache when it holds them."""
         g = generator or self.generator
-        key = hashlib.sha1(ws.detach().cpu().numpy().tobytes() + str(id(g)).encode()).digest()
+        key = _cache_key(g, ws)
         if key in self._planes:
             self._planes.move_to_end(key)
             return self._planes[key]
@@ -310,12 +316,7 @@ class Engine:
         r = resolution or rc.neural_rendering_resolution
         if r * r * (rc.depth_resolution + rc.depth_resolution_importance) < GRID_RESOLUTION**3:
             return field
-        key = hashlib.sha1(
-            ws.detach().cpu().numpy().tobytes()
-            + stats.mean.cpu().numpy().tobytes()
-            + stats.std.cpu().numpy().tobytes()
-            + str(id(g)).encode()
-        ).digest()
+        key = _cache_key(g, ws, stats.mean, stats.std)
         grid = self._grids.pop(key, None)
         if grid is None:
             with torch.no_grad():

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import tempfile
 from pathlib import Path
@@ -73,22 +74,20 @@ def truth_renderer(kind: str):
     from nfe_engine.rendering.renderer import render_rays
     from nfe_engine.synthetic.point_truth import Inside
     from nfe_engine.synthetic.world import SyntheticWorld
-    from nfe_engine.training.field_losses import surface_density
+    from nfe_engine.training.field_losses import surface_density, truth_field
 
     if kind not in ("step", "taught"):
         raise SystemExit(f"truth:{kind}: the world's geometry is rendered as truth:step or truth:taught")
     density = surface_density if kind == "taught" else (lambda sdf: torch.where(sdf < 0, 200.0, 0.0))
     world, cfg = SyntheticWorld(), preset("tiny").rendering
 
-    def render(seed: int, camera: Camera, size: int) -> dict:
+    @functools.lru_cache(maxsize=1)  # the head's views are rendered one after another: its scene once
+    def head_field(seed: int):
         scene = world.scenes([SyntheticWorld.params(seed=seed)])[0]
-        inside = Inside(scene.vertices.numpy(), scene.faces.numpy(), scene.part_faces)
+        return truth_field(Inside(scene.vertices.numpy(), scene.faces.numpy(), scene.part_faces), density)
 
-        def field(p):
-            sdf = torch.from_numpy(inside.signed_distance(p.reshape(-1, 3).numpy())).float().reshape(p.shape[:-1])
-            d = density(sdf)[..., None]  # as the raw density the marcher's softplus(x - 1) turns into d
-            return torch.where(d > 20, d + 1, torch.log(torch.expm1(d.clamp(min=1e-6))) + 1), d
-
+    def render(seed: int, camera: Camera, size: int) -> dict:
+        field = head_field(seed)
         cam = [torch.from_numpy(m)[None] for m in (camera.cam2world, camera.intrinsics)]
         _, depth, opacity = render_rays(field, *pixel_rays(*cam, size), cfg, jitter=False, ray_chunk=4096)
         return {"depth": depth.reshape(size, size).numpy(), "opacity": opacity.reshape(size, size).numpy()}

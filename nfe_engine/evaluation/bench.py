@@ -18,7 +18,7 @@ from ..camera import Camera
 from ..engine import EMBEDDED_MODEL, Engine
 from ..errors import NFEError
 from ..networks.layers import set_modulation
-from ..rendering.occupancy import SparseField
+from ..rendering.occupancy import SparseField, cell_centres
 
 
 def _peak_rss_mb() -> float:
@@ -61,8 +61,7 @@ class _LevelSet:
     @classmethod
     def of(cls, field, box: float, empty_share: float = 0.8) -> _LevelSet:
         """Its level at the `empty_share` quantile of the density at a 32³ lattice of the box."""
-        c = (torch.arange(32, dtype=torch.float32) + 0.5) / 32 * box - box / 2
-        pts = torch.stack(torch.meshgrid(c, c, c, indexing="ij"), -1).reshape(1, -1, 3).to(field.planes.device)
+        pts = cell_centres(32, box, field.planes.device)
         with torch.no_grad():
             sigma = field.density(pts.expand(field.planes.shape[0], -1, -1)).float().flatten()
         level = float(torch.quantile(sigma, empty_share))

@@ -20,6 +20,12 @@ EMPTY_OPACITY = 1e-4  # a cell whose centres' density gives less over one coarse
 GRID_RESOLUTION = 64  # cells a side: 262,144 density queries to build, a sixth of a 128² render's
 
 
+def cell_centres(resolution: int, box: float, device=None) -> torch.Tensor:
+    """The centres of a resolution³ lattice of cells over [-box/2, box/2]^3 -> (1, resolution³, 3), (x, y, z) order."""
+    c = (torch.arange(resolution, device=device, dtype=torch.float32) + 0.5) / resolution * box - box / 2
+    return torch.stack(torch.meshgrid(c, c, c, indexing="ij"), dim=-1).reshape(1, -1, 3)
+
+
 class OccupancyGrid:
     """occupied (N, R, R, R) bool over the cube [-box/2, box/2]^3, indexed (x, y, z)."""
 
@@ -35,9 +41,7 @@ class OccupancyGrid:
         """The grid of `field` (N faces): a cell is occupied when its centre's or a neighbour's density
         would give a ray sample of `sample_length` an opacity of EMPTY_OPACITY or more."""
         n = field.planes.shape[0]
-        device = field.planes.device
-        centres = (torch.arange(resolution, device=device, dtype=torch.float32) + 0.5) / resolution * box - box / 2
-        pts = torch.stack(torch.meshgrid(centres, centres, centres, indexing="ij"), dim=-1).reshape(1, -1, 3)
+        pts = cell_centres(resolution, box, field.planes.device)
         sigma = torch.cat(
             [field.density(pts[:, i : i + chunk].expand(n, -1, -1)) for i in range(0, pts.shape[1], chunk)], 1
         )

@@ -6,7 +6,7 @@ Points anywhere in the box are drawn fresh at every step (`box_points`): a coars
 (free, inside, or a band near a surface) answers those away from the surfaces, and those that fall in the
 band take a point of the head's band pool instead, whose signed distance was measured. Without the pool
 the band (up to ~0.06 from every surface) was never taught, and a field fogged it; a pool alone, reused
-at every step, is learnt point by point and fogs the space between (`scripts/field_capacity.py`).
+at every step, is learnt point by point and fogs the space between.
 
 Inside is libigl's fast winding number > 0.5 over Anny's head and the parts that are closed, and a
 shell of `SHELL` units around the parts that are open (hair sheets, cloth, earrings, an eye piece),

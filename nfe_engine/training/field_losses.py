@@ -55,8 +55,8 @@ def point_batch(
         "surface": torch.from_numpy(pos),
         "rgb": torch.from_numpy(truth["surface_rgb"][rows, surf_idx].astype(np.float32) / 255),
         "label": torch.from_numpy(truth["surface_label"][rows, surf_idx].astype(np.int64)),
-        "occupancy_points": torch.from_numpy(occ_pts.astype(np.float32)),
-        "sdf": torch.from_numpy(sdf.astype(np.float32)),
+        "occupancy_points": torch.from_numpy(occ_pts),
+        "sdf": torch.from_numpy(sdf),
     }
 
 
@@ -70,6 +70,19 @@ def _balanced(labels: np.ndarray, count: int, rng: np.random.Generator) -> np.nd
 def surface_density(sdf: torch.Tensor) -> torch.Tensor:
     """The density (per unit length) the occupancy term asks for at signed distance `sdf` (any shape)."""
     return torch.sigmoid(-(sdf + SURFACE_DEPTH) / SURFACE_WIDTH) / SURFACE_WIDTH
+
+
+def truth_field(inside, density=surface_density):
+    """The world's geometry as a field the renderer marches: points (N, M, 3) -> raw density (N, M, 1) whose
+    softplus(x - 1) is `density` of `inside`'s signed distance (`point_truth.Inside`), and that density as
+    the one feature. What a renderer can make of perfect geometry."""
+
+    def field(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sdf = inside.signed_distance(points.reshape(-1, 3).numpy())
+        d = density(torch.from_numpy(sdf).float().reshape(points.shape[:-1]))[..., None]
+        return torch.where(d > 20, d + 1, torch.log(torch.expm1(d.clamp(min=1e-6))) + 1), d
+
+    return field
 
 
 def field_losses(

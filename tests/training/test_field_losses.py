@@ -23,6 +23,7 @@ from nfe_engine.training.field_losses import (
     point_batch,
     point_metrics,
     surface_density,
+    truth_field,
 )
 from nfe_engine.training.world import ray_length, sample_delta
 
@@ -123,12 +124,7 @@ def test_the_taught_density_renders_the_world_depth_better_than_a_step():
     o, d = pixel_rays(torch.from_numpy(camera.cam2world)[None], torch.from_numpy(camera.intrinsics)[None], size)
 
     def rendered(density):
-        def field(p):
-            sdf = torch.from_numpy(inside.signed_distance(p.reshape(-1, 3).numpy())).float().reshape(p.shape[:-1])
-            dens = density(sdf)[..., None]  # as a raw density through the marcher's softplus(x - 1)
-            return torch.where(dens > 20, dens + 1, torch.log(torch.expm1(dens.clamp(min=1e-6))) + 1), dens
-
-        _, depth, opacity = render_rays(field, o, d, preset("tiny").rendering, jitter=False)
+        _, depth, opacity = render_rays(truth_field(inside, density), o, d, preset("tiny").rendering, jitter=False)
         mine = opacity[0, :, 0].numpy() > 0.5
         both = mine & covered
         error = np.abs(depth[0, :, 0].numpy() - ref["depth"][0].reshape(-1))[both].mean()
