@@ -103,3 +103,49 @@ def test_bench_invert_paths_times_each_path():
     out = bench_invert_paths("init:tiny", steps=2)
     assert set(out["paths"]) == set(INVERT_PATHS)
     assert all(p["w_step_s"] > 0 and p["tuning_step_s"] > 0 for p in out["paths"].values())
+
+
+def test_a_window_of_the_super_resolution_is_the_whole_images_in_its_valid_part(tiny_engine):
+    """`sr_window`'s valid part of a window's super-resolved image equals the whole image's there (every layer
+    is local); the window's margin is where they may differ."""
+    from nfe_engine.editing.mask_edit import sr_window
+
+    g = tiny_engine.generator
+    R = g.superresolution.cfg.input_resolution
+    roi = torch.zeros(4 * R, 4 * R, dtype=torch.bool)
+    roi[40:60, 50:90] = True
+    window = sr_window(roi, 4 * R, R)
+    top, bottom, left, right = window.input
+    assert top < 40 // 4 and bottom > 60 // 4 and left < 50 // 4 and right > 90 // 4 and (bottom - top) < R
+    features, ws = torch.randn(1, 32, R, R), tiny_engine.generate(seed=1).ws
+    with torch.no_grad():
+        whole = g.superresolve(features, ws)
+        part = g.superresolve(features, ws, window=window.input)
+    vt, vb, vl, vr = (4 * v for v in window.valid)
+    inner = part[..., vt - 4 * top : vb - 4 * top, vl - 4 * left : vr - 4 * left]
+    assert torch.allclose(inner, whole[..., vt:vb, vl:vr], atol=1e-5)
+    assert sr_window(torch.ones(4 * R, 4 * R, dtype=torch.bool), 4 * R, R) is None  # the whole image: no window
+    assert sr_window(roi[::2, ::2], 2 * R, R) is None  # a loss size the super-resolution does not make
+
+
+def test_an_edit_through_a_window_moves_the_latent_as_the_whole_images_edit(tiny_engine):
+    """The window path (the default) edits as the reference's whole-image loss: the same first step (a
+    whole-image step), then offsets that agree at cosine > 0.9 after 8 steps and edited masks on > 97 % of
+    pixels (measured on the tiny preset's random weights: cosine 0.97, 99.9 % of pixels)."""
+    face = tiny_engine.generate(seed=3)
+    target = tiny_engine.render(face, CAM, 128, ("labels",), jitter=False)["labels"].copy()
+    target[16:40, 40:72] = label_index("hair")  # a window of 18 x 24 of the 32 x 32 input pixels
+    runs = []
+    for preserve in ("image", "window"):
+        losses = []
+        progress = lambda s, n, t, o=losses: o.append(t)  # noqa: E731
+        edited = tiny_engine.edit(face, CAM, target, steps=8, size=128, preserve=preserve, progress=progress)
+        runs.append((edited, losses))
+    (ref, ref_losses), (fast, losses) = runs
+    assert losses[0] == ref_losses[0] and not fast.ws.equal(ref.ws)
+    d_ref, d_fast = (e.ws - face.ws for e in (ref, fast))
+    cosine = float(torch.nn.functional.cosine_similarity(d_ref.flatten(), d_fast.flatten(), dim=0))
+    masks = [tiny_engine.render(e, CAM, 128, ("labels",), jitter=False)["labels"] for e in (ref, fast)]
+    agree = float(np.mean(masks[0] == masks[1]))
+    print(f"cosine {cosine:.4f}, mask agreement {agree:.4f}")
+    assert cosine > 0.9 and agree > 0.97

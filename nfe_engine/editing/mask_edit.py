@@ -11,16 +11,12 @@ everywhere, the whole-image mean is lowered fastest by sharpening the logits the
 and a small painted change (a lock of hair, a nose) barely moves (measured in docs/editing.md); the
 ROI term gives the painted pixels the weight of the whole image. LPIPS is taken at most at 256² (`lpips_size`).
 
-I0 is the face's render before the edit, r the region of interest: the pixels whose label changes,
-dilated by `dilate` pixels, unless given. The change is found at the target's own size (a mask painted
-on a 256-pixel view and shrunk to the model's 128 would otherwise differ at every edge) and carried to
-the edit's grid so that no painted pixel is lost (`paint_at_size`); outside r the target is the face's own mask.
-The appearance statistics F_app stay the face's own (frozen): the edit changes geometry only. The offset is
-the paper's dw+ in W+, one per layer; the official code shares one offset by all layers (`per_layer=False`),
-which moves a lock of hair less (measured in docs/editing.md). As that code the offset starts at N(0,
-0.01^2) and takes about 100 steps, but of Adam at lr 0.05 (that code: 0.02) with the MSE weighted 20 (was
-10): in 100 steps lr 0.02 leaves an opened mouth half drawn, and the heavier MSE keeps the outside of the
-ROI as it was under the larger steps (docs/editing.md). Progress callback and cancellation between steps.
+How the outside of the ROI is kept (`preserve`): "image" is the loss above on the whole super-resolved image (the
+reference path). "window" (the default) takes it on the whole image only every `full_every` steps; between, it
+super-resolves only a window around the ROI (`sr_window`) and takes the loss there, and elsewhere keeps the
+neural feature image F (the super-resolution's whole input) as it was, feature_mse * MSE(F, F0). The
+super-resolved image is a local function of F and of W+'s last layer, which the offset moves too and which
+reaches every pixel: the whole-image steps hold it (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -37,7 +33,10 @@ from ..errors import Cancelled, NFEError
 from ..face import Face
 from ..labels import LABEL_NAMES, NUM_LABELS
 from ..model.precision import training_autocast
+from ..networks.superresolution import UPSCALE, WINDOW_MARGIN
 from ..rendering.renderer import coarse_gradients
+
+PRESERVE = ("window", "image")  # EditConfig.preserve: how an edit keeps the image outside the region of interest
 
 
 @dataclass
@@ -60,6 +59,12 @@ class EditConfig:
     # False: the coarse (stratified) samples enter the march as constants (training's `coarse_grad=False`): the
     # loss's value is the reference's, its gradient leaves out the coarse pass's backward. True: the reference.
     coarse_grad: bool = True
+    # how the image outside the ROI is kept: "window" (the super-resolved image in a window around the ROI, the neural
+    # features elsewhere) or "image" (the whole super-resolved image: the reference path)
+    preserve: str = "window"
+    full_every: int = 2  # "window": the whole image's loss every this many steps (it holds the super-resolution's
+    # style, which the offset moves and which reaches every pixel; measured in docs/benchmarks.md)
+    feature_mse: float = 20.0  # "window": the weight of the neural features' MSE outside the window (as the image's)
 
 
 def dilate_mask(mask: torch.Tensor, pixels: int) -> torch.Tensor:
@@ -109,6 +114,8 @@ def edit_face(
     cfg = cfg or EditConfig()
     if cfg.steps < 1:
         raise NFEError(f"an edit takes at least 1 optimisation step, got {cfg.steps}")
+    if cfg.preserve not in PRESERVE:
+        raise NFEError(f"unknown preserve {cfg.preserve!r}; accepted: {', '.join(PRESERVE)}")
     g = engine.generator_for(face)
     if not g.disentangled:
         raise NFEError(f"model {engine.model_id} has no geometry decoder, so its faces cannot be edited by masks")
@@ -154,30 +161,40 @@ def edit_face(
     opt = torch.optim.Adam([delta], lr=cfg.lr)
     cam2world = torch.from_numpy(camera.cam2world).to(dev)[None]
     intrinsics = torch.from_numpy(camera.intrinsics).to(dev)[None]
+    gen = torch.Generator(device=dev).manual_seed(cfg.seed)
+
+    def render(ws: torch.Tensor) -> dict[str, torch.Tensor]:
+        normalised, _ = g.normalised_planes(ws)
+        with coarse_gradients(cfg.coarse_grad):
+            return g.render_field(g.field(normalised, stats), cam2world, intrinsics, jitter=False, generator=gen)
+
     lpips = engine.lpips()
     lpips_input = lpips_shrink(size, cfg.lpips_size)
+    window = sr_window(roi_t, size, g.superresolution.cfg.input_resolution) if cfg.preserve == "window" else None
     with torch.no_grad(), training_autocast(dev, engine.precision):  # in the precision of each step's features
         reference = lpips.features(lpips_input(image0 * keep))  # the outside of the ROI as it was: fixed, made once
-    gen = torch.Generator(device=dev).manual_seed(cfg.seed)
+        held = None if window is None else WindowKeep(window, render(ws0)["feature_image"], image0, keep, lpips_input)
+        if held is not None:
+            held.reference = lpips.features(lpips_input(held.keep_image))
     for step in range(1, cfg.steps + 1):
         if cancel is not None and cancel():
             raise Cancelled("edit cancelled; the face is unchanged")
         ws = ws0 + delta
         with training_autocast(dev, engine.precision):  # the decoders and LPIPS-VGG in bf16 where native
-            normalised, _ = g.normalised_planes(ws)
-            with coarse_gradients(cfg.coarse_grad):
-                out = g.render_field(g.field(normalised, stats), cam2world, intrinsics, jitter=False, generator=gen)
+            out = render(ws)
             logits = F.interpolate(out["logits"], size=(size, size), mode="bilinear", align_corners=False)
-            image = g.superresolve(out["feature_image"], ws)
-            if image.shape[-1] != size:
-                image = F.interpolate(image, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
             ce = F.cross_entropy(logits, target_t, reduction="none")  # (1, S, S)
-            terms = {
-                "ce": ce.mean(),
-                "ce_roi": ce[roi_d].mean(),
-                "mse": ((image - image0) * keep).square().mean(),
-                "lpips": lpips.distance(lpips_input(image * keep), reference).mean(),
-            }
+            terms = {"ce": ce.mean(), "ce_roi": ce[roi_d].mean()}
+            if held is not None and (step - 1) % cfg.full_every:  # the first step and every full_every-th: whole
+                image = g.superresolve(out["feature_image"], ws, window=window.input)
+                terms["mse"] = held.mse(image, out["feature_image"], cfg.feature_mse / cfg.mse)
+                terms["lpips"] = lpips.distance(lpips_input(image * held.keep), held.reference).mean() * held.share
+            else:
+                image = g.superresolve(out["feature_image"], ws)
+                if image.shape[-1] != size:
+                    image = F.interpolate(image, size=(size, size), mode="bilinear", antialias=True)
+                terms["mse"] = ((image - image0) * keep).square().mean()
+                terms["lpips"] = lpips.distance(lpips_input(image * keep), reference).mean()
         loss = cfg.ce * terms["ce"] + cfg.ce_roi * terms["ce_roi"] + cfg.mse * terms["mse"] + cfg.lpips * terms["lpips"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -209,12 +226,80 @@ def edit_face(
     return edited
 
 
+@dataclass(frozen=True)
+class Window:
+    """A window of the super-resolved image around the ROI: `input` (top, bottom, left, right) in pixels of the
+    super-resolution's input, `valid` the part of it (same units) that equals the whole image's there."""
+
+    input: tuple[int, int, int, int]
+    valid: tuple[int, int, int, int]
+
+
+def sr_window(roi: torch.Tensor, size: int, input_resolution: int) -> Window | None:
+    """The window around `roi` (S, S) bool that an edit super-resolves: the ROI's bounding box grown by two
+    `WINDOW_MARGIN`s, at least 8 input pixels a side (LPIPS-VGG's 32 output pixels). None where the loss's
+    size is not the super-resolution's output (the image path resizes it) or the window is the whole image.
+    roi (S, S) bool; size S; input_resolution: the super-resolution's input side."""
+    if size != UPSCALE * input_resolution:
+        return None
+    scale = UPSCALE
+    rows, cols = (torch.nonzero(roi.any(dim)).flatten() for dim in (1, 0))
+    box = []
+    for lo, hi in ((rows.min(), rows.max()), (cols.min(), cols.max())):
+        a, b = int(lo) // scale - 2 * WINDOW_MARGIN, -(-(int(hi) + 1) // scale) + 2 * WINDOW_MARGIN
+        grow = max(0, 8 - (b - a))
+        a, b = a - grow // 2, b + grow - grow // 2
+        box.append((max(a, 0), min(b, input_resolution)))
+    (top, bottom), (left, right) = box
+    if (top, bottom, left, right) == (0, input_resolution, 0, input_resolution):
+        return None
+
+    def inner(a: int, b: int) -> tuple[int, int]:
+        return a + (WINDOW_MARGIN if a > 0 else 0), b - (WINDOW_MARGIN if b < input_resolution else 0)
+
+    return Window((top, bottom, left, right), (*inner(top, bottom), *inner(left, right)))
+
+
+class WindowKeep:
+    """The "window" path's loss outside the ROI: the image's where the window's image is the whole image's
+    (`Window.valid`), the neural features' on every neural pixel not wholly inside it; each a sum over its pixels
+    over the image's pixel count, as the reference's means. features0 (1, 32, r, r) and image0 (1, 3, S, S) as
+    they were, keep (1, 1, S, S) the outside of the ROI."""
+
+    def __init__(self, window: Window, features0: torch.Tensor, image0: torch.Tensor, keep: torch.Tensor, shrink):
+        size = image0.shape[-1]
+        top, bottom, left, right = window.input
+        self.out = tuple(UPSCALE * v for v in window.input)  # in output pixels
+        valid = torch.zeros_like(keep)
+        vt, vb, vl, vr = (UPSCALE * v for v in window.valid)
+        valid[..., vt:vb, vl:vr] = 1
+        self.features0, self.size = features0, size
+        self.image0, self.keep, self.valid = self.crop(image0), self.crop(keep), self.crop(valid)
+        self.keep_image = self.image0 * self.keep
+        self.outside = (F.adaptive_avg_pool2d(valid, features0.shape[-1]) < 1 - 1e-6).float()
+        self.share = (
+            (bottom - top) * (right - left) * UPSCALE**2 / size**2
+        )  # the window's share of the image: LPIPS's weight
+        self.reference: torch.Tensor | None = None  # LPIPS-VGG's features of keep_image, made by the caller
+
+    def crop(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C, S, S) -> the window's part (N, C, h, w)."""
+        top, bottom, left, right = self.out
+        return x[..., top:bottom, left:right]
+
+    def mse(self, image: torch.Tensor, features: torch.Tensor, feature_weight: float) -> torch.Tensor:
+        """image (1, 3, h, w) the window's, features (1, 32, r, r) -> the image's MSE + feature_weight x the
+        features'."""
+        inside = ((image - self.image0) * self.keep * self.valid).square().sum() / (3 * self.size**2)
+        return inside + feature_weight * ((features - self.features0) * self.outside).square().mean()
+
+
 def lpips_shrink(size: int, lpips_size: int | None) -> Callable[[torch.Tensor], torch.Tensor]:
     """The map LPIPS's inputs (1, 3, size, size) go through: an area shrink to `lpips_size` (EG3D's projector's
     `mode="area"`), or the identity where no shrink is asked for or needed (the reference path, bit for bit)."""
     if lpips_size is None or size <= lpips_size:
         return lambda x: x
-    return lambda x: F.interpolate(x, size=(lpips_size, lpips_size), mode="area")
+    return lambda x: F.interpolate(x, scale_factor=lpips_size / size, mode="area")  # a window keeps its aspect
 
 
 def painted_iou(target: np.ndarray, before: np.ndarray, after: np.ndarray, roi: np.ndarray) -> dict[str, float]:

@@ -6,6 +6,7 @@ in the same process, which are the figures to compare across machines.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import resource
@@ -17,6 +18,7 @@ import torch
 from ..camera import Camera
 from ..engine import EMBEDDED_MODEL, Engine
 from ..errors import NFEError
+from ..model.precision import resolve_precision
 from ..networks.layers import set_modulation
 from ..rendering.occupancy import SparseField, cell_centres
 
@@ -300,12 +302,31 @@ def bench_edit(
     }
 
 
+@contextlib.contextmanager
+def _path_settings(engine, options: dict):
+    """Apply a timed path's engine-wide settings, popped from `options`: `modulate` (`set_modulation`) and
+    `precision` (the engine's, for its renders and its optimisations' autocast); restored after."""
+    modulate = options.pop("modulate", "auto")
+    precision = resolve_precision(options.pop("precision", engine.precision), engine.device)
+    before = engine.precision
+    set_modulation(engine.generator, modulate)
+    engine.precision = precision
+    engine.generator.set_precision(precision)
+    try:
+        yield
+    finally:
+        set_modulation(engine.generator, "auto")
+        engine.precision = before
+        engine.generator.set_precision(before)
+
+
 # The mask edit's paths `bench_edit_paths` times: EditConfig fields, and `modulate`, the synthesis layers' form of
 # the modulated convolution (networks/layers.py; "weights": per-sample weights; the default, "auto": the activation
 # form wherever a gradient is recorded, so in every timed step).
 EDIT_PATHS = {
-    "reference": {"lpips_size": None, "modulate": "weights"},
+    "reference": {"lpips_size": None, "modulate": "weights", "preserve": "image", "precision": "fp32"},
     "default": {},
+    "preserve=image": {"preserve": "image"},
     "modulate=weights": {"modulate": "weights"},
     "coarse_grad=False": {"coarse_grad": False},
 }
@@ -346,12 +367,11 @@ def bench_edit_paths(
         raise NFEError(f"unknown edit paths {unknown}; known: {list(EDIT_PATHS)}")
     out = {"model": engine.model_id, "precision": engine.precision, "size": size, "steps": steps, "rounds": rounds}
     times: dict[str, list[float]] = {name: [] for name in names}
-    try:
-        for _ in range(rounds):
-            for name in names:
-                options = dict(EDIT_PATHS[name])
-                set_modulation(engine.generator, options.pop("modulate", "auto"))
-                stamps = [time.perf_counter()]
+    for _ in range(rounds):
+        for name in names:
+            options = dict(EDIT_PATHS[name])
+            stamps = [time.perf_counter()]
+            with _path_settings(engine, options):
                 engine.edit(
                     face,
                     cam,
@@ -361,9 +381,7 @@ def bench_edit_paths(
                     progress=lambda *_, t=stamps: t.append(time.perf_counter()),
                     **options,
                 )
-                times[name].append(float(np.mean(np.diff(stamps[1:]))))
-    finally:
-        set_modulation(engine.generator, "auto")
+            times[name].append(float(np.mean(np.diff(stamps[1:]))))
     out["paths"] = {}
     for name, seconds in times.items():
         per_step = float(np.median(seconds))
@@ -379,7 +397,14 @@ def bench_edit_paths(
 # The inversion's paths `bench_invert_paths` times: InversionConfig fields and `modulate` (as EDIT_PATHS). The
 # reference is the path before issue 24 with its steps (200 / 100 / 200); each path's steps give `all_steps_min`.
 INVERT_PATHS = {
-    "reference": {"lpips_size": None, "modulate": "weights", "w_steps": 200, "wplus_steps": 100, "tune_steps": 200},
+    "reference": {
+        "lpips_size": None,
+        "modulate": "weights",
+        "precision": "fp32",
+        "w_steps": 200,
+        "wplus_steps": 100,
+        "tune_steps": 200,
+    },
     "default": {},
     "default at the reference's steps": {"w_steps": 200, "wplus_steps": 100, "tune_steps": 200},
 }
@@ -404,13 +429,13 @@ def bench_invert_paths(model: str = "init:nfe_ffhq64", steps: int = 3, precision
     timed: dict[tuple, dict] = {}
     for name, options in INVERT_PATHS.items():
         options = dict(options)
-        modulate = options.pop("modulate", "auto")
         most = [options.pop(k, getattr(cfg, k)) for k in ("w_steps", "wplus_steps", "tune_steps")]
-        key = (modulate, *sorted(options.items()))
+        key = tuple(sorted(options.items()))
         if key in timed:  # a path that differs from one timed only by its steps: the same steps' times
             per, seconds = timed[key]["per"], timed[key]["seconds"]
         else:
-            per, seconds = _time_inversion(engine, photo, steps, modulate, options)
+            with _path_settings(engine, options):
+                per, seconds = _time_inversion(engine, photo, steps, options)
             timed[key] = {"per": per, "seconds": seconds}
         ceiling = (most[0] + most[1]) * per["w"] + most[2] * per["tuning"]
         out["paths"][name] = {
@@ -420,38 +445,33 @@ def bench_invert_paths(model: str = "init:nfe_ffhq64", steps: int = 3, precision
             "steps_at_most": most,
             "all_steps_min": round(ceiling / 60, 1),
         }
-    set_modulation(engine.generator, "auto")
     ref = out["paths"]["reference"]
     for path in out["paths"].values():
         path["x_reference"] = {k: round(path[k] / ref[k], 2) for k in ("w_step_s", "tuning_step_s", "all_steps_min")}
     return out
 
 
-def _time_inversion(engine, photo, steps: int, modulate: str, options: dict) -> tuple[dict[str, float], float]:
+def _time_inversion(engine, photo, steps: int, options: dict) -> tuple[dict[str, float], float]:
     """(mean seconds of the W and the tuning steps after each stage's first, seconds in all) of one framed
     inversion of `steps` + 1 steps a stage, no early stop."""
     import numpy as np
 
-    set_modulation(engine.generator, modulate)
     stamps: dict[str, list[float]] = {}
 
     def progress(step, total, stage, losses):
         stamps.setdefault(stage, []).append(time.perf_counter())
 
     t0 = time.perf_counter()
-    try:
-        engine.invert(
-            photo,
-            framed=True,
-            w_steps=steps + 1,
-            wplus_steps=0,
-            tune_steps=steps + 1,
-            patience=None,
-            progress=progress,
-            **options,
-        )
-    finally:
-        set_modulation(engine.generator, "auto")
+    engine.invert(
+        photo,
+        framed=True,
+        w_steps=steps + 1,
+        wplus_steps=0,
+        tune_steps=steps + 1,
+        patience=None,
+        progress=progress,
+        **options,
+    )
     return {stage: float(np.mean(np.diff(t))) for stage, t in stamps.items()}, time.perf_counter() - t0
 
 

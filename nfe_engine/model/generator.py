@@ -198,11 +198,13 @@ class TriPlaneGenerator(nn.Module):
             out["logits"] = logits
         return out
 
-    def superresolve(self, feature_image: torch.Tensor, ws: torch.Tensor, reference: bool = False) -> torch.Tensor:
+    def superresolve(
+        self, feature_image: torch.Tensor, ws: torch.Tensor, reference: bool = False, window: tuple | None = None
+    ) -> torch.Tensor:
         """feature_image (N, 32, r, r), ws (N, num_ws, w_dim) -> RGB (N, 3, R, R) in about [-1, 1]; precision as
-        `synthesis`."""
+        `synthesis`. `window`: only that part of the image (`Superresolution.forward`)."""
         with full_precision(ws.device):
-            return self.superresolution(feature_image, ws, reference)
+            return self.superresolution(feature_image, ws, reference, window)
 
     def forward(
         self, ws: torch.Tensor, c: torch.Tensor, noise_mode: str = "const", jitter: bool = True, generator=None

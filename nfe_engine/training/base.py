@@ -70,7 +70,8 @@ def view_targets(
         "depth_raw": F.avg_pool2d(depth * opacity, factor) / F.avg_pool2d(opacity, factor).clamp(min=1e-6),
         "covered_raw": (F.avg_pool2d(opacity, factor) > 0.99).float(),
         "labels_raw": mode_pool(torch.from_numpy(data["labels"][h, v]), factor),  # the world's, at the neural size
-        "opacity": opacity,  # (B, 1, S, S) and (B, S, S): at the full size, for patches
+        "opacity": opacity,  # (B, 1, S, S), (B, 1, S, S) and (B, S, S): at the full size, for patches
+        "depth": depth,
         "labels": torch.from_numpy(data["labels"][h, v]).long(),
         "camera": torch.from_numpy(data["cameras"][h, v]),
         "z": torch.from_numpy(np.stack([world_latent(int(s)).reshape(-1) for s in data["seeds"][h]])).float(),

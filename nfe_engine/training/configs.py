@@ -82,7 +82,7 @@ class ParserTrainConfig:
 
 WORLD_HEADS, WORLD_VIEWS = 10_000, 8  # the world stage's training set: heads 1,000,000 .. and the cameras of each
 POINT_TERMS = ("occupancy", "colour", "labels")  # the world stage's loss terms at points, then on images
-IMAGE_TERMS = ("l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim", "patch")
+IMAGE_TERMS = ("l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim", "patch", "patch_depth")
 CHOICES["without"] = POINT_TERMS + IMAGE_TERMS
 
 
@@ -107,7 +107,7 @@ class WorldTrainConfig:
     # image term, see the model card's ablation; colour, labels; the images:
     # l1_raw neural image, l1 and lpips super-resolved image at full size, depth, opacity, ce the world's
     # labels on the rendered logits, sim the paper's L_Sim, patch the field at full resolution: colour, opacity
-    # and labels of a rendered patch)
+    # and labels of a rendered patch, patch_depth its depth)
     weights: dict = field(
         default_factory=lambda: {
             "occupancy": 0.0,
@@ -121,6 +121,7 @@ class WorldTrainConfig:
             "ce": 1.0,
             "sim": 1.0,
             "patch": 1.0,
+            "patch_depth": 5.0,
         }
     )
     without: tuple[str, ...] = ()  # a loss term turned off (repeatable; the ablations of the model card)

@@ -10,8 +10,8 @@ NeRFFaceEditing's generator on it: head s of the world is the generator's seed s
     LPIPS-VGG on the super-resolved image at its full size, depth, opacity, the world's labels on
     the rendered logits (cross-entropy), and the paper's L_Sim (B = 3, Ψgeo's masks);
   - renders a patch of each of those views (EpiGRAF-style: a random place, a quarter or half of the
-    image's side, at the neural size) and compares its colour, opacity and labels with the world's at
-    that scale: the field itself is taught at up to the image's full resolution.
+    image's side, at the neural size) and compares its colour, opacity, labels and depth with the world's
+    at that scale: the field itself is taught at up to the image's full resolution.
 Every term has a weight (`WorldTrainConfig.weights`) and can be turned off (`--without NAME`).
 """
 
@@ -75,10 +75,11 @@ def patch_targets(
     """EpiGRAF-style patches of the first `count` views: a square of the image at a random place and
     scale, rendered at the neural size, so that the field itself is taught at up to the image's full
     resolution. -> patch_intrinsics (P, 3, 3), the patch's camera; patch_raw (P, 3, r, r) premultiplied
-    colour in [-1, 1], patch_opacity (P, 1, r, r), patch_labels (P, r, r): the world's, pooled to r."""
+    colour in [-1, 1], patch_opacity (P, 1, r, r), patch_depth (P, 1, r, r) where patch_covered (P, 1, r, r)
+    is 1 (every pixel of the world's opaque), patch_labels (P, r, r): the world's, pooled to r."""
     size = t["rgb"].shape[-1]
     K = t["camera"][:count, 16:].reshape(-1, 3, 3).clone()
-    raw, opacity, labels = [], [], []
+    raw, opacity, labels, depth = [], [], [], []
     for i in range(count):
         side = max(raw_size, int(round(size * PATCH_SHARES[rng.integers(len(PATCH_SHARES))])))
         u0, v0 = (int(x) for x in rng.integers(0, size - side + 1, 2))
@@ -93,11 +94,14 @@ def patch_targets(
         factor = side // raw_size
         raw.append(F.avg_pool2d(rgb * alpha + (1 - alpha if white_back else 0), factor) * 2 - 1)
         opacity.append(F.avg_pool2d(alpha, factor))
+        depth.append(F.avg_pool2d(t["depth"][i, :, crop[0], crop[1]] * alpha, factor) / opacity[-1].clamp(min=1e-6))
         labels.append(mode_pool(t["labels"][i : i + 1, crop[0], crop[1]], factor)[0])
     return {
         "patch_intrinsics": K,
         "patch_raw": torch.stack(raw),
         "patch_opacity": torch.stack(opacity),
+        "patch_depth": torch.stack(depth),
+        "patch_covered": (torch.stack(opacity) > 0.99).float(),
         "patch_labels": torch.stack(labels),
     }
 
@@ -134,13 +138,16 @@ def world_losses(
             opacity=(out["opacity"] - t["opacity_raw"][:b]).abs().mean(),
             ce=F.cross_entropy(out["logits"], t["labels_raw"][:b]),
         )
-        if "patch" in weights:
+        if "patch" in weights or "patch_depth" in weights:
             patch = G.render_field(G.field(normalised[:b], own), cams[:, :16].reshape(-1, 4, 4), t["patch_intrinsics"])
             terms["patch"] = (
                 (patch["rgb_raw"] - t["patch_raw"]).abs().mean()
                 + (patch["opacity"] - t["patch_opacity"]).abs().mean()
                 + F.cross_entropy(patch["logits"], t["patch_labels"])
             )
+            covered = t["patch_covered"]
+            error = (patch["depth"] - t["patch_depth"]).abs() * covered
+            terms["patch_depth"] = error.sum() / covered.sum().clamp(min=1)
         if "lpips" in weights and lpips is not None:
             terms["lpips"] = lpips(out["image"], t["rgb"][:b]).mean()  # at the output's full size
         if "sim" in weights and b > 1:
