@@ -107,14 +107,14 @@ def test_bench_invert_paths_times_each_path():
 
 def test_a_window_of_the_super_resolution_is_the_whole_images_in_its_valid_part(tiny_engine):
     """`sr_window`'s valid part of a window's super-resolved image equals the whole image's there (every layer
-    is local); the window's margin is where they may differ."""
-    from nfe_engine.editing.mask_edit import sr_window
+    is local), and the window's own loss is 0 where nothing changed (its margin, which differs, is not compared)."""
+    from nfe_engine.editing.mask_edit import WindowKeep, sr_window
 
     g = tiny_engine.generator
     R = g.superresolution.cfg.input_resolution
     roi = torch.zeros(4 * R, 4 * R, dtype=torch.bool)
     roi[40:60, 50:90] = True
-    window = sr_window(roi, 4 * R, R)
+    window = sr_window(roi, 4 * R, R, R)
     top, bottom, left, right = window.input
     assert top < 40 // 4 and bottom > 60 // 4 and left < 50 // 4 and right > 90 // 4 and (bottom - top) < R
     features, ws = torch.randn(1, 32, R, R), tiny_engine.generate(seed=1).ws
@@ -124,14 +124,40 @@ def test_a_window_of_the_super_resolution_is_the_whole_images_in_its_valid_part(
     vt, vb, vl, vr = (4 * v for v in window.valid)
     inner = part[..., vt - 4 * top : vb - 4 * top, vl - 4 * left : vr - 4 * left]
     assert torch.allclose(inner, whole[..., vt:vb, vl:vr], atol=1e-5)
-    assert sr_window(torch.ones(4 * R, 4 * R, dtype=torch.bool), 4 * R, R) is None  # the whole image: no window
-    assert sr_window(roi[::2, ::2], 2 * R, R) is None  # a loss size the super-resolution does not make
+    held = WindowKeep(window, features, whole, (~roi).float()[None, None])
+    assert float(held.image_mse(part)) < 1e-10 and float(held.feature_mse(features)) == 0
+    assert sr_window(torch.ones(4 * R, 4 * R, dtype=torch.bool), 4 * R, R, R) is None  # the whole image: no window
+    assert sr_window(roi[::2, ::2], 2 * R, R, R) is None  # a loss size the super-resolution does not make
+
+
+def test_what_the_free_features_of_a_window_reach_lies_in_its_valid_part(tiny_engine):
+    """Neural features changed only inside `Window.free` change the whole super-resolved image only inside
+    `Window.valid`, also where the neural image is resized on its way in (16² features, a 32² input)."""
+    from nfe_engine.editing.mask_edit import sr_window
+
+    g = tiny_engine.generator
+    R = g.superresolution.cfg.input_resolution
+    r = R // 2
+    roi = torch.zeros(4 * R, 4 * R, dtype=torch.bool)
+    roi[30:44, 70:80] = True
+    window = sr_window(roi, 4 * R, R, r)
+    t, b, le, ri = window.free  # the neural pixels wholly inside it, which the features' loss leaves free
+    ft, fb, fl, fr = -(-t * r // R), b * r // R, -(-le * r // R), ri * r // R
+    features, ws = torch.randn(1, 32, r, r), tiny_engine.generate(seed=1).ws
+    changed = features.clone()
+    changed[..., ft:fb, fl:fr] += torch.randn_like(changed[..., ft:fb, fl:fr])
+    with torch.no_grad():
+        moved = (g.superresolve(changed, ws) - g.superresolve(features, ws)).abs().amax(1)[0] > 1e-5
+    outside = torch.ones_like(moved)
+    vt, vb, vl, vr = (4 * v for v in window.valid)
+    outside[vt:vb, vl:vr] = False
+    assert moved.any() and not (moved & outside).any()
 
 
 def test_an_edit_through_a_window_moves_the_latent_as_the_whole_images_edit(tiny_engine):
     """The window path (the default) edits as the reference's whole-image loss: the same first step (a
     whole-image step), then offsets that agree at cosine > 0.9 after 8 steps and edited masks on > 97 % of
-    pixels (measured on the tiny preset's random weights: cosine 0.97, 99.9 % of pixels)."""
+    pixels (measured on the tiny preset's random weights: cosine 0.995, every pixel)."""
     face = tiny_engine.generate(seed=3)
     target = tiny_engine.render(face, CAM, 128, ("labels",), jitter=False)["labels"].copy()
     target[16:40, 40:72] = label_index("hair")  # a window of 18 x 24 of the 32 x 32 input pixels

@@ -64,7 +64,7 @@ class EditConfig:
     preserve: str = "window"
     full_every: int = 2  # "window": the whole image's loss every this many steps (it holds the super-resolution's
     # style, which the offset moves and which reaches every pixel; measured in docs/benchmarks.md)
-    feature_mse: float = 20.0  # "window": the weight of the neural features' MSE outside the window (as the image's)
+    feature_mse: float = 10.0  # "window": the weight of the neural features' MSE outside the ROI's box
 
 
 def dilate_mask(mask: torch.Tensor, pixels: int) -> torch.Tensor:
@@ -116,6 +116,8 @@ def edit_face(
         raise NFEError(f"an edit takes at least 1 optimisation step, got {cfg.steps}")
     if cfg.preserve not in PRESERVE:
         raise NFEError(f"unknown preserve {cfg.preserve!r}; accepted: {', '.join(PRESERVE)}")
+    if cfg.full_every < 1:
+        raise NFEError(f"full_every must be 1 or more (steps between whole-image losses), got {cfg.full_every}")
     g = engine.generator_for(face)
     if not g.disentangled:
         raise NFEError(f"model {engine.model_id} has no geometry decoder, so its faces cannot be edited by masks")
@@ -170,10 +172,13 @@ def edit_face(
 
     lpips = engine.lpips()
     lpips_input = lpips_shrink(size, cfg.lpips_size)
-    window = sr_window(roi_t, size, g.superresolution.cfg.input_resolution) if cfg.preserve == "window" else None
+    sr = g.superresolution.cfg
+    window = None
+    if cfg.preserve == "window" and sr.noise_mode == "none":  # a noise image is the whole image's: no window of it
+        window = sr_window(roi_t, size, sr.input_resolution, g.cfg.rendering.neural_rendering_resolution)
     with torch.no_grad(), training_autocast(dev, engine.precision):  # in the precision of each step's features
         reference = lpips.features(lpips_input(image0 * keep))  # the outside of the ROI as it was: fixed, made once
-        held = None if window is None else WindowKeep(window, render(ws0)["feature_image"], image0, keep, lpips_input)
+        held = None if window is None else WindowKeep(window, render(ws0)["feature_image"], image0, keep)
         if held is not None:
             held.reference = lpips.features(lpips_input(held.keep_image))
     for step in range(1, cfg.steps + 1):
@@ -187,7 +192,8 @@ def edit_face(
             terms = {"ce": ce.mean(), "ce_roi": ce[roi_d].mean()}
             if held is not None and (step - 1) % cfg.full_every:  # the first step and every full_every-th: whole
                 image = g.superresolve(out["feature_image"], ws, window=window.input)
-                terms["mse"] = held.mse(image, out["feature_image"], cfg.feature_mse / cfg.mse)
+                terms["mse"] = held.image_mse(image)
+                terms["feature_mse"] = held.feature_mse(out["feature_image"])
                 terms["lpips"] = lpips.distance(lpips_input(image * held.keep), held.reference).mean() * held.share
             else:
                 image = g.superresolve(out["feature_image"], ws)
@@ -196,6 +202,8 @@ def edit_face(
                 terms["mse"] = ((image - image0) * keep).square().mean()
                 terms["lpips"] = lpips.distance(lpips_input(image * keep), reference).mean()
         loss = cfg.ce * terms["ce"] + cfg.ce_roi * terms["ce_roi"] + cfg.mse * terms["mse"] + cfg.lpips * terms["lpips"]
+        if "feature_mse" in terms:
+            loss = loss + cfg.feature_mse * terms["feature_mse"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -228,58 +236,63 @@ def edit_face(
 
 @dataclass(frozen=True)
 class Window:
-    """A window of the super-resolved image around the ROI: `input` (top, bottom, left, right) in pixels of the
-    super-resolution's input, `valid` the part of it (same units) that equals the whole image's there."""
+    """A window of the super-resolved image around the ROI, each box (top, bottom, left, right) in pixels of the
+    super-resolution's input: `input` the window, `valid` the part of it that equals the whole image's there,
+    `free` the part where the neural features may change (the ROI's neural pixels; all that they reach through
+    the resize and the super-resolution lies inside `valid`)."""
 
     input: tuple[int, int, int, int]
     valid: tuple[int, int, int, int]
+    free: tuple[int, int, int, int]
 
 
-def sr_window(roi: torch.Tensor, size: int, input_resolution: int) -> Window | None:
-    """The window around `roi` (S, S) bool that an edit super-resolves: the ROI's bounding box grown by two
-    `WINDOW_MARGIN`s, at least 8 input pixels a side (LPIPS-VGG's 32 output pixels). None where the loss's
-    size is not the super-resolution's output (the image path resizes it) or the window is the whole image.
-    roi (S, S) bool; size S; input_resolution: the super-resolution's input side."""
+def sr_window(roi: torch.Tensor, size: int, input_resolution: int, neural_resolution: int) -> Window | None:
+    """The window around `roi` (S, S) bool that an edit super-resolves. `free` is the ROI's bounding box grown by a
+    neural pixel (k = input_resolution / neural_resolution input pixels), `valid` that grown by the reach of a
+    neural pixel (k / 2 for the resize, `WINDOW_MARGIN` for the blocks), `input` that grown by `WINDOW_MARGIN`;
+    all clamped to the image. None where the loss's size is not the super-resolution's output (the image path
+    resizes it) or the window is the whole image."""
     if size != UPSCALE * input_resolution:
         return None
-    scale = UPSCALE
+    k = -(-input_resolution // neural_resolution)
+    grow = {"free": k, "valid": k + -(-k // 2) + WINDOW_MARGIN, "input": k + -(-k // 2) + 2 * WINDOW_MARGIN}
     rows, cols = (torch.nonzero(roi.any(dim)).flatten() for dim in (1, 0))
-    box = []
-    for lo, hi in ((rows.min(), rows.max()), (cols.min(), cols.max())):
-        a, b = int(lo) // scale - 2 * WINDOW_MARGIN, -(-(int(hi) + 1) // scale) + 2 * WINDOW_MARGIN
-        grow = max(0, 8 - (b - a))
-        a, b = a - grow // 2, b + grow - grow // 2
-        box.append((max(a, 0), min(b, input_resolution)))
-    (top, bottom), (left, right) = box
-    if (top, bottom, left, right) == (0, input_resolution, 0, input_resolution):
+    box = [
+        (int(lo) // UPSCALE, -(-(int(hi) + 1) // UPSCALE))
+        for lo, hi in ((rows.min(), rows.max()), (cols.min(), cols.max()))
+    ]
+    boxes = {}
+    for name, g in grow.items():
+        (t, b), (le, r) = ((max(a - g, 0), min(z + g, input_resolution)) for a, z in box)
+        boxes[name] = (t, b, le, r)
+    if boxes["input"] == (0, input_resolution, 0, input_resolution):
         return None
-
-    def inner(a: int, b: int) -> tuple[int, int]:
-        return a + (WINDOW_MARGIN if a > 0 else 0), b - (WINDOW_MARGIN if b < input_resolution else 0)
-
-    return Window((top, bottom, left, right), (*inner(top, bottom), *inner(left, right)))
+    return Window(**boxes)
 
 
 class WindowKeep:
     """The "window" path's loss outside the ROI: the image's where the window's image is the whole image's
-    (`Window.valid`), the neural features' on every neural pixel not wholly inside it; each a sum over its pixels
-    over the image's pixel count, as the reference's means. features0 (1, 32, r, r) and image0 (1, 3, S, S) as
-    they were, keep (1, 1, S, S) the outside of the ROI."""
+    (`Window.valid`), the neural features' on every neural pixel not wholly inside `Window.free`; the image's a
+    sum over its pixels over the image's pixel count, as the reference's mean. features0 (1, 32, r, r) and
+    image0 (1, 3, S, S) as they were, keep (1, 1, S, S) the outside of the ROI."""
 
-    def __init__(self, window: Window, features0: torch.Tensor, image0: torch.Tensor, keep: torch.Tensor, shrink):
+    def __init__(self, window: Window, features0: torch.Tensor, image0: torch.Tensor, keep: torch.Tensor):
         size = image0.shape[-1]
         top, bottom, left, right = window.input
         self.out = tuple(UPSCALE * v for v in window.input)  # in output pixels
-        valid = torch.zeros_like(keep)
-        vt, vb, vl, vr = (UPSCALE * v for v in window.valid)
-        valid[..., vt:vb, vl:vr] = 1
+
+        def mask(box: tuple[int, int, int, int]) -> torch.Tensor:
+            m = torch.zeros_like(keep)
+            t, b, le, r = (UPSCALE * v for v in box)
+            m[..., t:b, le:r] = 1
+            return m
+
         self.features0, self.size = features0, size
-        self.image0, self.keep, self.valid = self.crop(image0), self.crop(keep), self.crop(valid)
+        self.image0 = self.crop(image0)
+        self.keep = self.crop(keep * mask(window.valid))  # the window's margin differs from the whole image's
         self.keep_image = self.image0 * self.keep
-        self.outside = (F.adaptive_avg_pool2d(valid, features0.shape[-1]) < 1 - 1e-6).float()
-        self.share = (
-            (bottom - top) * (right - left) * UPSCALE**2 / size**2
-        )  # the window's share of the image: LPIPS's weight
+        self.outside = (F.adaptive_avg_pool2d(mask(window.free), features0.shape[-1]) < 1 - 1e-6).float()
+        self.share = (bottom - top) * (right - left) * UPSCALE**2 / size**2  # of the image: the window LPIPS's weight
         self.reference: torch.Tensor | None = None  # LPIPS-VGG's features of keep_image, made by the caller
 
     def crop(self, x: torch.Tensor) -> torch.Tensor:
@@ -287,19 +300,22 @@ class WindowKeep:
         top, bottom, left, right = self.out
         return x[..., top:bottom, left:right]
 
-    def mse(self, image: torch.Tensor, features: torch.Tensor, feature_weight: float) -> torch.Tensor:
-        """image (1, 3, h, w) the window's, features (1, 32, r, r) -> the image's MSE + feature_weight x the
-        features'."""
-        inside = ((image - self.image0) * self.keep * self.valid).square().sum() / (3 * self.size**2)
-        return inside + feature_weight * ((features - self.features0) * self.outside).square().mean()
+    def image_mse(self, image: torch.Tensor) -> torch.Tensor:
+        """image (1, 3, h, w), the window's -> its squared error where it is kept, over the whole image's size."""
+        return ((image - self.image0) * self.keep).square().sum() / (3 * self.size**2)
+
+    def feature_mse(self, features: torch.Tensor) -> torch.Tensor:
+        """features (1, 32, r, r) -> their mean squared change outside `Window.free`."""
+        return ((features - self.features0) * self.outside).square().mean()
 
 
 def lpips_shrink(size: int, lpips_size: int | None) -> Callable[[torch.Tensor], torch.Tensor]:
     """The map LPIPS's inputs (1, 3, size, size) go through: an area shrink to `lpips_size` (EG3D's projector's
-    `mode="area"`), or the identity where no shrink is asked for or needed (the reference path, bit for bit)."""
+    `mode="area"`), or the identity where no shrink is asked for or needed (the reference path, bit for bit).
+    A window of the image (1, 3, h, w) shrinks by the same factor."""
     if lpips_size is None or size <= lpips_size:
         return lambda x: x
-    return lambda x: F.interpolate(x, scale_factor=lpips_size / size, mode="area")  # a window keeps its aspect
+    return lambda x: F.interpolate(x, size=tuple(round(n * lpips_size / size) for n in x.shape[-2:]), mode="area")
 
 
 def painted_iou(target: np.ndarray, before: np.ndarray, after: np.ndarray, roi: np.ndarray) -> dict[str, float]:

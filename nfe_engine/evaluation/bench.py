@@ -309,15 +309,20 @@ def _path_settings(engine, options: dict):
     modulate = options.pop("modulate", "auto")
     precision = resolve_precision(options.pop("precision", engine.precision), engine.device)
     before = engine.precision
+
+    def settle(p: str) -> None:
+        engine.precision = p
+        engine.generator.set_precision(p)
+        engine._planes.clear()  # made in the other precision
+        engine._grids.clear()
+
     set_modulation(engine.generator, modulate)
-    engine.precision = precision
-    engine.generator.set_precision(precision)
+    settle(precision)
     try:
         yield
     finally:
         set_modulation(engine.generator, "auto")
-        engine.precision = before
-        engine.generator.set_precision(before)
+        settle(before)
 
 
 # The mask edit's paths `bench_edit_paths` times: EditConfig fields, and `modulate`, the synthesis layers' form of
@@ -584,7 +589,6 @@ def bench_train(repeats: int = 3) -> dict:
     """A training step (forward and backward) of each stage in fp32, under bf16 autocast, and under bf16
     with the coarse pass not differentiated (`--coarse-grad off`), alternated in one run; and, on the same
     batch, how far bf16 moves the loss and the gradient from fp32's, and the frozen coarse pass from bf16's."""
-    from ..model.precision import resolve_precision
     from ..rendering.renderer import coarse_gradients
 
     if resolve_precision("auto", "cpu") != "bf16":

@@ -81,7 +81,7 @@ class ParserTrainConfig:
 
 
 WORLD_HEADS, WORLD_VIEWS = 10_000, 8  # the world stage's training set: heads 1,000,000 .. and the cameras of each
-POINT_TERMS = ("occupancy", "colour", "labels")  # the world stage's loss terms at points, then on images
+POINT_TERMS = ("occupancy", "free_space", "colour", "labels")  # the world stage's loss terms at points, then on images
 IMAGE_TERMS = ("l1_raw", "l1", "lpips", "depth", "opacity", "ce", "sim", "patch", "patch_depth")
 CHOICES["without"] = POINT_TERMS + IMAGE_TERMS
 
@@ -111,6 +111,7 @@ class WorldTrainConfig:
     weights: dict = field(
         default_factory=lambda: {
             "occupancy": 0.0,
+            "free_space": 0.0,
             "colour": 5.0,
             "labels": 1.0,
             "l1_raw": 1.0,

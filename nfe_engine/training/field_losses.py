@@ -8,6 +8,8 @@ ones (`TriPlaneField` does both), so each term reaches the decoder the paper giv
              at points more than FREE_BEYOND outside every surface, the opacity of a whole ray through such
              density (length L = ray_end - ray_start) against 0: a ray meets all of its samples' fog, so
              measured over one sample free space would be held ~100x too weakly;
+  free_space the occupancy term at the points more than FREE_BEYOND outside alone (fog away from the head,
+             which the renders teach only where a view's silhouette ends);
   colour     L1 of Ψapp's RGB (colour features 0..2, in [0, 1]) to the world's shaded colour;
   labels     cross-entropy of Ψgeo's logits to the surface's label;
 colour and labels at visible surface points moved inside by up to `SHELL` along the normal (where a
@@ -103,6 +105,7 @@ def field_losses(
     logits = features[:, :n_surface, -NUM_LABELS:].float()
     return {
         "occupancy": kl.mean(),
+        "free_space": (kl * free).sum() / free.sum().clamp(min=1),
         "colour": (colour - batch["rgb"]).abs().mean(),
         "labels": F.cross_entropy(logits.reshape(-1, NUM_LABELS), batch["label"].reshape(-1)),
     }

@@ -111,6 +111,9 @@ def test_points_well_outside_are_held_as_free_space_and_points_near_to_the_profi
     near = 0.5 * FREE_BEYOND
     matched = field_losses(field_of(float(surface_density(torch.tensor(near)))), batch(near), delta, length)
     assert matched["occupancy"].abs() < 1e-5
+    # the free-space term: the far points' alone (a near point, however wrong, is not in it)
+    assert torch.isclose(field_losses(field_of(2.0), batch(2 * FREE_BEYOND), delta, length)["free_space"], far)
+    assert field_losses(field_of(50.0), batch(near), delta, length)["free_space"] == 0
 
 
 def test_the_taught_density_renders_the_world_depth_better_than_a_step():
