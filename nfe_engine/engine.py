@@ -162,6 +162,14 @@ class Engine:
             f"it looked when it was made; load the model it was made with to see it as it was"
         )
 
+    def set_precision(self, precision: str) -> None:
+        """Compute in `precision` from now on (`resolve_precision`'s names); the cached planes and grids, made in
+        the old one, are dropped."""
+        self.precision = resolve_precision(precision, self.device)
+        self.generator.set_precision(self.precision)
+        self._planes.clear()
+        self._grids.clear()
+
     def generator_for(self, face: Face | None) -> TriPlaneGenerator:
         """The generator that renders `face`: the model's, or a copy with the face's pivotal tuning added."""
         if face is None or not face.tuning:

@@ -255,7 +255,8 @@ def sr_window(roi: torch.Tensor, size: int, input_resolution: int, neural_resolu
     if size != UPSCALE * input_resolution:
         return None
     k = -(-input_resolution // neural_resolution)
-    grow = {"free": k, "valid": k + -(-k // 2) + WINDOW_MARGIN, "input": k + -(-k // 2) + 2 * WINDOW_MARGIN}
+    reach = k + -(-k // 2)  # the free box's edge and what a neural pixel there reaches through the resize
+    grow = {"free": k, "valid": reach + WINDOW_MARGIN, "input": reach + 2 * WINDOW_MARGIN}
     rows, cols = (torch.nonzero(roi.any(dim)).flatten() for dim in (1, 0))
     box = [
         (int(lo) // UPSCALE, -(-(int(hi) + 1) // UPSCALE))

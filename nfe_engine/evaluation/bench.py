@@ -306,23 +306,14 @@ def bench_edit(
 def _path_settings(engine, options: dict):
     """Apply a timed path's engine-wide settings, popped from `options`: `modulate` (`set_modulation`) and
     `precision` (the engine's, for its renders and its optimisations' autocast); restored after."""
-    modulate = options.pop("modulate", "auto")
-    precision = resolve_precision(options.pop("precision", engine.precision), engine.device)
     before = engine.precision
-
-    def settle(p: str) -> None:
-        engine.precision = p
-        engine.generator.set_precision(p)
-        engine._planes.clear()  # made in the other precision
-        engine._grids.clear()
-
-    set_modulation(engine.generator, modulate)
-    settle(precision)
+    set_modulation(engine.generator, options.pop("modulate", "auto"))
+    engine.set_precision(options.pop("precision", before))
     try:
         yield
     finally:
         set_modulation(engine.generator, "auto")
-        settle(before)
+        engine.set_precision(before)
 
 
 # The mask edit's paths `bench_edit_paths` times: EditConfig fields, and `modulate`, the synthesis layers' form of
@@ -838,8 +829,6 @@ def machine_info(device: str = "cpu") -> dict:
     """The machine a benchmark ran on: CPU model and count, torch's threads, native bf16, load averages."""
     import os
     import platform
-
-    from ..model.precision import resolve_precision
 
     cpu = platform.processor()
     try:

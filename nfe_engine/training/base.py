@@ -67,8 +67,7 @@ def view_targets(
         "rgb": rgb * 2 - 1,
         "raw": premult * 2 - 1,
         "opacity_raw": F.avg_pool2d(opacity, factor),
-        "depth_raw": F.avg_pool2d(depth * opacity, factor) / F.avg_pool2d(opacity, factor).clamp(min=1e-6),
-        "covered_raw": (F.avg_pool2d(opacity, factor) > 0.99).float(),
+        **dict(zip(("depth_raw", "covered_raw"), pooled_depth(depth, opacity, factor))),
         "labels_raw": mode_pool(torch.from_numpy(data["labels"][h, v]), factor),  # the world's, at the neural size
         "opacity": opacity,  # (B, 1, S, S), (B, 1, S, S) and (B, S, S): at the full size, for patches
         "depth": depth,
@@ -76,6 +75,13 @@ def view_targets(
         "camera": torch.from_numpy(data["cameras"][h, v]),
         "z": torch.from_numpy(np.stack([world_latent(int(s)).reshape(-1) for s in data["seeds"][h]])).float(),
     }
+
+
+def pooled_depth(depth: torch.Tensor, opacity: torch.Tensor, factor: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(..., S, S) depth and opacity -> the opacity-weighted depth of each factor x factor block (..., S/f, S/f),
+    and where the world covers the whole block (1, else 0): depth is compared there only."""
+    cover = F.avg_pool2d(opacity, factor)
+    return F.avg_pool2d(depth * opacity, factor) / cover.clamp(min=1e-6), (cover > 0.99).float()
 
 
 def mode_pool(labels: torch.Tensor, factor: int) -> torch.Tensor:

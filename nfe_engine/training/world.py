@@ -35,7 +35,7 @@ from ..model.generator import TriPlaneGenerator
 from ..model.precision import resolve_precision
 from ..synthetic.point_truth import PointSet, build_point_set
 from ..synthetic.world import world_latent
-from .base import TRAIN_SET, mode_pool, pose_conditioning, view_targets
+from .base import TRAIN_SET, mode_pool, pooled_depth, pose_conditioning, view_targets
 from .configs import IMAGE_TERMS, WorldTrainConfig
 from .field_losses import field_losses, point_batch
 from .finetune import render_batch, sim_loss
@@ -79,7 +79,7 @@ def patch_targets(
     is 1 (every pixel of the world's opaque), patch_labels (P, r, r): the world's, pooled to r."""
     size = t["rgb"].shape[-1]
     K = t["camera"][:count, 16:].reshape(-1, 3, 3).clone()
-    raw, opacity, labels, depth = [], [], [], []
+    raw, opacity, labels, depth, covered = [], [], [], [], []
     for i in range(count):
         side = max(raw_size, int(round(size * PATCH_SHARES[rng.integers(len(PATCH_SHARES))])))
         u0, v0 = (int(x) for x in rng.integers(0, size - side + 1, 2))
@@ -94,14 +94,16 @@ def patch_targets(
         factor = side // raw_size
         raw.append(F.avg_pool2d(rgb * alpha + (1 - alpha if white_back else 0), factor) * 2 - 1)
         opacity.append(F.avg_pool2d(alpha, factor))
-        depth.append(F.avg_pool2d(t["depth"][i, :, crop[0], crop[1]] * alpha, factor) / opacity[-1].clamp(min=1e-6))
+        d, c = pooled_depth(t["depth"][i, :, crop[0], crop[1]], alpha, factor)
+        depth.append(d)
+        covered.append(c)
         labels.append(mode_pool(t["labels"][i : i + 1, crop[0], crop[1]], factor)[0])
     return {
         "patch_intrinsics": K,
         "patch_raw": torch.stack(raw),
         "patch_opacity": torch.stack(opacity),
         "patch_depth": torch.stack(depth),
-        "patch_covered": (torch.stack(opacity) > 0.99).float(),
+        "patch_covered": torch.stack(covered),
         "patch_labels": torch.stack(labels),
     }
 
